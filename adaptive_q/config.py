@@ -1,0 +1,167 @@
+"""Configuration: three small frozen dataclasses, one preset per method, two profiles.
+
+Names follow the paper (section 5.1, Algorithm 1). Where the paper leaves a value open, the
+default says where it comes from:
+  hidden_dims (256, 256)  REDQ's and SAC's critic/actor size (the paper "follows the baselines").
+  cql_alpha 5.0           original CQL for MuJoCo (min_q_weight=5, Lagrange off, CQL(H) with
+                          importance sampling, 10 random + 10 pi(s) + 10 pi(s') actions).
+  actor_lr 1e-4           original CQL's policy learning rate for MuJoCo; critics 3e-4 (REDQ/CQL).
+  init_temperature 1.0    SAC / REDQ (log alpha = 0); target entropy -|A| (SAC).
+  t_start 5000            T_s of Algorithm 1: the online buffer is sampled only once it holds more
+                          than this; 5K is the warm-up size REDQ and RLPD use before learning from
+                          fresh data ("many updates on very little data cause bias accumulation").
+  backup_entropy True     the SAC entropy term in the Bellman target (REDQ; the brief's eq. 4).
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Optional, Sequence
+
+ENVS = ("hopper", "walker2d", "halfcheetah")
+DATASET_KINDS = ("random", "medium", "medium_replay", "medium_expert", "expert")
+TASKS = tuple(f"{e}_{k}" for e in ENVS for k in DATASET_KINDS)
+
+
+@dataclasses.dataclass(frozen=True)
+class AgentConfig:
+  """The learner: networks, losses and optimisers."""
+  hidden_dims: Sequence[int] = (256, 256)
+  num_critics: int = 5           # N, the ensemble size
+  num_target_critics: int = 2    # M, the random subset whose min forms the target (eq. 4)
+  discount: float = 0.99
+  tau: float = 0.005             # Polyak rate of the target critics
+  actor_lr: float = 1e-4
+  critic_lr: float = 3e-4
+  alpha_lr: float = 3e-4
+  init_temperature: float = 1.0
+  target_entropy: Optional[float] = None  # None: -act_dim
+  backup_entropy: bool = True
+  cql_alpha: float = 5.0         # the alpha of eq. 3 (weight of the CQL(H) penalty)
+  cql_num_actions: int = 10      # per source: random, pi(s), pi(s')
+  cql_temperature: float = 1.0
+  batch_size: int = 256
+  compute_dtype: str = "float32"  # matmul dtype: float32 | bfloat16
+
+
+@dataclasses.dataclass(frozen=True)
+class ReplayConfig:
+  """OORB (section 4.3): the online FIFO and the offline buffer, and W of eq. 6."""
+  online_capacity: int = 20_000
+  offline_capacity: int = 3_000_000
+  online_prob: float = 0.5       # p: probability a batch comes from the online buffer
+  t_start: int = 5_000           # T_s: the online buffer is used once it holds more than this
+  weight_online: float = 0.0     # W for batches from the online buffer (greedy)
+  weight_offline: float = 1.0    # W for batches from the offline buffer (conservative)
+
+
+@dataclasses.dataclass(frozen=True)
+class ScheduleConfig:
+  """Algorithm 1's schedule."""
+  t_initial: int = 100_000       # offline updates before any interaction
+  t_online: int = 1_000          # T_on: env steps per iteration
+  t_offline: int = 10_000        # T_off: updates per iteration
+  online_steps: int = 90_000     # interaction budget
+  eval_episodes: int = 10
+  updates_per_call: int = 10_000  # updates fused into one compiled call (a divisor of the above)
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+  task: str
+  algo: str
+  agent: AgentConfig = AgentConfig()
+  replay: ReplayConfig = ReplayConfig()
+  schedule: ScheduleConfig = ScheduleConfig()
+  seed: int = 0
+  num_seeds: int = 1
+
+  @property
+  def env_name(self) -> str:
+    return self.task.split("_", 1)[0]
+
+  @property
+  def dataset_kind(self) -> str:
+    return self.task.split("_", 1)[1]
+
+
+# Each method is a configuration of the same learner and loop (sections 5.2-5.3).
+ALGOS = {
+    "gcql": {},
+    "cql": dict(agent=dict(num_critics=2), replay=dict(online_prob=0.0)),
+    "redq": dict(replay=dict(online_prob=0.0, weight_offline=0.0)),
+    "gcql_we": dict(agent=dict(num_critics=2)),
+    "gcql_wo": dict(replay=dict(online_prob=0.0)),
+    "gcql_wg": dict(replay=dict(weight_online=1.0)),
+    "gcql_wc": dict(replay=dict(weight_offline=0.0)),
+}
+
+PROFILES = {
+    "paper": {},
+    # Small enough for a 2-core CPU in a few minutes; same code path.
+    "quick": dict(
+        agent=dict(hidden_dims=(64, 64), batch_size=64, cql_num_actions=4),
+        replay=dict(online_capacity=1_000, t_start=200),
+        schedule=dict(t_initial=300, t_online=200, t_offline=200, online_steps=600,
+                      eval_episodes=2, updates_per_call=100)),
+}
+
+SECTIONS = {"agent": AgentConfig, "replay": ReplayConfig, "schedule": ScheduleConfig}
+
+
+def _apply(section, overrides: dict):
+  unknown = set(overrides) - {f.name for f in dataclasses.fields(section)}
+  if unknown:
+    raise ValueError(f"unknown {type(section).__name__} field(s) {sorted(unknown)}")
+  return dataclasses.replace(section, **overrides)
+
+
+def make_config(task: str, algo: str = "gcql", profile: str = "paper", seed: int = 0,
+                num_seeds: int = 1, overrides: Optional[dict] = None) -> Config:
+  """The preset for (task, algo, profile) with `overrides` {section: {field: value}} on top."""
+  for name, value, valid in (("task", task, TASKS), ("algo", algo, tuple(ALGOS)),
+                             ("profile", profile, tuple(PROFILES))):
+    if value not in valid:
+      raise ValueError(f"unknown {name} {value!r}; choose one of: {', '.join(valid)}")
+  sections = {k: cls() for k, cls in SECTIONS.items()}
+  for layer in (PROFILES[profile], ALGOS[algo], overrides or {}):
+    for key, values in layer.items():
+      if key not in sections:
+        raise ValueError(f"unknown config section {key!r}; sections are {sorted(SECTIONS)}")
+      sections[key] = _apply(sections[key], values)
+  config = Config(task=task, algo=algo, seed=seed, num_seeds=num_seeds, **sections)
+  validate(config)
+  return config
+
+
+def validate(config: Config) -> None:
+  """Rejects inconsistent values before any heavy work, naming the flag and the fix."""
+  a, r, s = config.agent, config.replay, config.schedule
+  checks = [
+      (0.0 <= r.online_prob <= 1.0, f"online_prob={r.online_prob} must be in [0, 1]"),
+      (a.num_critics >= 1, f"num_critics={a.num_critics} must be >= 1"),
+      (1 <= a.num_target_critics <= a.num_critics,
+       f"num_target_critics={a.num_target_critics} must be in [1, num_critics={a.num_critics}]"),
+      (0.0 < a.discount < 1.0, f"discount={a.discount} must be in (0, 1)"),
+      (0.0 < a.tau <= 1.0, f"tau={a.tau} must be in (0, 1]"),
+      (a.batch_size >= 1, f"batch_size={a.batch_size} must be >= 1"),
+      (a.compute_dtype in ("float32", "bfloat16"),
+       f"compute_dtype={a.compute_dtype!r} must be float32 or bfloat16"),
+      (s.t_online <= r.online_capacity,
+       f"t_online={s.t_online} exceeds online_capacity={r.online_capacity}: one chunk would "
+       "overwrite itself; raise online_capacity or lower t_online"),
+      (s.t_online >= 1 and s.online_steps >= 0 and s.online_steps % s.t_online == 0,
+       f"online_steps={s.online_steps} must be a non-negative multiple of t_online={s.t_online}"),
+      (s.updates_per_call >= 1 and s.t_initial % s.updates_per_call == 0
+       and s.t_offline % s.updates_per_call == 0,
+       f"updates_per_call={s.updates_per_call} must divide t_initial={s.t_initial} and "
+       f"t_offline={s.t_offline}"),
+      (s.eval_episodes >= 1, f"eval_episodes={s.eval_episodes} must be >= 1"),
+      (config.num_seeds >= 1, f"num_seeds={config.num_seeds} must be >= 1"),
+  ]
+  errors = [msg for ok, msg in checks if not ok]
+  if errors:
+    raise ValueError("invalid config: " + "; ".join(errors))
+
+
+def to_dict(config: Config) -> dict:
+  return dataclasses.asdict(config)

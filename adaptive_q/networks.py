@@ -1,0 +1,113 @@
+"""Networks: MLP, the critic ensemble, and the tanh-Gaussian actor (with a NumPy twin).
+
+The ensemble is one Flax MLP whose parameters are stacked along a leading critic axis and applied
+with `jax.vmap`; any subset of critics is selected by indexing that axis of every parameter leaf
+(how REDQ's random target subset is drawn, as in rlpd).
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+
+
+class MLP(nn.Module):
+  """ReLU MLP with a linear head. `dtype` is the matmul compute dtype; params stay float32."""
+  hidden_dims: Sequence[int]
+  out_dim: int
+  dtype: Any = jnp.float32
+
+  @nn.compact
+  def __call__(self, x):
+    for width in self.hidden_dims:
+      x = nn.relu(nn.Dense(width, dtype=self.dtype)(x))
+    return nn.Dense(self.out_dim, dtype=self.dtype)(x).astype(jnp.float32)
+
+
+@dataclasses.dataclass(frozen=True)
+class Critic:
+  """An ensemble of Q(s, a) MLPs; params carry a leading critic axis."""
+  hidden_dims: Sequence[int]
+  dtype: Any = jnp.float32
+
+  @property
+  def module(self) -> MLP:
+    return MLP(tuple(self.hidden_dims), 1, self.dtype)
+
+  def init(self, key, num_critics: int, obs_dim: int, act_dim: int):
+    dummy = jnp.zeros((1, obs_dim + act_dim))
+    return jax.vmap(lambda k: self.module.init(k, dummy)["params"])(
+        jax.random.split(key, num_critics))
+
+  def apply(self, params, obs, actions):
+    """Q values of every critic in `params`: obs [..., obs_dim], actions [..., act_dim] -> [C, ...]."""
+    x = jnp.concatenate([obs, actions], axis=-1)
+    q = jax.vmap(lambda p: self.module.apply({"params": p}, x))(params)
+    return q[..., 0]
+
+
+def select_critics(params, indices):
+  """The sub-ensemble `indices` of stacked critic params (indexes every leaf's leading axis)."""
+  return jax.tree.map(lambda x: x[indices], params)
+
+
+@dataclasses.dataclass(frozen=True)
+class TanhGaussianActor:
+  """pi(a|s) = tanh(N(mu(s), sigma(s))); deterministic action tanh(mu(s))."""
+  hidden_dims: Sequence[int]
+  act_dim: int
+  dtype: Any = jnp.float32
+
+  @property
+  def module(self) -> MLP:
+    return MLP(tuple(self.hidden_dims), 2 * self.act_dim, self.dtype)
+
+  def init(self, key, obs_dim: int):
+    return self.module.init(key, jnp.zeros((1, obs_dim)))["params"]
+
+  def _dist(self, params, obs):
+    out = self.module.apply({"params": params}, obs)
+    mean, log_std = jnp.split(out, 2, axis=-1)
+    return mean, jnp.clip(log_std, LOG_STD_MIN, LOG_STD_MAX)
+
+  def sample(self, params, obs, key):
+    """(action, log_prob) with the tanh change of variables; obs [..., obs_dim]."""
+    mean, log_std = self._dist(params, obs)
+    eps = jax.random.normal(key, mean.shape)
+    pre = mean + jnp.exp(log_std) * eps
+    action = jnp.tanh(pre)
+    log_prob = jnp.sum(-0.5 * eps ** 2 - log_std - 0.5 * jnp.log(2 * jnp.pi)
+                       - 2.0 * (jnp.log(2.0) - pre - jax.nn.softplus(-2.0 * pre)), axis=-1)
+    return action, log_prob
+
+  def mode(self, params, obs):
+    return jnp.tanh(self._dist(params, obs)[0])
+
+  # The Policy protocol of adaptive_q.envs.base: params carry a leading seed axis S,
+  # obs is [S, n, obs_dim].
+  def act_jax(self, params, obs, key, deterministic: bool):
+    if deterministic:
+      return jax.vmap(self.mode)(params, obs)
+    keys = jax.random.split(key, obs.shape[0])
+    return jax.vmap(lambda p, o, k: self.sample(p, o, k)[0])(params, obs, keys)
+
+  def act_numpy(self, params, obs: np.ndarray, rng: np.random.Generator,
+                deterministic: bool) -> np.ndarray:
+    """The same map in NumPy (no device round trip per env step on host backends)."""
+    x = np.asarray(obs, np.float32)
+    layers = [params[f"Dense_{i}"] for i in range(len(self.hidden_dims) + 1)]
+    for i, layer in enumerate(layers):
+      x = np.einsum("snd,sdh->snh", x, layer["kernel"]) + layer["bias"][:, None, :]
+      if i < len(layers) - 1:
+        x = np.maximum(x, 0.0)
+    mean, log_std = np.split(x, 2, axis=-1)
+    if deterministic:
+      return np.tanh(mean)
+    std = np.exp(np.clip(log_std, LOG_STD_MIN, LOG_STD_MAX))
+    return np.tanh(mean + std * rng.standard_normal(mean.shape).astype(np.float32))

@@ -1,0 +1,77 @@
+"""Builds and caches offline datasets, prints one summary line each, optionally exports to Minari.
+
+  python -m experiments.make_datasets --task=hopper_random
+  python -m experiments.make_datasets --all --num_transitions=1000000 --minari_export_dir=/tmp/m
+"""
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+from absl import app, flags
+
+from adaptive_q import data
+
+_TASK = flags.DEFINE_string("task", None, f"One of: {', '.join(data.TASKS)}.")
+_ALL = flags.DEFINE_bool("all", False, "Build every task (those that cannot be built are listed).")
+_NUM = flags.DEFINE_integer("num_transitions", None, "Rows to generate (default 1,000,000).")
+_MINARI = flags.DEFINE_string("minari_export_dir", None,
+                              "Also export each dataset as Minari 'adaptive_q/<env>/<kind>-v0' "
+                              "under this root.")
+
+
+def summary(task: str, path, arrays: dict) -> str:
+  """One line: rows, episodes, mean/min/max complete-episode return, D4RL-normalized mean."""
+  env, _ = data.TASKS[task]
+  returns = data.episode_returns(arrays)
+  if len(returns) == 0:
+    stats = "no complete episode"
+  else:
+    stats = (f"return mean {returns.mean():.1f} min {returns.min():.1f} max {returns.max():.1f} "
+             f"normalized {data.normalized_score(env, returns.mean()):.1f}")
+  return (f"{task}: {len(arrays['rewards'])} rows, {len(returns)} episodes, {stats}, {path}, "
+          f"sha256 {data.dataset_checksum(path)[:16]}")
+
+
+def export_minari(task: str, arrays: dict, root: str) -> None:
+  """Writes the task as Minari dataset 'adaptive_q/<env>/<kind with dashes>-v0'."""
+  env, kind = data.TASKS[task]
+  lo, hi = data.reference_scores(env)
+  dataset_id = f"adaptive_q/{env}/{kind.replace('_', '-')}-v0"
+  out = data.write_minari(root, dataset_id, data.d4rl_to_minari(arrays), data.ENV_IDS[env],
+                          ref_min_score=lo, ref_max_score=hi, algorithm_name="adaptive_q",
+                          overwrite=True)
+  print(f"  minari {dataset_id} -> {out}")
+
+
+def build(task: str) -> None:
+  """Gets (generating if needed) one task's dataset, prints its summary, exports it."""
+  path = data.get_dataset(task, num_transitions=_NUM.value)
+  arrays = data.read_d4rl(path, keys=("observations", "actions", "rewards", "next_observations",
+                                      "terminals", "timeouts"))
+  print(summary(task, path, arrays), flush=True)
+  if _MINARI.value:
+    export_minari(task, arrays, _MINARI.value)
+
+
+def main(argv):
+  del argv
+  if _ALL.value == (_TASK.value is not None):
+    raise app.UsageError("Pass exactly one of --task=<name> or --all.")
+  tasks = list(data.TASKS) if _ALL.value else [_TASK.value]
+  failed = []
+  for task in tasks:
+    try:
+      build(task)
+    except data.DatasetError as e:
+      if not _ALL.value:
+        raise
+      failed.append(task)
+      print(f"{task}: not built: {e}", flush=True)
+  if failed:
+    print(f"{len(failed)} of {len(tasks)} tasks not built: {', '.join(failed)}")
+    sys.exit(1)
+
+
+if __name__ == "__main__":
+  app.run(main)

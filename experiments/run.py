@@ -1,0 +1,100 @@
+r"""Runs one method on one task for --num_seeds seeds: `python -m experiments.run --config=hopper_random`.
+
+Every field of the agent, replay and schedule configs is also a flag (e.g. --online_prob=0.3,
+--t_initial=200000, --cql_alpha=10), so absl sweeps work; unset flags keep the preset of
+--algo and --profile. See adaptive_q/config.py for what each one means and where defaults come
+from.
+"""
+from __future__ import annotations
+
+import dataclasses
+import os
+import sys
+import time
+import typing
+
+from absl import app, flags
+
+from adaptive_q import config as config_lib
+
+FLAGS = flags.FLAGS
+flags.DEFINE_enum("config", None, config_lib.TASKS, "Task: <env>_<dataset>.")
+flags.DEFINE_enum("algo", "gcql", tuple(config_lib.ALGOS), "Method (a preset of the same learner).")
+flags.DEFINE_enum("profile", "paper", tuple(config_lib.PROFILES), "paper: section 5.1; quick: CPU smoke.")
+flags.DEFINE_integer("seed", 0, "Base seed; seed s of --num_seeds derives from it.")
+flags.DEFINE_integer("num_seeds", 1, "Seeds run together in one process (vmapped).")
+flags.DEFINE_string("workdir", None, "Output directory (default runs/<config>_<algo>_<profile>_s<seed>).")
+flags.DEFINE_bool("overwrite", False, "Replace a finished run in --workdir.")
+flags.DEFINE_enum("env_backend", "auto", ("auto", "gymnasium", "mjx"),
+                  "auto: mjx on an accelerator, gymnasium on CPU.")
+flags.DEFINE_string("dataset_path", None, "A D4RL HDF5 file or Minari dataset dir instead of ours.")
+flags.DEFINE_enum("dataset_mode", "d4rl", ("d4rl", "exact"),
+                  "d4rl: qlearning_dataset semantics; exact: stored next_observations.")
+flags.DEFINE_enum("precision", "default", ("default", "tensorfloat32", "highest"),
+                  "jax_default_matmul_precision for float32 matmuls.")
+flags.DEFINE_bool("progress", True, "Progress bar on stderr.")
+
+_SECTION_FLAGS = {}
+
+
+def _define_config_flags():
+  """One flag per config field, default None = keep the preset."""
+  for section, cls in config_lib.SECTIONS.items():
+    hints = typing.get_type_hints(cls)
+    for field in dataclasses.fields(cls):
+      kind, helptext = hints[field.name], f"{section}.{field.name} (preset: {field.default})"
+      if kind is bool:
+        flags.DEFINE_bool(field.name, None, helptext)
+      elif kind is int:
+        flags.DEFINE_integer(field.name, None, helptext)
+      elif kind in (float, typing.Optional[float]):
+        flags.DEFINE_float(field.name, None, helptext)
+      elif kind is str:
+        flags.DEFINE_string(field.name, None, helptext)
+      else:  # Sequence[int]
+        flags.DEFINE_list(field.name, None, helptext)
+      _SECTION_FLAGS[field.name] = section
+
+
+_define_config_flags()
+
+
+def overrides_from_flags() -> dict:
+  out = {}
+  for name, section in _SECTION_FLAGS.items():
+    value = FLAGS[name].value
+    if value is not None:
+      if isinstance(value, list):
+        value = tuple(int(v) for v in value)
+      out.setdefault(section, {})[name] = value
+  return out
+
+
+def build_config() -> config_lib.Config:
+  if FLAGS.config is None:
+    raise app.UsageError(f"--config is required; one of: {', '.join(config_lib.TASKS)}")
+  return config_lib.make_config(FLAGS.config, FLAGS.algo, FLAGS.profile, FLAGS.seed,
+                                FLAGS.num_seeds, overrides_from_flags())
+
+
+def main(argv):
+  del argv
+  try:
+    config = build_config()
+  except ValueError as e:
+    raise app.UsageError(str(e))
+  workdir = FLAGS.workdir or os.path.join(
+      "runs", f"{config.task}_{config.algo}_{FLAGS.profile}_s{config.seed}")
+  from adaptive_q import runner  # heavy imports after flag validation
+  summary = runner.run(config, workdir, profile=FLAGS.profile, env_backend=FLAGS.env_backend,
+                       dataset_path=FLAGS.dataset_path, dataset_mode=FLAGS.dataset_mode,
+                       precision=FLAGS.precision, overwrite=FLAGS.overwrite,
+                       progress=FLAGS.progress)
+  best, final = summary["max_normalized_score"], summary["final_normalized_score"]
+  print(f"{config.task} {config.algo} x{config.num_seeds}: max normalized {best['mean']:.1f} "
+        f"+- {best['std']:.1f}, final {final['mean']:.1f} +- {final['std']:.1f} "
+        f"({summary['wall_time']:.0f} s) -> {workdir}")
+
+
+if __name__ == "__main__":
+  app.run(main)
