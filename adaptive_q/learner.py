@@ -92,8 +92,8 @@ class Learner:
 
   def init(self, key) -> TrainState:
     """S independent agents from `key` (seed s uses fold_in(key, s))."""
-    return jax.vmap(self._init_one)(jax.vmap(lambda s: jax.random.fold_in(key, s))(
-        jnp.arange(self.num_seeds)))
+    keys = jax.vmap(lambda s: jax.random.fold_in(key, s))(jnp.arange(self.num_seeds))
+    return jax.jit(jax.vmap(self._init_one))(keys)  # jit: distinct buffers, safe to donate
 
   def _init_one(self, key) -> TrainState:
     k_actor, k_critic = jax.random.split(key)

@@ -1,0 +1,191 @@
+r"""Update-throughput benchmark: `python -m experiments.bench --out=experiments/results/bench_X.json`.
+
+Measures, in one process on whatever device JAX has:
+  fused     updates/s of the compiled chunk the loop uses (sampling on the device + K updates
+            under one lax.scan), per method and number of seeds;
+  naive     the same update through the plain path: one jitted update per Python step, each
+            batch sampled from the NumPy OORB on the host and copied over;
+  flops     XLA's FLOP count per update and the card's measured matmul rate;
+  memory    peak device memory.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import platform
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from absl import app, flags
+
+from adaptive_q.config import make_config
+from adaptive_q.learner import Learner, default_capacities, make_update_fn
+from adaptive_q.loop import make_train_chunk
+from adaptive_q.replay import DeviceReplay, OnlineOfflineReplay
+
+FLAGS = flags.FLAGS
+flags.DEFINE_string("out", None, "Write the results as JSON here.")
+flags.DEFINE_list("algos", ["gcql", "cql", "redq"], "Methods to time.")
+flags.DEFINE_list("seeds", ["1", "5"], "Numbers of vmapped seeds.")
+flags.DEFINE_list("dtypes", ["float32"], "compute_dtype variants for gcql.")
+flags.DEFINE_string("precision", "default", "jax_default_matmul_precision.")
+flags.DEFINE_integer("updates", 2000, "Updates per timed call (the fused chunk size).")
+flags.DEFINE_integer("repeats", 3, "Timed calls after one warm-up call.")
+flags.DEFINE_integer("naive_updates", 300, "Updates timed on the naive path.")
+flags.DEFINE_integer("dataset_size", 1_000_000, "Synthetic dataset rows.")
+flags.DEFINE_string("profile", "paper", "Config profile (quick for a CPU smoke run).")
+flags.DEFINE_bool("select_baseline", True, "Also time gcql with the penalty computed for every "
+                  "seed (capacities (0, S)), the plain vmap behaviour.")
+
+
+def synthetic_rows(n, obs_dim, act_dim, seed=0):
+  r = np.random.default_rng(seed)
+  return {"observations": r.normal(size=(n, obs_dim)).astype(np.float32),
+          "actions": r.uniform(-1, 1, (n, act_dim)).astype(np.float32),
+          "rewards": r.normal(size=n).astype(np.float32),
+          "next_observations": r.normal(size=(n, obs_dim)).astype(np.float32),
+          "dones": (r.random(n) < 0.01).astype(np.float32)}
+
+
+def model_flops(agent, obs_dim, act_dim, cql_fraction):
+  """Matmul FLOPs of one update of one seed (forward = 2 in*out per layer, backward = 2x that).
+
+  A fraction `cql_fraction` of updates run the CQL(H) term (3K actions per state)."""
+  def mlp(n_in, n_out):
+    dims = [n_in, *agent.hidden_dims, n_out]
+    return sum(2 * a * b for a, b in zip(dims[:-1], dims[1:]))
+  q, pi = mlp(obs_dim + act_dim, 1), mlp(obs_dim, 2 * act_dim)
+  b, n, m, k = agent.batch_size, agent.num_critics, agent.num_target_critics, agent.cql_num_actions
+  target = b * (pi + m * q)
+  critic = 3 * n * b * q
+  cql = 2 * k * b * pi + 3 * n * 3 * k * b * q
+  actor = 3 * b * pi + 3 * n * b * q
+  return target + critic + actor + cql_fraction * cql
+
+
+def _block(tree):
+  return jax.block_until_ready(tree)
+
+
+def time_fused(config, num_seeds, rows, capacities=None):
+  spec_obs, spec_act = rows["observations"].shape[1], rows["actions"].shape[1]
+  learner = Learner(config.agent, spec_obs, spec_act, num_seeds, capacities)
+  replay = DeviceReplay.create(rows, num_seeds, 20_000)
+  online = {k: np.stack([v[:20_000]] * num_seeds) for k, v in rows.items()}
+  replay = replay.add(online)  # 20K online rows per seed: p is live (> T_s)
+  chunk = make_train_chunk(learner, config.replay, FLAGS.updates)
+  state = learner.init(jax.random.PRNGKey(0))
+  t0 = time.perf_counter()
+  compiled = chunk.lower(state, replay, jax.random.PRNGKey(0)).compile()
+  compile_s = time.perf_counter() - t0
+  cost = compiled.cost_analysis()
+  cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+  flops = float(cost.get("flops", float("nan"))) / FLAGS.updates if cost else float("nan")
+  state, m = compiled(state, replay, jax.random.PRNGKey(1))
+  _block(state)
+  times = []
+  for i in range(FLAGS.repeats):
+    t0 = time.perf_counter()
+    state, m = compiled(state, replay, jax.random.PRNGKey(2 + i))
+    _block(state)
+    times.append(time.perf_counter() - t0)
+  sec = float(np.median(times))
+  cql_fraction = float(np.mean(m["conservative_weight"]))  # W is 0 or 1 in every preset
+  model = model_flops(config.agent, spec_obs, spec_act, cql_fraction)
+  return {"num_seeds": num_seeds, "capacities": list(learner.capacities),
+          "model_flops_per_update": model, "cql_fraction": cql_fraction,
+          "model_flops_per_s": model * num_seeds * FLAGS.updates / sec,
+          "updates_per_s_total": num_seeds * FLAGS.updates / sec,
+          "updates_per_s_per_seed": FLAGS.updates / sec, "call_s": times, "compile_s": compile_s,
+          "flops_per_step_all_seeds": flops,
+          "online_fraction": float(np.mean(m["online_fraction"]))}
+
+
+def time_naive(config, rows):
+  """One jitted single-seed update per Python step, batches sampled from the host OORB."""
+  obs, act = rows["observations"].shape[1], rows["actions"].shape[1]
+  init, update = make_update_fn(config.agent, obs, act)
+  update = jax.jit(update, donate_argnums=0)
+  oorb = OnlineOfflineReplay(rows, config.replay)
+  oorb.add({k: v[:20_000] for k, v in rows.items()})
+  rng = np.random.default_rng(0)
+  state = init(jax.random.PRNGKey(0))
+  key = jax.random.PRNGKey(1)
+
+  def steps(n):
+    nonlocal state, key
+    for _ in range(n):
+      batch, w, _ = oorb.sample(rng, config.agent.batch_size)
+      key, k = jax.random.split(key)
+      state, metrics = update(state, batch, w, k)
+    _block(state)
+
+  steps(20)
+  t0 = time.perf_counter()
+  steps(FLAGS.naive_updates)
+  sec = time.perf_counter() - t0
+  return {"num_seeds": 1, "updates_per_s_total": FLAGS.naive_updates / sec}
+
+
+def matmul_rate(dtype, n=8192):
+  a = jax.random.normal(jax.random.PRNGKey(0), (n, n), dtype)
+  f = jax.jit(lambda x: x @ x)
+  _block(f(a))
+  t0 = time.perf_counter()
+  for _ in range(5):
+    out = f(a)
+  _block(out)
+  return 5 * 2 * n ** 3 / (time.perf_counter() - t0)
+
+
+def main(argv):
+  del argv
+  if FLAGS.precision != "default":
+    jax.config.update("jax_default_matmul_precision", FLAGS.precision)
+  seeds = [int(s) for s in FLAGS.seeds]
+  base = make_config("hopper_random", "gcql", FLAGS.profile)
+  rows = synthetic_rows(FLAGS.dataset_size, 11, 3)
+  dev = jax.devices()[0]
+  out = {"device": str(dev), "device_kind": dev.device_kind, "platform": dev.platform,
+         "jax": jax.__version__, "host": platform.node(), "date": time.strftime("%Y-%m-%d"),
+         "precision": FLAGS.precision, "updates_per_call": FLAGS.updates,
+         "agent": dataclasses.asdict(base.agent), "fused": [], "naive": None}
+  for algo in FLAGS.algos:
+    for dtype in (FLAGS.dtypes if algo == "gcql" else ["float32"]):
+      cfg = make_config("hopper_random", algo, FLAGS.profile,
+                        overrides={"agent": {"compute_dtype": dtype}})
+      for s in seeds:
+        variants = [None]
+        if algo == "gcql" and FLAGS.select_baseline and s > 1 and dtype == "float32":
+          variants.append((0, s))
+        for caps in variants:
+          r = time_fused(cfg, s, rows, caps)
+          r.update(algo=algo, compute_dtype=dtype)
+          out["fused"].append(r)
+          print(f"{algo:5s} {dtype:8s} S={s} caps={r['capacities']}: "
+                f"{r['updates_per_s_total']:9.0f} upd/s total, {r['updates_per_s_per_seed']:8.0f}/seed, "
+                f"compile {r['compile_s']:.0f}s, {r['model_flops_per_s'] / 1e12:.1f} TFLOP/s (model)",
+                flush=True)
+  if FLAGS.naive_updates:
+    out["naive"] = time_naive(base, rows)
+    fused1 = next(r for r in out["fused"] if r["algo"] == "gcql" and r["num_seeds"] == 1)
+    out["fused_over_naive"] = fused1["updates_per_s_total"] / out["naive"]["updates_per_s_total"]
+    print(f"naive gcql S=1: {out['naive']['updates_per_s_total']:.0f} upd/s; "
+          f"fused/naive = {out['fused_over_naive']:.1f}x", flush=True)
+  singles = {r["algo"]: r for r in out["fused"] if r["num_seeds"] == 1 and r["compute_dtype"] == "float32"}
+  for r in out["fused"]:
+    if r["num_seeds"] > 1 and r["algo"] in singles:
+      r["total_over_single_seed"] = r["updates_per_s_total"] / singles[r["algo"]]["updates_per_s_total"]
+  if dev.platform != "cpu":
+    out["matmul_flops_per_s"] = {d: matmul_rate(getattr(jnp, d)) for d in ("float32", "bfloat16")}
+    out["peak_bytes_in_use"] = dev.memory_stats().get("peak_bytes_in_use")
+  if FLAGS.out:
+    with open(FLAGS.out, "w") as f:
+      json.dump(out, f, indent=2)
+  print(json.dumps({k: v for k, v in out.items() if k not in ("fused", "agent")}, indent=1))
+
+
+if __name__ == "__main__":
+  app.run(main)
