@@ -25,6 +25,7 @@ TASKS = tuple(f"{e}_{k}" for e in ENVS for k in DATASET_KINDS)
 @dataclasses.dataclass(frozen=True)
 class AgentConfig:
   """The learner: networks, losses and optimisers."""
+  learner: str = "gcql"          # which update rule (adaptive_q.learner.make_learner)
   hidden_dims: Sequence[int] = (256, 256)
   num_critics: int = 5           # N, the ensemble size
   num_target_critics: int = 2    # M, the random subset whose min forms the target (eq. 4)

@@ -205,6 +205,17 @@ class Learner:
     return jax.lax.scan(body, state, (batches, weights, keys))
 
 
+def make_learner(config: AgentConfig, obs_dim: int, act_dim: int, num_seeds: int = 1):
+  """The learner named by `config.learner` ('gcql', or one registered in adaptive_q.algos)."""
+  if config.learner == "gcql":
+    return Learner(config, obs_dim, act_dim, num_seeds)
+  from adaptive_q import algos
+  if config.learner not in algos.LEARNERS:
+    raise ValueError(f"unknown learner {config.learner!r}; choose one of: gcql, "
+                     f"{', '.join(algos.LEARNERS)}")
+  return algos.LEARNERS[config.learner](config, obs_dim, act_dim, num_seeds)
+
+
 def _agent_config(config) -> AgentConfig:
   return config.agent if isinstance(config, Config) else config
 

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from adaptive_q.config import Config, ReplayConfig
-from adaptive_q.learner import METRIC_KEYS, Learner, TrainState
+from adaptive_q.learner import make_learner
 from adaptive_q.replay import (DeviceReplay, OnlineOfflineReplay, dataset_to_rows,
                                sample_device, transitions_to_rows)
 
@@ -31,13 +31,17 @@ def make_train_chunk(learner: Learner, replay_config: ReplayConfig, num_updates:
   """jit(state, replay, key) -> (state, per-seed means of the metrics over `num_updates`).
 
   The whole chunk is one compiled `lax.scan`: sample (on the device) then update, per step.
+  A learner with its own sampling rule (e.g. prioritised replay) defines
+  `sample(state, replay, key, replay_config, batch_size)`; the default is OORB's rule.
   """
   batch_size = learner.config.batch_size
+  sample = getattr(learner, "sample", None) or (
+      lambda state, replay, key, cfg, b: sample_device(replay, key, cfg, b))
 
-  def chunk(state: TrainState, replay: DeviceReplay, key):
+  def chunk(state, replay: DeviceReplay, key):
     def body(state, key):
       k_sample, k_update = jax.random.split(key)
-      batch, weights, from_online = sample_device(replay, k_sample, replay_config, batch_size)
+      batch, weights, from_online = sample(state, replay, k_sample, replay_config, batch_size)
       state, metrics = learner.step(state, batch, weights, k_update)
       metrics["online_fraction"] = from_online.astype(jnp.float32)
       return state, metrics
@@ -59,7 +63,7 @@ class Trainer:
   def __init__(self, config: Config, env, dataset: dict, normalize: Callable[[np.ndarray], np.ndarray]):
     self.config, self.env, self.normalize = config, env, normalize
     spec, s = env.spec, config.schedule
-    self.learner = Learner(config.agent, spec.obs_dim, spec.act_dim, num_seeds=config.num_seeds)
+    self.learner = make_learner(config.agent, spec.obs_dim, spec.act_dim, config.num_seeds)
     rows = dataset_to_rows(dataset)
     self.host_replay = [OnlineOfflineReplay(rows, config.replay) for _ in range(config.num_seeds)]
     self.device_replay = DeviceReplay.create(rows, config.num_seeds, s.online_steps)
@@ -122,13 +126,14 @@ class Trainer:
               "normalized_score": self.normalize(returns).mean(1).tolist()}
     if chunks:
       metrics = jax.device_get(chunks)
+      names = [k for k in metrics[0] if k != "finite"]
       if not all(bool(np.all(m["finite"])) for m in metrics):
-        bad = [k for k in METRIC_KEYS if not all(np.isfinite(m[k]).all() for m in metrics)]
+        bad = [k for k in names if not all(np.isfinite(m[k]).all() for m in metrics)]
         raise TrainingDiverged(
             f"non-finite {', '.join(bad) or 'metrics'} during iteration {iteration} "
             f"(updates up to {updates}); lower the learning rates or cql_alpha, or resume "
             "from the last checkpoint with a different seed")
-      for k in METRIC_KEYS + ("online_fraction",):
+      for k in names:
         record[k] = np.mean([m[k] for m in metrics], axis=0).tolist()
     if info.get("episode_returns") is not None:
       record["train_episode_returns"] = [list(map(float, r)) for r in info["episode_returns"]]

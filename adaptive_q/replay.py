@@ -138,16 +138,21 @@ class OnlineOfflineReplay:
 @flax.struct.dataclass
 class DeviceReplay:
   """OORB of S seeds on the device: a shared dataset and per-seed online rows."""
-  dataset: dict            # [D, ...]
+  dataset: dict            # [max(D, 1), ...] (one unused row when there is no dataset)
   online: dict             # [S, max_online, ...], rows in arrival order
   num_online: jnp.ndarray  # [S] int32, rows appended so far per seed
+  dataset_size: int = flax.struct.field(pytree_node=False, default=0)  # D
 
   @classmethod
   def create(cls, dataset_rows: Mapping[str, np.ndarray], num_seeds: int, max_online: int):
+    size = len(dataset_rows["rewards"])
     dataset = {k: jnp.asarray(dataset_rows[k], jnp.float32) for k in FIELDS}
+    if size == 0:
+      dataset = {k: jnp.zeros((1,) + v.shape[1:], jnp.float32) for k, v in dataset.items()}
     online = {k: jnp.zeros((num_seeds, max(max_online, 1)) + v.shape[1:], jnp.float32)
               for k, v in dataset.items()}
-    return cls(dataset=dataset, online=online, num_online=jnp.zeros((num_seeds,), jnp.int32))
+    return cls(dataset=dataset, online=online, num_online=jnp.zeros((num_seeds,), jnp.int32),
+               dataset_size=size)
 
   def add(self, rows: Mapping[str, np.ndarray]) -> "DeviceReplay":
     """Appends [S, T, ...] rows (the same call for every seed: T each)."""
@@ -161,7 +166,7 @@ class DeviceReplay:
 def _rows(dataset, online_s, positions, dataset_size):
   """Rows at logical positions of (dataset ++ online rows of one seed)."""
   from_dataset = positions < dataset_size
-  ds = {k: v[jnp.clip(positions, 0, dataset_size - 1)] for k, v in dataset.items()}
+  ds = {k: v[jnp.clip(positions, 0, v.shape[0] - 1)] for k, v in dataset.items()}
   on = {k: v[jnp.clip(positions - dataset_size, 0, v.shape[0] - 1)] for k, v in online_s.items()}
   mask = lambda x: from_dataset.reshape(from_dataset.shape + (1,) * (x.ndim - 1))
   return {k: jnp.where(mask(ds[k]), ds[k], on[k]) for k in FIELDS}
@@ -181,7 +186,7 @@ def online_positions(num_online, online_capacity, u):
 
 def sample_device(replay: DeviceReplay, key, config: ReplayConfig, batch_size: int):
   """One batch per seed [S, B, ...] with W [S] and from_online [S]; jittable."""
-  dataset_size = replay.dataset["rewards"].shape[0]
+  dataset_size = replay.dataset_size
 
   def one(online_s, n, key):
     k_src, k_on, k_off = jax.random.split(key, 3)
