@@ -23,7 +23,7 @@ def default_backend() -> str:
 def load_dataset(config: config_lib.Config, path: Optional[str], mode: str, progress: bool = True):
   """(dataset dict, path): ours for the task (built on first use), or a D4RL / Minari file."""
   spec = envs.ENV_SPECS[config.env_name]
-  path = path or data.get_dataset(config.task, progress=progress)
+  path = str(path or data.get_dataset(config.task, progress=progress))
   if os.path.isdir(path) or not path.endswith((".hdf5", ".h5")):
     dataset = data.load_minari(path)
   else:

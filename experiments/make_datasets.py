@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import sys
 
-import numpy as np
 from absl import app, flags
 
 from adaptive_q import data

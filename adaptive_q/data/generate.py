@@ -76,6 +76,21 @@ class _Episodes:
     return self.size >= self.capacity
 
 
+def _step(env: gym.Env, buf: Mapping[str, np.ndarray], t: int, obs: np.ndarray,
+          action: np.ndarray, log_prob: float) -> tuple[np.ndarray, bool]:
+  """Steps the env and records row t of its episode buffer (state before the step, action,
+  outcome). Returns (next observation, whether the episode ended: a fall or the 1000th step)."""
+  buf["observations"][t] = obs
+  buf["actions"][t] = action
+  buf["infos/action_log_probs"][t] = log_prob
+  buf["infos/qpos"][t] = env.data.qpos
+  buf["infos/qvel"][t] = env.data.qvel
+  next_obs, reward, terminated, _, _ = env.step(action)
+  buf["rewards"][t] = reward
+  buf["next_observations"][t] = next_obs
+  return next_obs, terminated or t + 1 == MAX_EPISODE_STEPS
+
+
 def generate_policy_dataset(env_name: str, act_fn: ActFn, num_transitions: int, seed: int,
                             num_envs: int = 16, progress: bool = False) -> dict[str, np.ndarray]:
   """Rolls out a stochastic behaviour policy in `num_envs` lockstep envs; returns D4RL arrays.
@@ -100,20 +115,12 @@ def generate_policy_dataset(env_name: str, act_fn: ActFn, num_transitions: int, 
   steps = np.zeros(num_envs, int)
   while not out.full:
     actions, log_probs = act_fn(obs.astype(np.float32), rng)
-    for k, (env, buf) in enumerate(zip(envs, buffers)):
-      t = steps[k]
-      buf["observations"][t] = obs[k]
-      buf["actions"][t] = actions[k]
-      buf["infos/action_log_probs"][t] = log_probs[k]
-      buf["infos/qpos"][t] = env.data.qpos
-      buf["infos/qvel"][t] = env.data.qvel
-      next_obs, reward, terminated, _, _ = env.step(actions[k])
-      buf["rewards"][t] = reward
-      buf["next_observations"][t] = next_obs
-      steps[k] = t + 1
-      if terminated or t + 1 == MAX_EPISODE_STEPS:
+    for k, env in enumerate(envs):
+      next_obs, done = _step(env, buffers[k], steps[k], obs[k], actions[k], log_probs[k])
+      steps[k] += 1
+      if done:
         if not out.full:
-          out.add(buf, t + 1)
+          out.add(buffers[k], steps[k])
         next_obs, _ = env.reset()
         steps[k] = 0
       obs[k] = next_obs
