@@ -36,8 +36,10 @@ flags.DEFINE_integer("repeats", 3, "Timed calls after one warm-up call.")
 flags.DEFINE_integer("naive_updates", 300, "Updates timed on the naive path.")
 flags.DEFINE_integer("dataset_size", 1_000_000, "Synthetic dataset rows.")
 flags.DEFINE_string("profile", "paper", "Config profile (quick for a CPU smoke run).")
-flags.DEFINE_bool("select_baseline", True, "Also time gcql with the penalty computed for every "
-                  "seed (capacities (0, S)), the plain vmap behaviour.")
+flags.DEFINE_list("capacity_variants", ["default", "plain"],
+                  "CQL block sizes timed for gcql with S > 1: default (0, ~S/2, ~3S/4, S), "
+                  "plain ((0, S): the penalty for every seed, like a vmapped select), "
+                  "exact ((0, 1, ..., S)).")
 
 
 def synthetic_rows(n, obs_dim, act_dim, seed=0):
@@ -157,9 +159,8 @@ def main(argv):
       cfg = make_config("hopper_random", algo, FLAGS.profile,
                         overrides={"agent": {"compute_dtype": dtype}})
       for s in seeds:
-        variants = [None]
-        if algo == "gcql" and FLAGS.select_baseline and s > 1 and dtype == "float32":
-          variants.append((0, s))
+        named = {"default": None, "plain": (0, s), "exact": tuple(range(s + 1))}
+        variants = [named[v] for v in FLAGS.capacity_variants] if algo == "gcql" and s > 1 else [None]
         for caps in variants:
           r = time_fused(cfg, s, rows, caps)
           r.update(algo=algo, compute_dtype=dtype)
