@@ -42,6 +42,18 @@ class AgentConfig:
   cql_temperature: float = 1.0
   batch_size: int = 256
   compute_dtype: str = "float32"  # matmul dtype: float32 | bfloat16
+  td3bc_alpha: float = 2.5       # TD3+BC paper and code: lambda = alpha / mean|Q|
+  td3bc_policy_noise: float = 0.2  # TD3 / TD3+BC code: std of the target policy smoothing noise
+  td3bc_noise_clip: float = 0.5  # TD3 / TD3+BC code: clip of that noise
+  td3bc_policy_freq: int = 2     # TD3 / TD3+BC code: one actor and target update per 2 updates
+  td3bc_exploration_noise: float = 0.1  # TD3 / TD3+BC code (expl_noise): collection noise std
+  awac_lambda: float = 1.0       # CORL algorithms/finetune/awac.py (awac_lambda)
+  awac_exp_adv_max: float = 100.0  # CORL finetune/awac.py (exp_adv_max): clip of exp(A / lambda)
+  off2on_temperature: float = 5.0  # Off2On examples/ours.py --temperature: priority w^(1/T)
+  off2on_init_online_fraction: float = 0.5  # Off2On examples/ours.py --init_online_fraction
+  off2on_ratio_lr: float = 3e-4  # Off2On examples/ours.py --weight_net_lr
+  off2on_ratio_batch_size: int = 256  # Off2On examples/ours.py --weight_net_batch_size
+  off2on_max_rows: int = 3_000_000  # priority table rows (>= D + online steps): the paper's 3M buffer
 
 
 @dataclasses.dataclass(frozen=True)
@@ -53,6 +65,7 @@ class ReplayConfig:
   t_start: int = 5_000           # T_s: the online buffer is used once it holds more than this
   weight_online: float = 0.0     # W for batches from the online buffer (greedy)
   weight_offline: float = 1.0    # W for batches from the offline buffer (conservative)
+  use_dataset: bool = True       # False: learn online from scratch (the offline buffer starts empty)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -94,6 +107,22 @@ ALGOS = {
     "gcql_wo": dict(replay=dict(online_prob=0.0)),
     "gcql_wg": dict(replay=dict(weight_online=1.0)),
     "gcql_wc": dict(replay=dict(weight_offline=0.0)),
+    # Baselines (adaptive_q.algos). TD3+BC with one buffer (W = 1), and TD3BCGC (Appendix D)
+    # with OORB; its p = 0.1 is the third-party APL re-implementation's (notes/anchors_o2o.md).
+    "td3bc": dict(agent=dict(learner="td3bc", num_critics=2, actor_lr=3e-4),
+                  replay=dict(online_prob=0.0)),
+    "td3bc_gc": dict(agent=dict(learner="td3bc", num_critics=2, actor_lr=3e-4),
+                     replay=dict(online_prob=0.1)),
+    "awac": dict(agent=dict(learner="awac", num_critics=2, actor_lr=3e-4),
+                 replay=dict(online_prob=0.0)),
+    # Off2On fine-tunes at UTD 1 (1K updates per 1K env steps; its SAC lr 3e-4).
+    "off2on": dict(agent=dict(learner="off2on", actor_lr=3e-4), replay=dict(online_prob=0.0),
+                   schedule=dict(t_offline=1_000, updates_per_call=100)),
+    # Appendix F: official REDQ from scratch, N=10, M=2, lr 3e-4, UTD 20 (20K updates per
+    # t_online = 1K steps), with no dataset.
+    "redq_online": dict(agent=dict(num_critics=10, actor_lr=3e-4),
+                        replay=dict(online_prob=0.0, weight_offline=0.0, use_dataset=False),
+                        schedule=dict(t_initial=0, t_offline=20_000)),
 }
 
 PROFILES = {
@@ -124,6 +153,7 @@ def make_config(task: str, algo: str = "gcql", profile: str = "paper", seed: int
     if value not in valid:
       raise ValueError(f"unknown {name} {value!r}; choose one of: {', '.join(valid)}")
   sections = {k: cls() for k, cls in SECTIONS.items()}
+  # A method's preset comes after the profile: its schedule (e.g. redq_online's UTD 20) wins.
   for layer in (PROFILES[profile], ALGOS[algo], overrides or {}):
     for key, values in layer.items():
       if key not in sections:
@@ -157,6 +187,8 @@ def validate(config: Config) -> None:
        f"updates_per_call={s.updates_per_call} must divide t_initial={s.t_initial} and "
        f"t_offline={s.t_offline}"),
       (s.eval_episodes >= 1, f"eval_episodes={s.eval_episodes} must be >= 1"),
+      (r.use_dataset or s.t_initial == 0,
+       f"use_dataset=False leaves nothing to pre-train on: set t_initial=0 (got {s.t_initial})"),
       (config.num_seeds >= 1, f"num_seeds={config.num_seeds} must be >= 1"),
   ]
   errors = [msg for ok, msg in checks if not ok]

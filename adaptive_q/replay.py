@@ -163,7 +163,7 @@ class DeviceReplay:
     return self.replace(online=online, num_online=self.num_online + t)
 
 
-def _rows(dataset, online_s, positions, dataset_size):
+def rows_at(dataset, online_s, positions, dataset_size):
   """Rows at logical positions of (dataset ++ online rows of one seed)."""
   from_dataset = positions < dataset_size
   ds = {k: v[jnp.clip(positions, 0, v.shape[0] - 1)] for k, v in dataset.items()}
@@ -194,9 +194,9 @@ def sample_device(replay: DeviceReplay, key, config: ReplayConfig, batch_size: i
     if config.online_prob <= 0:
       from_online = jnp.zeros((), bool)
     u_on, u_off = jax.random.uniform(k_on, (batch_size,)), jax.random.uniform(k_off, (batch_size,))
-    on = _rows(replay.dataset, online_s, dataset_size + online_positions(n, config.online_capacity, u_on),
+    on = rows_at(replay.dataset, online_s, dataset_size + online_positions(n, config.online_capacity, u_on),
                dataset_size)
-    off = _rows(replay.dataset, online_s,
+    off = rows_at(replay.dataset, online_s,
                 offline_positions(n, dataset_size, config.offline_capacity, u_off), dataset_size)
     batch = {k: jnp.where(from_online, on[k], off[k]) for k in FIELDS}
     w = jnp.where(from_online, config.weight_online, config.weight_offline).astype(jnp.float32)

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from adaptive_q.config import ReplayConfig
-from adaptive_q.replay import (FIELDS, DeviceReplay, OnlineOfflineReplay, RingBuffer, _rows,
+from adaptive_q.replay import (FIELDS, DeviceReplay, OnlineOfflineReplay, RingBuffer, rows_at,
                                offline_positions, online_positions, sample_device)
 
 
@@ -88,7 +88,7 @@ def test_device_mirror_equals_host_buffers(online_capacity, offline_capacity):
         (h.online, lambda u: d + online_positions(n, online_capacity, u))]:
       held = len(buf)
       u = (np.arange(held) + 0.5) / held  # one draw in each row's bucket
-      got = _rows(dev.dataset, online_s, positions(jnp.asarray(u, jnp.float32)), d)
+      got = rows_at(dev.dataset, online_s, positions(jnp.asarray(u, jnp.float32)), d)
       want = buf.get(np.arange(held))
       for k in FIELDS:
         np.testing.assert_array_equal(np.asarray(got[k]), want[k])

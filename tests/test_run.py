@@ -6,7 +6,7 @@ import sys
 import numpy as np
 import pytest
 
-from adaptive_q.config import make_config
+from adaptive_q.config import ALGOS, make_config
 from adaptive_q.data import generate_random, normalized_score, write_d4rl
 from adaptive_q.records import ResultsExist
 from adaptive_q import runner
@@ -58,3 +58,21 @@ def test_cli_rejects_unknown_config_and_bad_flags():
   assert out.returncode != 0 and "hopper_random" in out.stderr
   out = run("--config=hopper_random", "--online_prob=1.5")
   assert out.returncode != 0 and "online_prob=1.5 must be in [0, 1]" in out.stderr
+
+
+TINY = {"agent": dict(hidden_dims=(32, 32), batch_size=32),
+        "schedule": dict(t_initial=50, t_online=100, t_offline=50, online_steps=100,
+                         updates_per_call=50, eval_episodes=1),
+        "replay": dict(online_capacity=100, t_start=50)}
+
+
+@pytest.mark.parametrize("algo", sorted(ALGOS))
+def test_every_algo_runs_end_to_end(algo, tiny_dataset, tmp_path):
+  overrides = {k: dict(v) for k, v in TINY.items()}
+  if not make_config("hopper_random", algo).replay.use_dataset:
+    overrides["schedule"]["t_initial"] = 0
+  config = make_config("hopper_random", algo, "quick", num_seeds=1, overrides=overrides)
+  summary = runner.run(config, str(tmp_path / algo), env_backend="gymnasium",
+                       dataset_path=tiny_dataset, progress=False)
+  assert summary["evaluations"] == 2 and summary["env_steps"] == 100
+  assert np.isfinite(summary["final_normalized_score"]["mean"])

@@ -1,0 +1,361 @@
+"""The baseline learners against NumPy re-computations on fixed parameters, and their invariants."""
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from adaptive_q import algos
+from adaptive_q.algos.awac import AWACLearner
+from adaptive_q.algos.off2on import Off2OnLearner, density_ratio_loss, ratio_priorities
+from adaptive_q.algos.td3bc import TD3BCLearner
+from adaptive_q.config import AgentConfig, make_config
+from adaptive_q.envs.base import EnvSpec
+from adaptive_q.learner import make_learner
+from adaptive_q.loop import Trainer, make_train_chunk
+from adaptive_q.replay import DeviceReplay
+
+OBS, ACT, B = 4, 2, 8
+CFG = AgentConfig(hidden_dims=(16, 16), batch_size=B, num_critics=2, cql_num_actions=2,
+                  off2on_max_rows=40, off2on_ratio_batch_size=B)
+TINY = dict(hidden_dims=(16, 16), batch_size=B, cql_num_actions=2, off2on_max_rows=100,
+            off2on_ratio_batch_size=B)
+
+
+def np_mlp(params, x):
+  n = len(params)
+  for i in range(n):
+    x = x @ np.asarray(params[f"Dense_{i}"]["kernel"]) + np.asarray(params[f"Dense_{i}"]["bias"])
+    if i < n - 1:
+      x = np.maximum(x, 0)
+  return x
+
+
+def np_critics(params, obs, act):
+  x = np.concatenate([obs, act], -1)
+  n = jax.tree.leaves(params)[0].shape[0]
+  one = lambda i: jax.tree.map(lambda p: np.asarray(p[i]), params)
+  return np.stack([np_mlp(one(i), x)[..., 0] for i in range(n)])
+
+
+def make_batch(seed=0, b=B):
+  r = np.random.default_rng(seed)
+  return dict(observations=r.normal(size=(b, OBS)).astype(np.float32),
+              actions=r.uniform(-0.9, 0.9, (b, ACT)).astype(np.float32),
+              rewards=r.normal(size=b).astype(np.float32),
+              next_observations=r.normal(size=(b, OBS)).astype(np.float32),
+              dones=(r.random(b) < 0.25).astype(np.float32))
+
+
+def rows(start, n):
+  """Replay rows whose observations and rewards encode their global index."""
+  i = np.arange(start, start + n, dtype=np.float32)
+  r = np.random.default_rng(start)
+  return {"observations": np.repeat(i[:, None], OBS, 1), "rewards": i,
+          "actions": r.uniform(-1, 1, (n, ACT)).astype(np.float32),
+          "next_observations": r.normal(size=(n, OBS)).astype(np.float32),
+          "dones": (r.random(n) < 0.1).astype(np.float32)}
+
+
+def stack_seeds(*per_seed):
+  return {k: np.stack([p[k] for p in per_seed]) for k in per_seed[0]}
+
+
+def first_seed(tree):
+  return jax.tree.map(lambda x: x[0], tree)
+
+
+# ---- TD3+BC -------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def td3_seeds():
+  learner = TD3BCLearner(CFG, OBS, ACT, num_seeds=2)
+  return learner, learner.init(jax.random.PRNGKey(0))
+
+
+@pytest.fixture(scope="module")
+def td3(td3_seeds):
+  """One seed whose target networks differ from the online ones."""
+  learner, state = td3_seeds
+  state = first_seed(state)
+  scale = lambda t, c: jax.tree.map(lambda x: c * x, t)
+  return learner, state.replace(target_actor=scale(state.actor, 1.3),
+                                target_critic=scale(state.critic, 0.8))
+
+
+@pytest.mark.parametrize("w", [0.0, 1.0])
+def test_td3bc_actor_loss_against_numpy(td3, w):
+  learner, state = td3
+  batch = make_batch(1)
+  loss, (lam, bc) = learner._actor_loss(state.actor, state.critic, batch["observations"],
+                                        batch["actions"], w)
+  pi = np.tanh(np_mlp(state.actor, batch["observations"]))
+  q1 = np_critics(state.critic, batch["observations"], pi)[0]
+  expect_lam = 2.5 / np.abs(q1).mean()
+  expect_bc = ((pi - batch["actions"]) ** 2).mean()
+  np.testing.assert_allclose([lam, bc], [expect_lam, expect_bc], rtol=1e-5)
+  np.testing.assert_allclose(loss, -expect_lam * q1.mean() + w * expect_bc, rtol=1e-5, atol=1e-6)
+
+
+def test_w_zero_removes_the_bc_term_exactly(td3):
+  """With W = 0 the actor's gradient does not depend on the data actions at all."""
+  learner, state = td3
+  batch, other = make_batch(2), make_batch(3)["actions"]
+  grad = jax.jit(jax.grad(lambda p, a, w: learner._actor_loss(p, state.critic, batch["observations"],
+                                                              a, w)[0]))
+  for a, b in zip(jax.tree.leaves(grad(state.actor, batch["actions"], 0.0)),
+                  jax.tree.leaves(grad(state.actor, other, 0.0))):
+    np.testing.assert_array_equal(a, b)
+  assert not np.allclose(grad(state.actor, batch["actions"], 1.0)["Dense_2"]["kernel"],
+                         grad(state.actor, other, 1.0)["Dense_2"]["kernel"])
+
+
+@pytest.mark.parametrize("noise,clip", [(0.2, 0.5), (1.0, 0.3)])
+def test_td3bc_target_policy_smoothing_against_numpy(td3, noise, clip):
+  learner, state = td3
+  learner = dataclasses.replace(learner, config=dataclasses.replace(
+      CFG, td3bc_policy_noise=noise, td3bc_noise_clip=clip))
+  batch, key = make_batch(4), jax.random.PRNGKey(5)
+  y = learner._target(state, batch, key)
+  eps = np.asarray(jax.random.normal(key, (B, ACT)))
+  a = np.clip(np.tanh(np_mlp(state.target_actor, batch["next_observations"]))
+              + np.clip(noise * eps, -clip, clip), -1, 1)
+  q = np_critics(state.target_critic, batch["next_observations"], a)
+  np.testing.assert_allclose(y, batch["rewards"] + 0.99 * (1 - batch["dones"]) * q.min(0),
+                             rtol=1e-5, atol=1e-5)
+
+
+def test_td3bc_policy_delay(td3_seeds):
+  """The actor and both targets move on the 2nd, 4th, ... updates only; the critics on every one."""
+  learner, state = td3_seeds
+  batch = stack_seeds(make_batch(6), make_batch(7))
+  step = jax.jit(learner.step)
+  same = lambda a, b: all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+  for i in range(1, 5):
+    new, metrics = step(state, batch, jnp.ones(2), jax.random.PRNGKey(i))
+    assert not same(new.critic, state.critic)
+    for part in ("actor", "target_actor", "target_critic", "actor_opt"):
+      assert same(getattr(new, part), getattr(state, part)) == (i % 2 == 1), (i, part)
+    assert np.isfinite(metrics["actor_loss"]).all()
+    state = new
+  np.testing.assert_array_equal(state.steps, [4, 4])
+
+
+def test_deterministic_actor_policy_numpy_matches_jax(td3_seeds):
+  learner, state = td3_seeds
+  params = state.actor
+  obs = np.random.default_rng(0).normal(size=(2, 500, OBS)).astype(np.float32)
+  det = learner.actor.act_numpy(jax.device_get(params), obs, np.random.default_rng(1), True)
+  np.testing.assert_allclose(det, learner.actor.act_jax(params, obs, None, True), rtol=1e-5, atol=1e-6)
+  for noisy in (learner.actor.act_numpy(jax.device_get(params), obs, np.random.default_rng(1), False),
+                np.asarray(learner.actor.act_jax(params, obs, jax.random.PRNGKey(2), False))):
+    assert noisy.shape == det.shape and np.abs(noisy).max() <= 1.0
+    inside = np.abs(det) < 0.5  # far from the clip: the noise is N(0, 0.1^2)
+    assert abs((noisy - det)[inside].std() - 0.1) < 0.01
+
+
+# ---- AWAC -------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def awac():
+  learner = AWACLearner(CFG, OBS, ACT, num_seeds=2)
+  return learner, learner.init(jax.random.PRNGKey(0))
+
+
+@pytest.mark.parametrize("lam", [1.0, 0.02])  # 0.02: some exp(A / lambda) hit the clip at 100
+def test_awac_weights_and_actor_loss_against_numpy(awac, lam):
+  learner, state = awac
+  learner = dataclasses.replace(learner, config=dataclasses.replace(CFG, awac_lambda=lam))
+  state = first_seed(state)
+  actor = dict(state.actor, log_std=jnp.asarray([-0.5, 0.3]))
+  batch, key = make_batch(8), jax.random.PRNGKey(9)
+  obs, act = batch["observations"], batch["actions"]
+  loss, (w, adv) = learner._actor_loss(actor, state.critic, obs, act, key)
+  mean, log_std = np_mlp(actor["mean"], obs), np.array([-0.5, 0.3])
+  a_pi = np.clip(mean + np.exp(log_std) * np.asarray(jax.random.normal(key, (B, ACT))), -1, 1)
+  expect_adv = np_critics(state.critic, obs, act).min(0) - np_critics(state.critic, obs, a_pi).min(0)
+  expect_w = np.minimum(np.exp(expect_adv / lam), 100.0)
+  log_prob = (-0.5 * ((act - mean) / np.exp(log_std)) ** 2 - log_std - 0.5 * np.log(2 * np.pi)).sum(-1)
+  np.testing.assert_allclose(adv, expect_adv, rtol=1e-4, atol=1e-5)
+  np.testing.assert_allclose(w, expect_w, rtol=1e-3)
+  np.testing.assert_allclose(loss, -(expect_w * log_prob).mean(), rtol=1e-3)
+  if lam < 1:
+    assert (np.asarray(w) == 100.0).any()
+
+
+def test_gaussian_actor_policy_numpy_matches_jax(awac):
+  learner, state = awac
+  params = dict(state.actor, log_std=jnp.asarray([[-0.5, 0.3], [0.1, -1.0]]))
+  obs = np.random.default_rng(0).normal(size=(2, 300, OBS)).astype(np.float32)
+  det = learner.actor.act_numpy(jax.device_get(params), obs, np.random.default_rng(1), True)
+  np.testing.assert_allclose(det, learner.actor.act_jax(params, obs, None, True), rtol=1e-5, atol=1e-6)
+  noisy = learner.actor.act_numpy(jax.device_get(params), obs, np.random.default_rng(1), False)
+  assert noisy.shape == det.shape and np.abs(noisy).max() <= 1.0 and not np.allclose(noisy, det)
+
+
+# ---- Off2On -----------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def off2on():
+  """Learner, fresh state of 2 seeds, and a compiled sampler of 20 batches of 1000 per seed."""
+  learner = Off2OnLearner(CFG, OBS, ACT, num_seeds=2)
+  replay_config = make_config("hopper_random").replay
+  draw = jax.jit(lambda state, replay: jax.vmap(
+      lambda k: learner.sample(state, replay, k, replay_config, 1000))(
+          jax.random.split(jax.random.PRNGKey(0), 20)))
+  return learner, learner.init(jax.random.PRNGKey(0)), lambda *a: jax.device_get(draw(*a))
+
+
+def test_density_ratio_loss_and_priorities_against_numpy(off2on):
+  learner, state, _ = off2on
+  params = first_seed(state.ratio)
+  np.testing.assert_array_equal(params["Dense_2"]["bias"], [1.0])  # Off2On: last bias 1
+  params = dict(params, Dense_2=dict(params["Dense_2"], bias=jnp.asarray([0.05])))  # some w = 0
+  on, off = make_batch(10), make_batch(11)
+  loss, (w_on, w_off) = learner._ratio_loss(params, on["observations"], on["actions"],
+                                            off["observations"], off["actions"])
+  w = lambda b: np.maximum(np_mlp(params, np.hstack([b["observations"], b["actions"]])), 0)[:, 0]
+  expect_on, expect_off = w(on), w(off)
+  assert (expect_on == 0).any() or (expect_off == 0).any()
+  np.testing.assert_allclose(w_on, expect_on, rtol=1e-5, atol=1e-6)
+  expect = (np.mean(-np.log(2 / (expect_off + 1) + 1e-10))
+            - np.mean(np.log(2 * expect_on / (expect_on + 1) + 1e-10)))
+  np.testing.assert_allclose(loss, expect, rtol=1e-5)
+  np.testing.assert_allclose(density_ratio_loss(jnp.asarray(expect_off), jnp.asarray(expect_on)),
+                             expect, rtol=1e-5)
+  p = ratio_priorities(jnp.asarray(expect_on), jnp.asarray(expect_off), 5.0)
+  expect_p = np.clip(expect_on ** 0.2 / (np.mean(expect_off ** 0.2) + 1e-10), 1e-3, 1e3)
+  np.testing.assert_allclose(p, expect_p, rtol=1e-5)
+
+
+def off2on_replay(num_online, d=30, seeds=2):
+  replay = DeviceReplay.create(rows(1000, d), seeds, 10)
+  if num_online:
+    replay = replay.add(stack_seeds(*[rows(100 * (s + 1), num_online) for s in range(seeds)]))
+  return replay
+
+
+def test_off2on_sampler_follows_the_priorities(off2on):
+  """Draws follow priority / total over positions below max(D, num_rows) = 36 only."""
+  _, state, draw = off2on
+  replay = off2on_replay(10)
+  r = np.random.default_rng(0)
+  p = r.uniform(0.1, 5.0, (2, 40)).astype(np.float32)
+  p[:, [3, 35]] = 0.0  # never drawn
+  table = p.reshape(state.priorities.shape)
+  state = state.replace(priorities=jnp.asarray(table), block_sums=jnp.asarray(table.sum(-1)),
+                        num_rows=jnp.full((2,), 36, jnp.int32))
+  batch, w, online_fraction = draw(state, replay)  # 20,000 draws per seed
+  positions = batch["positions"]  # [draws, S, B]
+  np.testing.assert_array_equal(w, 0.0)  # fine-tuning: W = weight_online
+  np.testing.assert_allclose(online_fraction, (positions >= 30).mean(-1))
+  offset = np.array([100, 200])[None, :, None]
+  expect_rows = np.where(positions < 30, 1000 + positions, offset + positions - 30)
+  np.testing.assert_array_equal(batch["rewards"], expect_rows)  # the rows at those positions
+  assert positions.max() < 36
+  for s in range(2):
+    counts = np.bincount(positions[:, s].ravel(), minlength=36)
+    n, prob = counts.sum(), p[s, :36] / p[s, :36].sum()
+    assert counts[3] == 0 and counts[35] == 0
+    z = np.abs(counts - n * prob) / np.sqrt(n * prob * (1 - prob) + 1e-12)
+    assert z.max() < 5, z.max()
+
+
+def test_off2on_enters_new_rows_with_the_initial_online_fraction(off2on):
+  """Pre-training draws the dataset uniformly with W = 1. Fresh online rows are drawable once an
+  update has entered them, at priority D f / ((1 - f) N): with w = 1 everywhere they then make up
+  about f = 0.5 of the draws."""
+  learner, state, draw = off2on
+  batch, w, online_fraction = draw(state, off2on_replay(0))
+  np.testing.assert_array_equal(w, 1.0)
+  counts = np.bincount(batch["positions"].ravel(), minlength=30)
+  assert len(counts) == 30 and counts.min() > 0.5 * counts.mean()
+  batch, w, online_fraction = draw(state, off2on_replay(10))
+  np.testing.assert_array_equal(w, 0.0)
+  np.testing.assert_array_equal(online_fraction, 0.0)  # not entered yet
+  last = state.ratio["Dense_2"]
+  constant = state.replace(ratio=dict(state.ratio, Dense_2=dict(last, kernel=0 * last["kernel"])))
+  state, _ = jax.jit(learner._replay_update)(constant, jax.tree.map(lambda x: x[0], batch))
+  np.testing.assert_array_equal(state.num_rows, [40, 40])
+  _, _, online_fraction = draw(state, off2on_replay(10))
+  n = 20 * 1000
+  assert np.all(np.abs(online_fraction.mean(0) - 0.5) < 5 * np.sqrt(0.25 / n)), online_fraction
+
+
+def test_off2on_update_sets_priorities_of_sampled_and_new_rows(off2on):
+  learner, state, draw = off2on
+  batch = draw(state, off2on_replay(10))[0]  # the first 16 rows of the first draw
+  batch = jax.tree.map(lambda x: x[0, :, :16] if x.ndim > 2 else x[0], batch)
+  new, metrics = jax.jit(learner._replay_update)(state, batch)
+  np.testing.assert_array_equal(new.num_rows, [40, 40])  # all 10 online rows entered (B = 16)
+  table = np.asarray(new.priorities).reshape(2, -1)
+  np.testing.assert_allclose(new.block_sums, np.asarray(new.priorities).sum(-1), rtol=1e-6)
+  entry = 30 * 0.5 / (0.5 * 10)  # D f / ((1 - f) N)
+  for s in range(2):
+    ratio = jax.tree.map(lambda x: x[s], state.ratio)
+    w = lambda obs, act: np.maximum(np_mlp(ratio, np.concatenate([obs[s], act[s]], -1)), 0)[:, 0]
+    w_off = w(batch["ratio_offline_observations"], batch["ratio_offline_actions"])
+    w_rl = w(batch["observations"], batch["actions"])
+    expect = np.clip(w_rl ** 0.2 / (np.mean(w_off ** 0.2) + 1e-10), 1e-3, 1e3)
+    sampled = batch["positions"][s]
+    assert sampled.max() < 30  # online rows were not drawable yet
+    np.testing.assert_allclose(table[s, sampled], expect, rtol=1e-5)
+    untouched = np.setdiff1d(np.arange(30), sampled)
+    assert len(untouched) > 10
+    np.testing.assert_array_equal(table[s, untouched], 1.0)
+    np.testing.assert_allclose(table[s, 30:], entry)
+    np.testing.assert_allclose(new.max_priority[s], max(entry, expect.max()), rtol=1e-6)
+  assert not np.allclose(new.ratio["Dense_0"]["kernel"], state.ratio["Dense_0"]["kernel"])
+  assert np.isfinite(metrics["ratio_loss"]).all() and np.all(metrics["ratio_loss"] != 0)
+
+
+# ---- every learner in the loop --------------------------------------------------------------
+@pytest.mark.parametrize("algo", ["td3bc", "td3bc_gc", "awac", "off2on"])
+def test_learners_run_train_chunks(algo):
+  """A pre-training chunk (no online rows) then one with online rows, through
+  loop.make_train_chunk; metrics finite. (redq_online: the Trainer test below.)"""
+  config = make_config("hopper_random", algo, "quick", num_seeds=2,
+                       overrides=dict(agent=TINY, replay=dict(t_start=5)))
+  learner = make_learner(config.agent, OBS, ACT, config.num_seeds)
+  assert isinstance(learner, algos.LEARNERS[config.agent.learner])
+  replay = DeviceReplay.create(rows(1000, 50), 2, 20)
+  chunk = make_train_chunk(learner, config.replay, 3)
+  state = learner.init(jax.random.PRNGKey(0))
+  for i in range(2):
+    state, metrics = chunk(state, replay, jax.random.PRNGKey(i))
+    assert np.all(metrics["finite"]), (i, metrics)
+    replay = replay.add(stack_seeds(rows(110, 10), rows(210, 10)))
+  assert all(np.isfinite(x).all() for x in jax.tree.leaves(jax.device_get(state.actor)))
+
+
+class RandomWalkEnv:
+  """A stand-in backend: observations are noise, reward is -|a|^2, episodes last 5 steps."""
+  spec = EnvSpec("hopper", OBS, ACT, max_episode_steps=5)
+
+  def init_collectors(self, num_seeds, seed):
+    return np.random.default_rng(seed)
+
+  def collect(self, policy, params, rng, num_steps):
+    s = jax.tree.leaves(params)[0].shape[0]
+    obs = rng.normal(size=(s, num_steps, OBS)).astype(np.float32)
+    actions = policy.act_numpy(params, obs, rng, False).astype(np.float32)
+    ends = np.broadcast_to((np.arange(num_steps) % 5 == 4).astype(np.float32), (s, num_steps))
+    transitions = dict(observations=obs, actions=actions, rewards=-(actions ** 2).sum(-1),
+                       next_observations=rng.normal(size=obs.shape).astype(np.float32),
+                       terminals=np.zeros((s, num_steps), np.float32), timeouts=ends.copy())
+    return transitions, rng, {"episode_returns": None}
+
+  def evaluate(self, policy, params, num_episodes, seed):
+    s = jax.tree.leaves(params)[0].shape[0]
+    obs = np.random.default_rng(seed).normal(size=(s, num_episodes, OBS)).astype(np.float32)
+    return -(policy.act_numpy(params, obs, np.random.default_rng(seed), True) ** 2).sum(-1)
+
+
+def test_trainer_runs_redq_online_from_an_empty_dataset():
+  config = make_config("hopper_random", "redq_online", "quick", num_seeds=2, overrides=dict(
+      agent=TINY, schedule=dict(t_online=8, t_offline=4, online_steps=16, updates_per_call=2,
+                                eval_episodes=2)))
+  empty = {k: np.zeros((0,) + v.shape[1:], np.float32) for k, v in rows(0, 1).items()}
+  empty = dict(empty, terminals=empty.pop("dones"))
+  records = []
+  Trainer(config, RandomWalkEnv(), empty, lambda r: r).run(records.append)
+  assert [r["updates"] for r in records] == [0, 4, 8] and records[-1]["env_steps"] == 16
+  assert np.isfinite(records[-1]["critic_loss"]).all()
