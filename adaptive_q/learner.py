@@ -49,6 +49,12 @@ def default_capacities(num_seeds: int) -> tuple[int, ...]:
   return tuple(sorted({0, (num_seeds + 1) // 2, (3 * num_seeds + 3) // 4, num_seeds}))
 
 
+def seed_keys(key, num_seeds: int, first_seed: int = 0):
+  """Per-seed keys [S]: seed s gets fold_in(key, first_seed + s), so a seed's random numbers do
+  not depend on how many seeds share the process or the device."""
+  return jax.vmap(lambda s: jax.random.fold_in(key, s))(first_seed + jnp.arange(num_seeds))
+
+
 def _take(tree, idx):
   return jax.tree.map(lambda x: x[idx], tree)
 
@@ -92,8 +98,7 @@ class Learner:
 
   def init(self, key) -> TrainState:
     """S independent agents from `key` (seed s uses fold_in(key, s))."""
-    keys = jax.vmap(lambda s: jax.random.fold_in(key, s))(jnp.arange(self.num_seeds))
-    return jax.jit(jax.vmap(self._init_one))(keys)  # jit: distinct buffers, safe to donate
+    return jax.jit(jax.vmap(self._init_one))(seed_keys(key, self.num_seeds))  # jit: distinct buffers, safe to donate
 
   def _init_one(self, key) -> TrainState:
     k_actor, k_critic = jax.random.split(key)
@@ -158,11 +163,12 @@ class Learner:
     return losses.sac_actor_loss(q, log_prob, jnp.exp(log_alpha)), log_prob
 
   # ---- one update of all seeds --------------------------------------------------------------
-  def step(self, state: TrainState, batch, weights, key):
-    """One GCQL update of S seeds. batch: dict of [S, B, ...]; weights: W per seed [S]."""
+  def step(self, state: TrainState, batch, weights, keys):
+    """One GCQL update of S seeds. batch: dict of [S, B, ...]; weights: W per seed [S];
+    keys: one PRNG key per seed [S] (see `seed_keys`)."""
     cfg = self.config
     actor_opt, critic_opt, alpha_opt = self._optimizers()
-    keys = jax.random.split(key, (3, self.num_seeds))
+    keys = jax.vmap(lambda k: jax.random.split(k, 3), out_axes=1)(keys)  # [3, S]
     targets = jax.vmap(self._target)(state, batch, keys[0])
 
     def critic_loss(critic_s):
@@ -200,7 +206,7 @@ class Learner:
     """K updates under one scan from staged batches [K, S, B, ...] and weights [K, S]."""
     def body(state, xs):
       batch, w, k = xs
-      return self.step(state, batch, w, k)
+      return self.step(state, batch, w, seed_keys(k, self.num_seeds))
     keys = jax.random.split(key, weights.shape[0])
     return jax.lax.scan(body, state, (batches, weights, keys))
 
@@ -249,7 +255,7 @@ def make_update_fn(config, obs_dim: Optional[int] = None, act_dim: Optional[int]
 
   def update_fn(state, batch, conservative_weight, key):
     w = jnp.asarray(conservative_weight, jnp.float32).reshape(1)
-    new_state, metrics = learner.step(add(state), add(batch), w, key)
+    new_state, metrics = learner.step(add(state), add(batch), w, key[None])
     return drop(new_state), drop(metrics)
 
   return init_fn, update_fn

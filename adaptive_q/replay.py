@@ -184,8 +184,8 @@ def online_positions(num_online, online_capacity, u):
   return num_online - held + jnp.minimum((u * held).astype(jnp.int32), held - 1)
 
 
-def sample_device(replay: DeviceReplay, key, config: ReplayConfig, batch_size: int):
-  """One batch per seed [S, B, ...] with W [S] and from_online [S]; jittable."""
+def sample_device(replay: DeviceReplay, keys, config: ReplayConfig, batch_size: int):
+  """One batch per seed [S, B, ...] with W [S] and from_online [S]; keys [S]; jittable."""
   dataset_size = replay.dataset_size
 
   def one(online_s, n, key):
@@ -202,5 +202,4 @@ def sample_device(replay: DeviceReplay, key, config: ReplayConfig, batch_size: i
     w = jnp.where(from_online, config.weight_online, config.weight_offline).astype(jnp.float32)
     return batch, w, from_online
 
-  keys = jax.random.split(key, replay.num_online.shape[0])
   return jax.vmap(one)(replay.online, replay.num_online, keys)

@@ -132,7 +132,7 @@ def test_td3bc_policy_delay(td3_seeds):
   step = jax.jit(learner.step)
   same = lambda a, b: all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
   for i in range(1, 5):
-    new, metrics = step(state, batch, jnp.ones(2), jax.random.PRNGKey(i))
+    new, metrics = step(state, batch, jnp.ones(2), jax.random.split(jax.random.PRNGKey(i), 2))
     assert not same(new.critic, state.critic)
     for part in ("actor", "target_actor", "target_critic", "actor_opt"):
       assert same(getattr(new, part), getattr(state, part)) == (i % 2 == 1), (i, part)
@@ -199,7 +199,7 @@ def off2on():
   learner = Off2OnLearner(CFG, OBS, ACT, num_seeds=2)
   replay_config = make_config("hopper_random").replay
   draw = jax.jit(lambda state, replay: jax.vmap(
-      lambda k: learner.sample(state, replay, k, replay_config, 1000))(
+      lambda k: learner.sample(state, replay, jax.random.split(k, 2), replay_config, 1000))(
           jax.random.split(jax.random.PRNGKey(0), 20)))
   return learner, learner.init(jax.random.PRNGKey(0)), lambda *a: jax.device_get(draw(*a))
 

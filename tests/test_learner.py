@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from adaptive_q.config import AgentConfig
-from adaptive_q.learner import Learner, make_update_fn, make_update_many_fn
+from adaptive_q.learner import Learner, make_update_fn, make_update_many_fn, seed_keys
 
 OBS, ACT, B = 4, 2, 8
 CFG = AgentConfig(hidden_dims=(16, 16), batch_size=B, cql_num_actions=3, num_critics=5,
@@ -161,7 +161,7 @@ def test_seed_blocks_give_the_same_update():
     learner = Learner(CFG, OBS, ACT, num_seeds=s, capacities=caps)
     state = learner.init(jax.random.PRNGKey(0))
     for w in ([1, 0, 1, 0], [0, 0, 0, 1], [1, 1, 1, 1], [0, 0, 0, 0]):
-      state, m = jax.jit(learner.step)(state, batches, jnp.asarray(w, jnp.float32), key)
+      state, m = jax.jit(learner.step)(state, batches, jnp.asarray(w, jnp.float32), seed_keys(key, s))
       assert np.all((np.asarray(m["cql_penalty"]) > 0) == np.asarray(w, bool))
     outs.append(state)
   for other in outs[1:]:

@@ -99,11 +99,11 @@ def test_device_sampling_rule():
                      weight_online=0.0, weight_offline=1.0)
   dev = DeviceReplay.create(rows(1000, 50), num_seeds=3, max_online=30)
   dev = dev.add({k: np.stack([v] * 3) for k, v in rows(0, 5).items()})  # 5 rows: not > T_s
-  sample = jax.jit(lambda key: sample_device(dev, key, cfg, 4))
+  sample = jax.jit(lambda key: sample_device(dev, jax.random.split(key, 3), cfg, 4))
   _, w, src = jax.vmap(sample)(jax.random.split(jax.random.PRNGKey(0), 200))
   assert not np.asarray(src).any() and np.all(np.asarray(w) == 1.0)
   dev = dev.add({k: np.stack([v] * 3) for k, v in rows(5, 25).items()})  # 30 > T_s
-  sample = jax.jit(lambda key: sample_device(dev, key, cfg, 4))
+  sample = jax.jit(lambda key: sample_device(dev, jax.random.split(key, 3), cfg, 4))
   batch, w, src = jax.vmap(sample)(jax.random.split(jax.random.PRNGKey(1), 2000))
   src = np.asarray(src)
   assert abs(src.mean() - 0.5) < 4 * np.sqrt(0.25 / src.size), src.mean()

@@ -168,11 +168,11 @@ class AWACLearner:
     return loss, (weights, advantage)
 
   # ---- one update of all seeds --------------------------------------------------------------
-  def step(self, state: AWACState, batch, weights, key):
+  def step(self, state: AWACState, batch, weights, keys):
     """One AWAC update of S seeds. batch: dict of [S, B, ...]; `weights` (W) is unused."""
     del weights
     actor_opt, critic_opt = self._optimizers()
-    keys = jax.random.split(key, (2, self.num_seeds))
+    keys = jax.vmap(lambda k: jax.random.split(k, 2), out_axes=1)(keys)  # [2, S]
     targets = jax.vmap(self._target)(state, batch, keys[0])
 
     def critic_loss(critic_s):

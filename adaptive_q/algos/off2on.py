@@ -186,7 +186,7 @@ class Off2OnLearner:
     return density_ratio_loss(w_offline, w_online), (w_online, w_offline)
 
   # ---- the sampling rule (replaces OORB's in loop.make_train_chunk) ---------------------------
-  def sample(self, state: Off2OnState, replay, key, replay_config, batch_size: int):
+  def sample(self, state: Off2OnState, replay, keys, replay_config, batch_size: int):
     """Per seed: the RL batch (by priority over the drawable rows: uniform over the dataset until
     online rows enter), the density-ratio batches, W, and the fraction of online rows drawn."""
     d, max_online = replay.dataset_size, replay.online["rewards"].shape[1]
@@ -211,17 +211,16 @@ class Off2OnLearner:
       w = jnp.where(n > 0, replay_config.weight_online, replay_config.weight_offline)
       return batch, w.astype(jnp.float32), jnp.mean((positions >= d).astype(jnp.float32))
 
-    keys = jax.random.split(key, replay.num_online.shape[0])
     batch, weights, online_fraction = jax.vmap(one)(
         replay.online, replay.num_online, state.priorities, state.block_sums, state.num_rows, keys)
     total = d + replay.num_online
     return dict(batch, num_rows=total, dataset_size=jnp.full_like(total, d)), weights, online_fraction
 
   # ---- one update of all seeds --------------------------------------------------------------
-  def step(self, state: Off2OnState, batch, weights, key):
+  def step(self, state: Off2OnState, batch, weights, keys):
     """GCQL's update with the sampled W, then the balanced-replay part (`_replay_update`).
     batch: `sample`'s output."""
-    agent, metrics = self.agent.step(state.agent, {k: batch[k] for k in BATCH_KEYS}, weights, key)
+    agent, metrics = self.agent.step(state.agent, {k: batch[k] for k in BATCH_KEYS}, weights, keys)
     state, replay_metrics = self._replay_update(state, batch)
     return state.replace(agent=agent), dict(metrics, **replay_metrics)
 

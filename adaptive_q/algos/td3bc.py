@@ -171,10 +171,10 @@ class TD3BCLearner:
     return run
 
   # ---- one update of all seeds --------------------------------------------------------------
-  def step(self, state: TD3BCState, batch, weights, key):
+  def step(self, state: TD3BCState, batch, weights, keys):
     """One TD3+BC update of S seeds. batch: dict of [S, B, ...]; weights: W per seed [S]."""
     _, critic_opt = self._optimizers()
-    targets = jax.vmap(self._target)(state, batch, jax.random.split(key, self.num_seeds))
+    targets = jax.vmap(self._target)(state, batch, keys)
 
     def critic_loss(critic_s):
       q = jax.vmap(self.critic.apply)(critic_s, batch["observations"], batch["actions"])
