@@ -7,6 +7,11 @@ The data path runs one way:
                                                     sampled on the device
                  env.evaluate(actor) -> returns -> records
 The evaluation of iteration i runs on the host while the device trains iteration i + 1.
+
+Between the two sits an iteration boundary: iteration i is trained, its record not yet written
+(its training metrics are summarised into `pending`, its evaluation is still to run). This is the
+point `snapshot` captures and `restore` continues from (adaptive_q/checkpoint.py): resuming
+there re-runs iteration i's evaluation and then exactly what an uninterrupted run does.
 """
 from __future__ import annotations
 
@@ -18,8 +23,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from adaptive_q.config import Config, ReplayConfig
-from adaptive_q.learner import make_learner
-from adaptive_q.replay import (DeviceReplay, OnlineOfflineReplay, dataset_to_rows,
+from adaptive_q.learner import make_learner, seed_keys
+from adaptive_q.replay import (FIELDS, DeviceReplay, OnlineOfflineReplay, dataset_to_rows,
                                sample_device, transitions_to_rows)
 
 
@@ -32,15 +37,16 @@ def make_train_chunk(learner: Learner, replay_config: ReplayConfig, num_updates:
 
   The whole chunk is one compiled `lax.scan`: sample (on the device) then update, per step.
   A learner with its own sampling rule (e.g. prioritised replay) defines
-  `sample(state, replay, key, replay_config, batch_size)`; the default is OORB's rule.
+  `sample(state, replay, keys, replay_config, batch_size)` (keys: one per seed); the default
+  is OORB's rule.
   """
   batch_size = learner.config.batch_size
   sample = getattr(learner, "sample", None) or (
-      lambda state, replay, key, cfg, b: sample_device(replay, key, cfg, b))
+      lambda state, replay, keys, cfg, b: sample_device(replay, keys, cfg, b))
 
   def chunk(state, replay: DeviceReplay, key):
     def body(state, key):
-      k_sample, k_update = jax.random.split(key)
+      k_sample, k_update = (seed_keys(k, learner.num_seeds) for k in jax.random.split(key))
       batch, weights, from_online = sample(state, replay, k_sample, replay_config, batch_size)
       state, metrics = learner.step(state, batch, weights, k_update)
       metrics["online_fraction"] = from_online.astype(jnp.float32)
@@ -53,8 +59,11 @@ def make_train_chunk(learner: Learner, replay_config: ReplayConfig, num_updates:
   return jax.jit(chunk, donate_argnums=0)
 
 
-def params_finite(tree) -> bool:
-  return all(bool(jnp.isfinite(x).all()) for x in jax.tree.leaves(tree))
+def non_finite_leaves(tree) -> list[str]:
+  """Key paths of the floating-point leaves of a host pytree that hold NaN/Inf."""
+  leaves = jax.tree_util.tree_flatten_with_path(tree)[0]
+  return [jax.tree_util.keystr(path) for path, x in leaves
+          if np.issubdtype(np.asarray(x).dtype, np.inexact) and not np.isfinite(x).all()]
 
 
 class Trainer:
@@ -72,7 +81,9 @@ class Trainer:
     self.state = self.learner.init(init_key)
     self.collectors = env.init_collectors(config.num_seeds, config.seed)
     self._chunk = make_train_chunk(self.learner, config.replay, s.updates_per_call)
-    self.updates, self.env_steps, self.iteration = 0, 0, 0
+    self.updates, self.env_steps = 0, 0
+    self.iteration = 0  # the iteration whose training was dispatched last
+    self.pending = None  # its (chunks, info) as dispatched, then its training record
 
   @property
   def num_iterations(self) -> int:
@@ -102,39 +113,97 @@ class Trainer:
     seed = self.config.seed * 100_003 + iteration
     return self.env.evaluate(self.learner.actor, actor_host, self.config.schedule.eval_episodes, seed)
 
-  def run(self, report: Callable[[dict], None], start_time: Optional[float] = None):
-    """Algorithm 1. `report(record)` gets one record per evaluation (iteration 0 = after
-    pre-training)."""
+  def run(self, report: Callable[[dict], None], boundary: Optional[Callable] = None,
+          start_time: Optional[float] = None):
+    """Algorithm 1, from the start or from a restored boundary. `report(record)` gets one record
+    per evaluation (iteration 0 = after pre-training). `boundary(trainer, host_state, elapsed)`
+    runs at every iteration boundary (see the module doc), e.g. to checkpoint."""
     start = time.time() if start_time is None else start_time
-    pending = (0, self.train(self.config.schedule.t_initial), {}, self.updates, self.env_steps)
-    for i in range(1, self.num_iterations + 2):
-      actor_host = jax.device_get(self.state.actor)  # waits for the previous chunk
-      if i <= self.num_iterations:
-        info = self.collect(actor_host)
-        upcoming = (i, self.train(self.config.schedule.t_offline), info, self.updates, self.env_steps)
-      returns = self.evaluate(actor_host, pending[0])  # overlaps with the device's training
-      report(self._record(pending, returns, time.time() - start))
-      if i <= self.num_iterations:
-        pending = upcoming
-    return self.state
+    if self.pending is None:
+      self.pending = (self.train(self.config.schedule.t_initial), {})
+    while True:
+      host_state = self._settle()
+      if boundary is not None:
+        boundary(self, host_state, time.time() - start)
+      done = self.pending
+      if self.iteration < self.num_iterations:
+        info = self.collect(host_state.actor)
+        self.iteration += 1
+        self.pending = (self.train(self.config.schedule.t_offline), info)
+      returns = self.evaluate(host_state.actor, done["iteration"])  # overlaps with the training
+      report(self._record(done, returns, time.time() - start))
+      if done["iteration"] == self.num_iterations:
+        return self.state
 
-  def _record(self, pending, returns, wall_time) -> dict[str, Any]:
-    iteration, chunks, info, updates, env_steps = pending
-    record = {"iteration": iteration, "updates": updates, "env_steps": env_steps,
-              "wall_time": round(wall_time, 3),
-              "eval_return": returns.mean(1).tolist(),
-              "normalized_score": self.normalize(returns).mean(1).tolist()}
+  def _settle(self):
+    """Waits for the dispatched training, turns `pending` into its training record and checks
+    that losses and parameters are finite. Returns the state on the host."""
+    host_state = jax.device_get(self.state)
+    if isinstance(self.pending, tuple):
+      self.pending = self._train_record(*self.pending)
+    bad = non_finite_leaves(host_state)
+    if bad:
+      raise TrainingDiverged(
+          f"non-finite parameters ({', '.join(bad[:3])}{', ...' if len(bad) > 3 else ''}) after "
+          f"iteration {self.iteration} (updates up to {self.updates}); {_DIVERGED_FIX}")
+    return host_state
+
+  def _train_record(self, chunks, info) -> dict[str, Any]:
+    """Iteration `self.iteration`'s counters, mean training metrics and training episodes."""
+    record = {"iteration": self.iteration, "updates": self.updates, "env_steps": self.env_steps}
     if chunks:
       metrics = jax.device_get(chunks)
       names = [k for k in metrics[0] if k != "finite"]
       if not all(bool(np.all(m["finite"])) for m in metrics):
         bad = [k for k in names if not all(np.isfinite(m[k]).all() for m in metrics)]
         raise TrainingDiverged(
-            f"non-finite {', '.join(bad) or 'metrics'} during iteration {iteration} "
-            f"(updates up to {updates}); lower the learning rates or cql_alpha, or resume "
-            "from the last checkpoint with a different seed")
+            f"non-finite {', '.join(bad) or 'metrics'} during iteration {self.iteration} "
+            f"(updates up to {self.updates}); {_DIVERGED_FIX}")
       for k in names:
         record[k] = np.mean([m[k] for m in metrics], axis=0).tolist()
     if info.get("episode_returns") is not None:
       record["train_episode_returns"] = [list(map(float, r)) for r in info["episode_returns"]]
     return record
+
+  def _record(self, train_record, returns, wall_time) -> dict[str, Any]:
+    head = {k: train_record[k] for k in ("iteration", "updates", "env_steps")}
+    return {**head, "wall_time": round(wall_time, 3), "eval_return": returns.mean(1).tolist(),
+            "normalized_score": self.normalize(returns).mean(1).tolist(), **train_record}
+
+  # ---- checkpoints (adaptive_q/checkpoint.py) -------------------------------------------------
+  def snapshot(self, host_state) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """(arrays, JSON-able meta) holding everything needed to continue from this boundary, except
+    the offline dataset (config.json has its sha256)."""
+    from adaptive_q import checkpoint  # needs the env packages, which training alone does not
+    n = int(self.device_replay.num_online[0])
+    online = jax.device_get({k: v[:, :n] for k, v in self.device_replay.online.items()})
+    arrays, collectors = checkpoint.collector_arrays(self.collectors)
+    arrays.update(checkpoint.tree_to_arrays("state", host_state))
+    arrays.update({f"online/{k}": v for k, v in online.items()})
+    arrays["key"] = np.asarray(self.key)
+    meta = {"updates": self.updates, "env_steps": self.env_steps, "pending": self.pending,
+            "collectors": collectors}
+    return arrays, meta
+
+  def restore(self, ckpt) -> None:
+    """Continues from `ckpt` (a checkpoint.Checkpoint of `snapshot`'s arrays and meta) instead
+    of the freshly built state."""
+    from adaptive_q import checkpoint
+    arrays, meta = ckpt.arrays, ckpt.meta
+    state = checkpoint.tree_from_arrays("state", self.state, arrays, ckpt.path)
+    self.state = jax.tree.map(jnp.array, state)  # copies: the train chunk donates its input
+    self.key = jnp.array(arrays["key"])
+    online = {k: arrays[f"online/{k}"] for k in FIELDS}
+    if online["rewards"].shape[1]:
+      for s, replay in enumerate(self.host_replay):
+        replay.add({k: v[s] for k, v in online.items()})
+      self.device_replay = self.device_replay.add(online)
+    self.collectors = checkpoint.restore_collectors(self.collectors, arrays, meta["collectors"],
+                                                    ckpt.path)
+    self.iteration, self.updates = ckpt.iteration, meta["updates"]
+    self.env_steps = meta["env_steps"]
+    self.pending = meta["pending"]
+
+
+_DIVERGED_FIX = ("lower the learning rates or cql_alpha and start a fresh run (resuming repeats "
+                 "the same updates exactly)")

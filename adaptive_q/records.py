@@ -1,16 +1,23 @@
-"""What a run leaves in its workdir: config.json, metrics.jsonl (one line per evaluation) and
-summary.json. Finished results are never overwritten unless asked to."""
+"""What a run leaves in its workdir: config.json, metrics.jsonl (one line per evaluation),
+checkpoints/ (adaptive_q/checkpoint.py) and summary.json. Finished results are never overwritten
+unless asked to."""
 from __future__ import annotations
 
+import fcntl
 import json
 import os
-from typing import Any, Iterable
+import tempfile
+from typing import Any, Iterable, Optional
 
 import numpy as np
 
 
 class ResultsExist(FileExistsError):
   pass
+
+
+class WorkdirError(RuntimeError):
+  """The workdir cannot be created, written, or is in use by another run."""
 
 
 def _atomic_write(path: str, text: str) -> None:
@@ -25,22 +32,43 @@ def _atomic_write(path: str, text: str) -> None:
 class RunRecords:
   def __init__(self, workdir: str, overwrite: bool = False):
     self.workdir = workdir
-    os.makedirs(workdir, exist_ok=True)
-    if not os.access(workdir, os.W_OK):
-      raise PermissionError(f"workdir {workdir} is not writable; pass a writable --workdir")
+    _check_writable(workdir)
     self.metrics_path = os.path.join(workdir, "metrics.jsonl")
     self.summary_path = os.path.join(workdir, "summary.json")
     if os.path.exists(self.summary_path) and not overwrite:
       raise ResultsExist(f"{self.summary_path} holds a finished run; pass --overwrite to replace "
                          "it or choose another --workdir")
 
+  def lock(self):
+    """Takes the workdir for this process (released when it exits or the handle is closed);
+    raises WorkdirError while another run holds it."""
+    handle = open(os.path.join(self.workdir, ".lock"), "a+")
+    try:
+      fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+      handle.seek(0)
+      owner = handle.read().strip() or "unknown"
+      handle.close()
+      raise WorkdirError(f"workdir {self.workdir} is in use by another run (pid {owner}); wait for "
+                         "it to finish or stop it, or pass another --workdir") from None
+    handle.truncate(0)
+    handle.write(f"{os.getpid()}\n")
+    handle.flush()
+    return handle
+
   def write_config(self, config: dict[str, Any]) -> None:
     _atomic_write(os.path.join(self.workdir, "config.json"), json.dumps(config, indent=2) + "\n")
 
-  def start_metrics(self, keep: int = 0) -> None:
-    """Truncates metrics.jsonl to its first `keep` records (0: a fresh file)."""
-    lines = self.read_metrics()[:keep]
-    _atomic_write(self.metrics_path, "".join(json.dumps(r) + "\n" for r in lines))
+  def read_config(self) -> Optional[dict[str, Any]]:
+    path = os.path.join(self.workdir, "config.json")
+    if not os.path.exists(path):
+      return None
+    with open(path) as f:
+      return json.load(f)
+
+  def start_metrics(self, records: Iterable[dict[str, Any]] = ()) -> None:
+    """Rewrites metrics.jsonl with `records` (none: a fresh file; on resume, a checkpoint's)."""
+    _atomic_write(self.metrics_path, "".join(json.dumps(r) + "\n" for r in records))
 
   def append(self, record: dict[str, Any]) -> None:
     with open(self.metrics_path, "a") as f:
@@ -54,8 +82,24 @@ class RunRecords:
     with open(self.metrics_path) as f:
       return [json.loads(line) for line in f if line.strip()]
 
+  def discard_summary(self) -> None:
+    """Removes summary.json (a run that starts over must not leave the old one behind)."""
+    if os.path.exists(self.summary_path):
+      os.remove(self.summary_path)
+
   def write_summary(self, summary: dict[str, Any]) -> None:
     _atomic_write(self.summary_path, json.dumps(summary, indent=2) + "\n")
+
+
+def _check_writable(workdir: str) -> None:
+  """Creates `workdir` and writes a probe file in it; WorkdirError naming the fix otherwise."""
+  try:
+    os.makedirs(workdir, exist_ok=True)
+    with tempfile.TemporaryFile(dir=workdir):
+      pass
+  except OSError as e:
+    raise WorkdirError(f"workdir {workdir} is not writable ({e.strerror or e}); pass a writable "
+                       "--workdir") from None
 
 
 def summarize(records: Iterable[dict[str, Any]]) -> dict[str, Any]:

@@ -1,9 +1,20 @@
-"""Wires a Config to its dataset, environment, Trainer and records: one call runs an experiment."""
+"""Wires a Config to its dataset, environment, Trainer and records: one call runs an experiment.
+
+A run is resumable: it checkpoints at iteration boundaries (adaptive_q/checkpoint.py), and the
+same call on a workdir with checkpoints continues from the newest good one, producing the same
+records and parameters as an uninterrupted run. SIGTERM / SIGINT stop it at the next boundary
+with a checkpoint (RunInterrupted); a second signal stops it at once.
+"""
 from __future__ import annotations
 
+import contextlib
+import hashlib
 import os
 import platform
+import signal
 import subprocess
+import sys
+import threading
 import time
 from typing import Optional
 
@@ -12,8 +23,24 @@ import numpy as np
 
 from adaptive_q import config as config_lib
 from adaptive_q import data, envs
-from adaptive_q.loop import Trainer
-from adaptive_q.records import RunRecords, summarize
+from adaptive_q.checkpoint import Checkpointer, CheckpointError, check_same_run
+from adaptive_q.loop import Trainer, TrainingDiverged
+from adaptive_q.records import ResultsExist, RunRecords, WorkdirError, summarize
+
+PRECISIONS = ("default", "tensorfloat32", "highest")
+
+
+class RunInterrupted(RuntimeError):
+  """A signal stopped the run at an iteration boundary, after a checkpoint."""
+
+  def __init__(self, message: str, signum: int):
+    super().__init__(message)
+    self.exit_code = 128 + signum
+
+
+# What the command line reports as a one-line error (others keep their traceback).
+RUN_ERRORS = (data.DatasetError, ResultsExist, WorkdirError, CheckpointError, TrainingDiverged,
+              RunInterrupted)
 
 
 def default_backend() -> str:
@@ -21,14 +48,92 @@ def default_backend() -> str:
 
 
 def load_dataset(config: config_lib.Config, path: Optional[str], mode: str, progress: bool = True):
-  """(dataset dict, path): ours for the task (built on first use), or a D4RL / Minari file."""
+  """(dataset dict, path): ours for the task (built on first use), or a D4RL / Minari file;
+  no rows at all when the method learns from scratch (use_dataset=False)."""
   spec = envs.ENV_SPECS[config.env_name]
+  if not config.replay.use_dataset:
+    empty = lambda *d: np.zeros((0,) + d, np.float32)
+    return {"observations": empty(spec.obs_dim), "actions": empty(spec.act_dim), "rewards": empty(),
+            "next_observations": empty(spec.obs_dim), "terminals": empty()}, None
   path = str(path or data.get_dataset(config.task, progress=progress))
   if os.path.isdir(path) or not path.endswith((".hdf5", ".h5")):
     dataset = data.load_minari(path)
   else:
     dataset = data.load_d4rl(path, mode=mode, obs_dim=spec.obs_dim, act_dim=spec.act_dim)
   return dataset, path
+
+
+def _checksum(path: str) -> str:
+  """sha256 of a dataset file, or of a dataset folder's file names and contents."""
+  if os.path.isfile(path):
+    return data.dataset_checksum(path)
+  digest = hashlib.sha256()
+  for root, dirs, files in os.walk(path):
+    dirs.sort()
+    for name in sorted(files):
+      full = os.path.join(root, name)
+      name = os.path.relpath(full, path)
+      digest.update(f"{name}\0{data.dataset_checksum(full)}\n".encode())
+  return digest.hexdigest()
+
+
+def check_run_args(config: config_lib.Config, env_backend: str, dataset_mode: str, precision: str,
+                   checkpoint_every: int) -> None:
+  """Rejects run arguments (and config values config.validate leaves open) before heavy work."""
+  a, r, s = config.agent, config.replay, config.schedule
+  checks = [
+      (checkpoint_every >= 1, f"checkpoint_every={checkpoint_every} must be >= 1"),
+      (env_backend in ("auto",) + tuple(envs.BACKENDS),
+       f"env_backend={env_backend!r} must be one of auto, {', '.join(envs.BACKENDS)}"),
+      (dataset_mode in data.d4rl.MODES, f"dataset_mode={dataset_mode!r} must be one of "
+                                        f"{', '.join(data.d4rl.MODES)}"),
+      (precision in PRECISIONS, f"precision={precision!r} must be one of {', '.join(PRECISIONS)}"),
+      (config.seed >= 0, f"seed={config.seed} must be >= 0"),
+      (s.t_initial >= 0 and s.t_offline >= 0,
+       f"t_initial={s.t_initial} and t_offline={s.t_offline} must be >= 0"),
+      (r.online_capacity >= 1 and r.offline_capacity >= 1,
+       f"online_capacity={r.online_capacity} and offline_capacity={r.offline_capacity} must be "
+       ">= 1"),
+      (r.t_start >= 0, f"t_start={r.t_start} must be >= 0"),
+      (r.weight_online >= 0 and r.weight_offline >= 0,
+       f"weight_online={r.weight_online} and weight_offline={r.weight_offline} must be >= 0"),
+      (min(a.actor_lr, a.critic_lr, a.alpha_lr) >= 0,
+       f"actor_lr={a.actor_lr}, critic_lr={a.critic_lr} and alpha_lr={a.alpha_lr} must be >= 0"),
+      (a.init_temperature > 0, f"init_temperature={a.init_temperature} must be > 0"),
+      (a.cql_num_actions >= 1 and a.cql_temperature > 0,
+       f"cql_num_actions={a.cql_num_actions} must be >= 1 and cql_temperature="
+       f"{a.cql_temperature} > 0"),
+      (all(h >= 1 for h in a.hidden_dims), f"hidden_dims={list(a.hidden_dims)} must all be >= 1"),
+  ]
+  errors = [msg for ok, msg in checks if not ok]
+  if errors:
+    raise ValueError("invalid run arguments: " + "; ".join(errors))
+
+
+@contextlib.contextmanager
+def stop_on_signals():
+  """Within the block, the first SIGTERM / SIGINT is recorded in the yielded list instead of
+  acting (the run stops at the next boundary); a second one acts as usual."""
+  received: list[int] = []
+  if threading.current_thread() is not threading.main_thread():
+    yield received
+    return
+  previous = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT)}
+
+  def handler(signum, frame):
+    received.append(signum)
+    for s, h in previous.items():
+      signal.signal(s, h)
+    sys.stderr.write(f"\n{signal.Signals(signum).name}: stopping after the current record and a "
+                     "checkpoint; send it again to stop at once\n")
+
+  for s in previous:
+    signal.signal(s, handler)
+  try:
+    yield received
+  finally:
+    for s, h in previous.items():
+      signal.signal(s, h)
 
 
 def _git_commit() -> str:
@@ -42,37 +147,90 @@ def _git_commit() -> str:
 
 def run(config: config_lib.Config, workdir: str, profile: str = "paper", env_backend: str = "auto",
         dataset_path: Optional[str] = None, dataset_mode: str = "d4rl", precision: str = "default",
-        overwrite: bool = False, progress: bool = True) -> dict:
-  """Runs Algorithm 1 for `config` and writes config.json, metrics.jsonl and summary.json."""
-  if precision != "default":
-    jax.config.update("jax_default_matmul_precision", precision)
+        overwrite: bool = False, progress: bool = True, resume: bool = True,
+        checkpoint_every: int = 1) -> dict:
+  """Runs Algorithm 1 for `config` and writes config.json, metrics.jsonl, checkpoints/ and
+  summary.json. A workdir with checkpoints of an unfinished run is resumed (`resume`, refused
+  when the configuration or dataset differ); `overwrite` starts over, replacing everything."""
+  check_run_args(config, env_backend, dataset_mode, precision, checkpoint_every)
   records = RunRecords(workdir, overwrite=overwrite)
-  dataset, path = load_dataset(config, dataset_path, dataset_mode, progress)
-  backend = default_backend() if env_backend == "auto" else env_backend
-  env = envs.make(config.env_name, backend=backend)
-  records.write_config({
-      "config": config_lib.to_dict(config), "profile": profile, "env_backend": backend,
-      "dataset": {"path": os.path.abspath(path), "mode": dataset_mode, "rows": int(len(dataset["rewards"])),
-                  "sha256": data.dataset_checksum(path) if os.path.isfile(path) else None},
-      "precision": precision, "commit": _git_commit(),
-      "devices": [str(d) for d in jax.devices()], "jax": jax.__version__,
-      "host": platform.node(), "started": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
-  records.start_metrics()
-  trainer = Trainer(config, env, dataset, lambda r: data.normalized_score(config.env_name, r))
+  with records.lock():
+    checkpoints = Checkpointer(os.path.join(workdir, "checkpoints"))
+    if overwrite:
+      checkpoints.clear()
+      records.discard_summary()
+    elif checkpoints.iterations() and not resume:
+      raise CheckpointError(f"{checkpoints.directory} holds checkpoints of an unfinished run; drop "
+                            "--noresume to continue it, or pass --overwrite to start over")
+    if precision != "default":
+      jax.config.update("jax_default_matmul_precision", precision)
+    dataset, path = load_dataset(config, dataset_path, dataset_mode, progress)
+    backend = default_backend() if env_backend == "auto" else env_backend
+    info = {"config": config_lib.to_dict(config), "profile": profile, "env_backend": backend,
+            "dataset": {"path": path and os.path.abspath(path), "mode": dataset_mode,
+                        "rows": int(len(dataset["rewards"])), "sha256": path and _checksum(path)},
+            "precision": precision, "commit": _git_commit(),
+            "devices": [str(d) for d in jax.devices()], "jax": jax.__version__,
+            "host": platform.node(), "started": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+    ckpt = None
+    if checkpoints.iterations():
+      saved = records.read_config()
+      check_same_run(saved, info, workdir)
+      ckpt = checkpoints.load_latest(warn=lambda msg: print(msg, file=sys.stderr, flush=True))
+      resumed = {"iteration": ckpt.iteration, "commit": info["commit"], "at": info["started"]}
+      info = {**saved, "resumes": saved.get("resumes", []) + [resumed]}
+    records.write_config(info)
+    env = envs.make(config.env_name, backend=backend)
+    trainer = Trainer(config, env, dataset, lambda r: data.normalized_score(config.env_name, r))
+    written = []
+    if ckpt is not None:
+      trainer.restore(ckpt)
+      written = list(ckpt.meta["records"])
+    records.start_metrics(written)
+    with stop_on_signals() as received:
+      _drive(trainer, records, checkpoints, written, ckpt, checkpoint_every, received, progress)
+    summary = summarize(records.read_metrics())
+    records.write_summary(summary)
+  return summary
+
+
+def _drive(trainer: Trainer, records: RunRecords, checkpoints: Checkpointer, written: list,
+           ckpt, checkpoint_every: int, received: list, progress: bool) -> None:
+  """trainer.run with its records, checkpoints, the stop signal and a progress bar."""
+  config = trainer.config
   bar = None
   if progress:
     from tqdm import tqdm
-    bar = tqdm(total=trainer.num_iterations + 1, desc=f"{config.task} {config.algo}", unit="eval")
+    bar = tqdm(total=trainer.num_iterations + 1, initial=len(written), unit="eval",
+               desc=f"{config.task} {config.algo}")
 
   def report(record):
     records.append(record)
+    written.append(record)
     if bar is not None:
       bar.update(1)
       bar.set_postfix(score=f"{np.mean(record['normalized_score']):.1f}", steps=record["env_steps"])
 
-  trainer.run(report)
-  if bar is not None:
-    bar.close()
-  summary = summarize(records.read_metrics())
-  records.write_summary(summary)
-  return summary
+  def boundary(trainer, host_state, elapsed):
+    i = trainer.iteration
+    due = i % checkpoint_every == 0 or i == trainer.num_iterations or received
+    if due and (ckpt is None or i != ckpt.iteration):
+      arrays, meta = trainer.snapshot(host_state)
+      checkpoints.save(i, arrays, {**meta, "records": written, "wall_time": elapsed})
+    if received:
+      name = signal.Signals(received[0]).name
+      raise RunInterrupted(f"stopped by {name} after the record of iteration {i - 1}; "
+                           f"{checkpoints.path(i)} holds iteration {i}; rerun the same command "
+                           "to resume", received[0])
+
+  start = time.time() - (ckpt.meta["wall_time"] if ckpt is not None else 0.0)
+  try:
+    trainer.run(report, boundary, start_time=start)
+  except TrainingDiverged as e:
+    kept = checkpoints.iterations()
+    last = (f"the last good checkpoint, {checkpoints.path(kept[-1])} (iteration {kept[-1]}), is "
+            "kept" if kept else "no checkpoint was written")
+    raise TrainingDiverged(f"{e}; {last}") from None
+  finally:
+    if bar is not None:
+      bar.close()

@@ -24,7 +24,11 @@ flags.DEFINE_enum("profile", "paper", tuple(config_lib.PROFILES), "paper: sectio
 flags.DEFINE_integer("seed", 0, "Base seed; seed s of --num_seeds derives from it.")
 flags.DEFINE_integer("num_seeds", 1, "Seeds run together in one process (vmapped).")
 flags.DEFINE_string("workdir", None, "Output directory (default runs/<config>_<algo>_<profile>_s<seed>).")
-flags.DEFINE_bool("overwrite", False, "Replace a finished run in --workdir.")
+flags.DEFINE_bool("overwrite", False, "Replace a finished or unfinished run in --workdir.")
+flags.DEFINE_bool("resume", True, "Continue the unfinished run in --workdir from its newest good "
+                  "checkpoint (refused when the configuration or dataset differ).")
+flags.DEFINE_integer("checkpoint_every", 1, "Checkpoint every this many iterations (and at the "
+                     "end, and on SIGTERM / SIGINT).", lower_bound=1)
 flags.DEFINE_enum("env_backend", "auto", ("auto", "gymnasium", "mjx"),
                   "auto: mjx on an accelerator, gymnasium on CPU.")
 flags.DEFINE_string("dataset_path", None, "A D4RL HDF5 file or Minari dataset dir instead of ours.")
@@ -86,10 +90,20 @@ def main(argv):
   workdir = FLAGS.workdir or os.path.join(
       "runs", f"{config.task}_{config.algo}_{FLAGS.profile}_s{config.seed}")
   from adaptive_q import runner  # heavy imports after flag validation
-  summary = runner.run(config, workdir, profile=FLAGS.profile, env_backend=FLAGS.env_backend,
-                       dataset_path=FLAGS.dataset_path, dataset_mode=FLAGS.dataset_mode,
-                       precision=FLAGS.precision, overwrite=FLAGS.overwrite,
-                       progress=FLAGS.progress)
+  try:
+    runner.check_run_args(config, FLAGS.env_backend, FLAGS.dataset_mode, FLAGS.precision,
+                          FLAGS.checkpoint_every)
+  except ValueError as e:
+    raise app.UsageError(str(e))
+  try:
+    summary = runner.run(config, workdir, profile=FLAGS.profile, env_backend=FLAGS.env_backend,
+                         dataset_path=FLAGS.dataset_path, dataset_mode=FLAGS.dataset_mode,
+                         precision=FLAGS.precision, overwrite=FLAGS.overwrite,
+                         progress=FLAGS.progress, resume=FLAGS.resume,
+                         checkpoint_every=FLAGS.checkpoint_every)
+  except runner.RUN_ERRORS as e:
+    print(f"{type(e).__name__}: {e}", file=sys.stderr)
+    sys.exit(getattr(e, "exit_code", 1))
   best, final = summary["max_normalized_score"], summary["final_normalized_score"]
   print(f"{config.task} {config.algo} x{config.num_seeds}: max normalized {best['mean']:.1f} "
         f"+- {best['std']:.1f}, final {final['mean']:.1f} +- {final['std']:.1f} "

@@ -1,0 +1,177 @@
+"""Each bad input gets an error that names the problem and the fix (BUILD.md, "Reliability")."""
+import json
+import os
+import subprocess
+import sys
+
+import h5py
+import numpy as np
+import pytest
+
+from adaptive_q import runner
+from adaptive_q.checkpoint import Checkpointer, CheckpointError
+from adaptive_q.config import make_config
+from adaptive_q.data import DatasetError, generate_random, write_d4rl
+from adaptive_q.records import RunRecords, WorkdirError
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+QUICK = {"schedule": dict(t_initial=100, t_online=100, t_offline=100, online_steps=100,
+                          updates_per_call=50, eval_episodes=1),
+         "replay": dict(online_capacity=150, t_start=100)}
+
+
+@pytest.fixture(scope="module")
+def hopper_arrays():
+  return generate_random("hopper", 300, seed=0)
+
+
+def run(tmp_path, dataset, **kwargs):
+  config = make_config("hopper_random", "gcql", "quick", overrides=QUICK)
+  return runner.run(config, str(tmp_path / "run"), env_backend="gymnasium", dataset_path=dataset,
+                    progress=False, **kwargs)
+
+
+def write_raw(path, arrays):
+  """An HDF5 file written without write_d4rl's validation."""
+  with h5py.File(path, "w") as f:
+    for k, v in arrays.items():
+      f.create_dataset(k, data=v)
+  return str(path)
+
+
+def test_hdf5_without_a_required_key(tmp_path, hopper_arrays):
+  path = write_raw(tmp_path / "x.hdf5", {k: v for k, v in hopper_arrays.items() if k != "actions"})
+  with pytest.raises(DatasetError, match="is missing key 'actions' .*; regenerate it with"):
+    run(tmp_path, path)
+
+
+def test_dataset_of_another_env(tmp_path):
+  path = write_d4rl(tmp_path / "walker.hdf5", generate_random("walker2d", 300, seed=0))
+  with pytest.raises(DatasetError, match="'observations' has obs_dim=17 but obs_dim=11 was "
+                                         r"expected \(the dataset of another env\?\)"):
+    run(tmp_path, str(path))
+
+
+def test_wrong_action_dim(tmp_path, hopper_arrays):
+  arrays = dict(hopper_arrays, actions=np.zeros((300, 6), np.float32))
+  path = write_raw(tmp_path / "x.hdf5", arrays)
+  with pytest.raises(DatasetError, match="'actions' has act_dim=6 but act_dim=3 was expected"):
+    run(tmp_path, path)
+
+
+def test_nan_in_data(tmp_path, hopper_arrays):
+  rewards = hopper_arrays["rewards"].copy()
+  rewards[7] = np.nan
+  path = write_raw(tmp_path / "x.hdf5", dict(hopper_arrays, rewards=rewards))
+  with pytest.raises(DatasetError, match=r"key 'rewards' contains 1 NaN/Inf values \(first at row "
+                                         r"7\); the file is corrupt"):
+    run(tmp_path, path)
+
+
+def test_not_an_hdf5_file(tmp_path):
+  path = tmp_path / "x.hdf5"
+  path.write_bytes(b"\x00garbage" * 100)
+  with pytest.raises(DatasetError, match=r"is not an HDF5 file \(truncated download or wrong "
+                                         r"file\?\)"):
+    run(tmp_path, str(path))
+
+
+def test_damaged_checkpoints(tmp_path):
+  checkpoints = Checkpointer(str(tmp_path / "checkpoints"))
+  path = checkpoints.save(3, {"a": np.arange(1000.0)}, {"records": []})
+  arrays, meta = f"{path}/arrays.npz", f"{path}/meta.json"
+  data = open(arrays, "rb").read()
+  open(arrays, "wb").write(data[:-100])
+  with pytest.raises(CheckpointError, match=r"arrays.npz is truncated or damaged: \d+ bytes, \d+ "
+                                            "were written"):
+    checkpoints.load(3)
+  open(arrays, "wb").write(data[:500] + bytes([data[500] ^ 1]) + data[501:])
+  with pytest.raises(CheckpointError, match="arrays.npz is corrupt: its sha256 differs"):
+    checkpoints.load(3)
+  good = json.load(open(meta))
+  json.dump({**good, "format_version": 99}, open(meta, "w"))
+  with pytest.raises(CheckpointError, match="has checkpoint format version 99, but this "
+                                            "adaptive_q reads version 1; resume it with the "
+                                            "adaptive_q commit"):
+    checkpoints.load(3)
+  open(meta, "w").write('{"format_version": 1, "iter')
+  with pytest.raises(CheckpointError, match="meta.json is corrupt"):
+    checkpoints.load(3)
+  os.remove(meta)
+  with pytest.raises(CheckpointError, match=r"has no meta.json \(an incomplete or damaged"):
+    checkpoints.load(3)
+
+
+def test_unknown_config_or_algo():
+  with pytest.raises(ValueError, match="unknown task 'hopper_nope'; choose one of: hopper_random"):
+    make_config("hopper_nope")
+  with pytest.raises(ValueError, match="unknown algo 'nope'; choose one of: gcql, cql"):
+    make_config("hopper_random", "nope")
+
+
+def cli(*args):
+  return subprocess.run([sys.executable, "-m", "experiments.run", "--config=hopper_random",
+                         "--profile=quick", *args], cwd=REPO, capture_output=True, text=True,
+                        timeout=120)
+
+
+@pytest.mark.parametrize("flag, message", [
+    ("--algo=nope", "flag --algo=nope: value should be one of <gcql|cql"),
+    ("--eval_episodes=0", "eval_episodes=0 must be >= 1"),
+    ("--checkpoint_every=0", "flag --checkpoint_every=0: 0 is not a positive integer"),
+    ("--seed=-1", "seed=-1 must be >= 0"),
+    ("--t_initial=-100", "t_initial=-100 and t_offline=200 must be >= 0"),
+    ("--init_temperature=0", "init_temperature=0.0 must be > 0"),
+])
+def test_out_of_range_flags(flag, message):
+  out = cli(flag)
+  assert out.returncode != 0 and message in out.stderr, out.stderr[-2000:]
+
+
+def test_run_arguments_are_checked_before_any_work(tmp_path):
+  config = make_config("hopper_random", "gcql", "quick", overrides=QUICK)
+  with pytest.raises(ValueError, match="checkpoint_every=0 must be >= 1"):
+    runner.run(config, str(tmp_path / "run"), checkpoint_every=0)
+  with pytest.raises(ValueError, match="env_backend='cuda' must be one of auto, gymnasium, mjx"):
+    runner.run(config, str(tmp_path / "run"), env_backend="cuda")
+  assert not (tmp_path / "run").exists()
+
+
+@pytest.fixture
+def read_only_dir(tmp_path):
+  """A folder nobody can write: chmod 555, and immutable when running as root."""
+  path = tmp_path / "ro"
+  path.mkdir()
+  path.chmod(0o555)
+  immutable = os.geteuid() == 0
+  if immutable and subprocess.run(["chattr", "+i", str(path)], capture_output=True).returncode:
+    pytest.skip("running as root without chattr: cannot make a read-only folder")
+  yield path
+  if immutable:
+    subprocess.run(["chattr", "-i", str(path)], check=True)
+  path.chmod(0o755)
+
+
+def test_read_only_workdir(read_only_dir, tmp_path):
+  with pytest.raises(WorkdirError, match=f"workdir {read_only_dir} is not writable .*; pass a "
+                                         "writable --workdir"):
+    RunRecords(str(read_only_dir))
+  with pytest.raises(WorkdirError, match=f"workdir {read_only_dir}/run is not writable"):
+    run(read_only_dir, "unused.hdf5")  # refused before the dataset is looked at
+  (tmp_path / "file").write_text("")
+  with pytest.raises(WorkdirError, match="is not writable .*pass a writable --workdir"):
+    RunRecords(str(tmp_path / "file" / "run"))
+
+
+def test_unwritable_checkpoint_folder(read_only_dir):
+  with pytest.raises(CheckpointError, match=f"cannot write checkpoint {read_only_dir}/iter_000002 "
+                                            r"\(.+\); the older checkpoints are intact"):
+    Checkpointer(str(read_only_dir)).save(2, {"a": np.zeros(3)}, {})
+
+
+def test_workdir_in_use_by_another_run(tmp_path):
+  records = RunRecords(str(tmp_path))
+  with records.lock():
+    with pytest.raises(WorkdirError, match=f"is in use by another run \\(pid {os.getpid()}\\)"):
+      RunRecords(str(tmp_path)).lock()
+  RunRecords(str(tmp_path)).lock().close()  # free again once the holder let go
