@@ -1,0 +1,104 @@
+r"""Turns run directories into learning curves and a table next to the paper's Table 1.
+
+  python -m experiments.report --runs=DIR[,DIR...] --out=experiments/results/NAME
+
+Each DIR is an `experiments.run` workdir (config.json + metrics.jsonl, all seeds of one run).
+Writes NAME/report.md (max-over-training and final normalized score, mean +- std over seeds, with
+the paper's Table 1 value beside ours) and, when matplotlib is installed, NAME/curves.png (one
+panel per task: mean and a one-std band over seeds against online steps, like the paper's
+Figure 4).
+"""
+from __future__ import annotations
+
+import collections
+import json
+import os
+
+import numpy as np
+from absl import app, flags
+
+FLAGS = flags.FLAGS
+flags.DEFINE_list("runs", None, "Run directories.")
+flags.DEFINE_string("out", None, "Output directory.")
+
+# The paper's Table 1 (max normalized score over training, mean +- std over 5 seeds, D4RL v0
+# datasets), for the methods we run under the same protocol.
+PAPER_TABLE1 = {
+    "walker2d_random": {"gcql": "53±27", "cql": "16±9", "redq": "19±3"},
+    "hopper_random": {"gcql": "84±40", "cql": "11±1", "redq": "12±17"},
+    "halfcheetah_random": {"gcql": "100±2", "cql": "46±4", "redq": "34±1"},
+    "walker2d_medium": {"gcql": "94±6", "cql": "83±1", "redq": "5±3"},
+    "hopper_medium": {"gcql": "105±1", "cql": "100±1", "redq": "3±1"},
+    "halfcheetah_medium": {"gcql": "66±3", "cql": "42±0", "redq": "46±1"},
+    "walker2d_expert": {"gcql": "117±2", "cql": "113±1", "redq": "6±1"},
+    "hopper_expert": {"gcql": "114±1", "cql": "113±1", "redq": "12±6"},
+    "halfcheetah_expert": {"gcql": "110±0", "cql": "108±1", "redq": "1±0"},
+    "walker2d_medium_expert": {"gcql": "117±4", "cql": "113±1", "redq": "12±3"},
+    "hopper_medium_expert": {"gcql": "115±1", "cql": "114±0", "redq": "40±15"},
+    "halfcheetah_medium_expert": {"gcql": "107±1", "cql": "95±2", "redq": "9±3"},
+    "walker2d_medium_replay": {"gcql": "114±6", "cql": "64±5", "redq": "53±11"},
+    "hopper_medium_replay": {"gcql": "96±9", "cql": "39±4", "redq": "38±9"},
+    "halfcheetah_medium_replay": {"gcql": "59±2", "cql": "50±0", "redq": "50±1"},
+}
+
+
+def load_run(path: str) -> dict:
+  """(task, algo, online steps [E], normalized scores [E, S]) of one run directory."""
+  config = json.load(open(os.path.join(path, "config.json")))["config"]
+  records = [json.loads(line) for line in open(os.path.join(path, "metrics.jsonl")) if line.strip()]
+  if not records:
+    raise ValueError(f"{path}/metrics.jsonl has no records yet")
+  return {"task": config["task"], "algo": config["algo"], "path": path,
+          "steps": np.array([r["env_steps"] for r in records]),
+          "scores": np.array([r["normalized_score"] for r in records])}
+
+
+def table(runs: list[dict]) -> str:
+  lines = ["| task | method | seeds | evaluations | max normalized (ours) | final normalized (ours) "
+           "| paper Table 1 (max) |", "|---|---|---|---|---|---|---|"]
+  for r in runs:
+    best, final = r["scores"].max(0), r["scores"][-1]
+    paper = PAPER_TABLE1.get(r["task"], {}).get(r["algo"], "")
+    lines.append(f"| {r['task']} | {r['algo']} | {best.size} | {len(r['steps'])} | "
+                 f"{best.mean():.1f} ± {best.std():.1f} | {final.mean():.1f} ± {final.std():.1f} | {paper} |")
+  return "\n".join(lines) + "\n"
+
+
+def plot(runs: list[dict], path: str) -> bool:
+  try:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+  except ImportError:
+    return False
+  by_task = collections.defaultdict(list)
+  for r in runs:
+    by_task[r["task"]].append(r)
+  fig, axes = plt.subplots(1, len(by_task), figsize=(5 * len(by_task), 3.6), squeeze=False)
+  for ax, (task, group) in zip(axes[0], sorted(by_task.items())):
+    for r in group:
+      mean, std = r["scores"].mean(1), r["scores"].std(1)
+      ax.plot(r["steps"] / 1000, mean, label=r["algo"])
+      ax.fill_between(r["steps"] / 1000, mean - std, mean + std, alpha=0.25)
+    ax.set(title=task, xlabel="online steps (K)", ylabel="normalized score")
+    ax.legend()
+  fig.tight_layout()
+  fig.savefig(path, dpi=120)
+  return True
+
+
+def main(argv):
+  del argv
+  runs = [load_run(p) for p in FLAGS.runs]
+  os.makedirs(FLAGS.out, exist_ok=True)
+  text = "# Results\n\n" + table(runs) + "\nRuns: " + ", ".join(r["path"] for r in runs) + "\n"
+  if plot(runs, os.path.join(FLAGS.out, "curves.png")):
+    text += "\n![learning curves](curves.png)\n"
+  with open(os.path.join(FLAGS.out, "report.md"), "w") as f:
+    f.write(text)
+  print(text)
+
+
+if __name__ == "__main__":
+  flags.mark_flags_as_required(["runs", "out"])
+  app.run(main)
