@@ -190,6 +190,22 @@ def validate(config: Config) -> None:
       (r.use_dataset or s.t_initial == 0,
        f"use_dataset=False leaves nothing to pre-train on: set t_initial=0 (got {s.t_initial})"),
       (config.num_seeds >= 1, f"num_seeds={config.num_seeds} must be >= 1"),
+      (config.seed >= 0, f"seed={config.seed} must be >= 0"),
+      (s.t_initial >= 0 and s.t_offline >= 0,
+       f"t_initial={s.t_initial} and t_offline={s.t_offline} must be >= 0"),
+      (r.online_capacity >= 1 and r.offline_capacity >= 1,
+       f"online_capacity={r.online_capacity} and offline_capacity={r.offline_capacity} must be "
+       ">= 1"),
+      (r.t_start >= 0, f"t_start={r.t_start} must be >= 0"),
+      (r.weight_online >= 0 and r.weight_offline >= 0,
+       f"weight_online={r.weight_online} and weight_offline={r.weight_offline} must be >= 0"),
+      (min(a.actor_lr, a.critic_lr, a.alpha_lr) >= 0,
+       f"actor_lr={a.actor_lr}, critic_lr={a.critic_lr} and alpha_lr={a.alpha_lr} must be >= 0"),
+      (a.init_temperature > 0, f"init_temperature={a.init_temperature} must be > 0"),
+      (a.cql_num_actions >= 1 and a.cql_temperature > 0,
+       f"cql_num_actions={a.cql_num_actions} must be >= 1 and cql_temperature="
+       f"{a.cql_temperature} > 0"),
+      (all(h >= 1 for h in a.hidden_dims), f"hidden_dims={list(a.hidden_dims)} must all be >= 1"),
   ]
   errors = [msg for ok, msg in checks if not ok]
   if errors:

@@ -79,8 +79,7 @@ def _checksum(path: str) -> str:
 
 def check_run_args(config: config_lib.Config, env_backend: str, dataset_mode: str, precision: str,
                    checkpoint_every: int) -> None:
-  """Rejects run arguments (and config values config.validate leaves open) before heavy work."""
-  a, r, s = config.agent, config.replay, config.schedule
+  """Rejects run arguments (config values are config.validate's) before heavy work."""
   checks = [
       (checkpoint_every >= 1, f"checkpoint_every={checkpoint_every} must be >= 1"),
       (env_backend in ("auto",) + tuple(envs.BACKENDS),
@@ -88,22 +87,6 @@ def check_run_args(config: config_lib.Config, env_backend: str, dataset_mode: st
       (dataset_mode in data.d4rl.MODES, f"dataset_mode={dataset_mode!r} must be one of "
                                         f"{', '.join(data.d4rl.MODES)}"),
       (precision in PRECISIONS, f"precision={precision!r} must be one of {', '.join(PRECISIONS)}"),
-      (config.seed >= 0, f"seed={config.seed} must be >= 0"),
-      (s.t_initial >= 0 and s.t_offline >= 0,
-       f"t_initial={s.t_initial} and t_offline={s.t_offline} must be >= 0"),
-      (r.online_capacity >= 1 and r.offline_capacity >= 1,
-       f"online_capacity={r.online_capacity} and offline_capacity={r.offline_capacity} must be "
-       ">= 1"),
-      (r.t_start >= 0, f"t_start={r.t_start} must be >= 0"),
-      (r.weight_online >= 0 and r.weight_offline >= 0,
-       f"weight_online={r.weight_online} and weight_offline={r.weight_offline} must be >= 0"),
-      (min(a.actor_lr, a.critic_lr, a.alpha_lr) >= 0,
-       f"actor_lr={a.actor_lr}, critic_lr={a.critic_lr} and alpha_lr={a.alpha_lr} must be >= 0"),
-      (a.init_temperature > 0, f"init_temperature={a.init_temperature} must be > 0"),
-      (a.cql_num_actions >= 1 and a.cql_temperature > 0,
-       f"cql_num_actions={a.cql_num_actions} must be >= 1 and cql_temperature="
-       f"{a.cql_temperature} > 0"),
-      (all(h >= 1 for h in a.hidden_dims), f"hidden_dims={list(a.hidden_dims)} must all be >= 1"),
   ]
   errors = [msg for ok, msg in checks if not ok]
   if errors:
