@@ -15,7 +15,6 @@ through the gather as a scatter-add, so each seed's update is exactly its own.
 from __future__ import annotations
 
 import dataclasses
-import functools
 from typing import Any, Optional
 
 import flax
@@ -202,14 +201,6 @@ class Learner:
                    entropy=-log_prob.mean(-1), conservative_weight=weights)
     return new_state, metrics
 
-  def update_many(self, state: TrainState, batches, weights, key):
-    """K updates under one scan from staged batches [K, S, B, ...] and weights [K, S]."""
-    def body(state, xs):
-      batch, w, k = xs
-      return self.step(state, batch, w, seed_keys(k, self.num_seeds))
-    keys = jax.random.split(key, weights.shape[0])
-    return jax.lax.scan(body, state, (batches, weights, keys))
-
 
 def make_learner(config: AgentConfig, obs_dim: int, act_dim: int, num_seeds: int = 1):
   """The learner named by `config.learner` ('gcql', or one registered in adaptive_q.algos)."""
@@ -239,6 +230,9 @@ def _dims(config, obs_dim, act_dim):
 def make_update_fn(config, obs_dim: Optional[int] = None, act_dim: Optional[int] = None):
   """The public single-agent API: `init_fn, update_fn = make_update_fn(config)`.
 
+  It builds the learner `config.learner` names: GCQL's (the Q-penalty form of eq. 2) or, e.g.,
+  TD3+BC's (the policy-penalty form), both taking W as `conservative_weight`.
+
   init_fn(key) -> TrainState
   update_fn(state, batch, conservative_weight, key) -> (state, metrics)
     batch: observations [B, obs], actions [B, act], rewards [B], next_observations [B, obs],
@@ -247,7 +241,7 @@ def make_update_fn(config, obs_dim: Optional[int] = None, act_dim: Optional[int]
     which keeps that skipping under a seed axis.
   """
   obs_dim, act_dim = _dims(config, obs_dim, act_dim)
-  learner = Learner(_agent_config(config), obs_dim, act_dim, num_seeds=1)
+  learner = make_learner(_agent_config(config), obs_dim, act_dim, num_seeds=1)
   add, drop = (lambda t: jax.tree.map(lambda x: x[None], t)), (lambda t: jax.tree.map(lambda x: x[0], t))
 
   def init_fn(key):
@@ -267,5 +261,12 @@ def make_update_many_fn(config, num_seeds: int = 1, obs_dim: Optional[int] = Non
   batches [K, S, B, ...], weights [K, S], key) -> (state, metrics [K, S]). Jit it with
   `donate_argnums=0` to update the state in place."""
   obs_dim, act_dim = _dims(config, obs_dim, act_dim)
-  learner = Learner(_agent_config(config), obs_dim, act_dim, num_seeds=num_seeds)
-  return learner.init, functools.partial(Learner.update_many, learner)
+  learner = make_learner(_agent_config(config), obs_dim, act_dim, num_seeds=num_seeds)
+
+  def update_many_fn(state, batches, weights, key):
+    def body(state, xs):
+      batch, w, k = xs
+      return learner.step(state, batch, w, seed_keys(k, num_seeds))
+    return jax.lax.scan(body, state, (batches, weights, jax.random.split(key, weights.shape[0])))
+
+  return learner.init, update_many_fn

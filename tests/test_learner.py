@@ -182,3 +182,19 @@ def test_update_many_scans_k_updates():
 def test_bad_capacities_rejected():
   with pytest.raises(ValueError, match="capacities"):
     Learner(CFG, OBS, ACT, num_seeds=3, capacities=(1, 3))
+
+
+def test_public_api_covers_the_policy_penalty_form():
+  """make_update_fn builds TD3+BC from its preset; W reaches its BC term (eq. 2's policy form)."""
+  from adaptive_q.config import make_config
+  cfg = make_config("hopper_random", "td3bc", "quick").agent
+  init, update = make_update_fn(cfg, OBS, ACT)
+  update = jax.jit(update)
+  actors = []
+  for w in (0.0, 1.0):
+    state = init(jax.random.PRNGKey(0))
+    for i in range(2):  # the actor moves on the 2nd update (policy delay 2)
+      state, metrics = update(state, make_batch(i), w, jax.random.PRNGKey(i))
+    assert all(np.isfinite(v).all() for v in jax.tree.leaves(metrics))
+    actors.append(state.actor)
+  assert not all(np.allclose(a, b) for a, b in zip(jax.tree.leaves(actors[0]), jax.tree.leaves(actors[1])))
