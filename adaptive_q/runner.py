@@ -22,7 +22,7 @@ import jax
 import numpy as np
 
 from adaptive_q import config as config_lib
-from adaptive_q import data, envs
+from adaptive_q import data, envs, sharding
 from adaptive_q.checkpoint import Checkpointer, CheckpointError, check_same_run
 from adaptive_q.loop import Trainer, TrainingDiverged
 from adaptive_q.records import ResultsExist, RunRecords, WorkdirError, summarize
@@ -44,7 +44,10 @@ RUN_ERRORS = (data.DatasetError, ResultsExist, WorkdirError, CheckpointError, Tr
 
 
 def default_backend() -> str:
-  return "mjx" if jax.default_backend() != "cpu" else "gymnasium"
+  """The measured-faster collector for this protocol's few, long rollouts: the host Gymnasium
+  backend (8K env steps/s for 5 collecting seeds on one CPU core, BUILD.md "Environments") until
+  MJX is measured faster on a GPU at this batch size (on the CPU it is about 6x slower)."""
+  return "gymnasium"
 
 
 def load_dataset(config: config_lib.Config, path: Optional[str], mode: str, progress: bool = True):
@@ -131,11 +134,20 @@ def _git_commit() -> str:
 def run(config: config_lib.Config, workdir: str, profile: str = "paper", env_backend: str = "auto",
         dataset_path: Optional[str] = None, dataset_mode: str = "d4rl", precision: str = "default",
         overwrite: bool = False, progress: bool = True, resume: bool = True,
-        checkpoint_every: int = 1) -> dict:
+        checkpoint_every: int = 1, num_devices: Optional[int] = None) -> dict:
   """Runs Algorithm 1 for `config` and writes config.json, metrics.jsonl, checkpoints/ and
   summary.json. A workdir with checkpoints of an unfinished run is resumed (`resume`, refused
-  when the configuration or dataset differ); `overwrite` starts over, replacing everything."""
+  when the configuration or dataset differ); `overwrite` starts over, replacing everything.
+
+  The seeds are sharded over `num_devices` devices (None: all of them, on every process; see
+  adaptive_q/sharding.py). Results per seed do not depend on it, so a run may resume on another
+  device count. With several processes (jax.distributed), process p writes the run of its seeds
+  to <workdir>/process_<p>."""
   check_run_args(config, env_backend, dataset_mode, precision, checkpoint_every)
+  sharding.initialize_distributed()
+  layout = sharding.make_layout(config.num_seeds, num_devices)
+  if layout.process_count > 1:
+    workdir = os.path.join(workdir, f"process_{layout.process_index}")
   records = RunRecords(workdir, overwrite=overwrite)
   with records.lock():
     checkpoints = Checkpointer(os.path.join(workdir, "checkpoints"))
@@ -153,7 +165,8 @@ def run(config: config_lib.Config, workdir: str, profile: str = "paper", env_bac
             "dataset": {"path": path and os.path.abspath(path), "mode": dataset_mode,
                         "rows": int(len(dataset["rewards"])), "sha256": path and _checksum(path)},
             "precision": precision, "commit": _git_commit(),
-            "devices": [str(d) for d in jax.devices()], "jax": jax.__version__,
+            "devices": [str(d) for d in jax.devices()], "sharding": layout.describe(),
+            "jax": jax.__version__,
             "host": platform.node(), "started": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
     ckpt = None
     if checkpoints.iterations():
@@ -164,7 +177,8 @@ def run(config: config_lib.Config, workdir: str, profile: str = "paper", env_bac
       info = {**saved, "resumes": saved.get("resumes", []) + [resumed]}
     records.write_config(info)
     env = envs.make(config.env_name, backend=backend)
-    trainer = Trainer(config, env, dataset, lambda r: data.normalized_score(config.env_name, r))
+    trainer = Trainer(config, env, dataset, lambda r: data.normalized_score(config.env_name, r),
+                      layout)
     written = []
     if ckpt is not None:
       trainer.restore(ckpt)

@@ -22,7 +22,10 @@ flags.DEFINE_enum("config", None, config_lib.TASKS, "Task: <env>_<dataset>.")
 flags.DEFINE_enum("algo", "gcql", tuple(config_lib.ALGOS), "Method (a preset of the same learner).")
 flags.DEFINE_enum("profile", "paper", tuple(config_lib.PROFILES), "paper: section 5.1; quick: CPU smoke.")
 flags.DEFINE_integer("seed", 0, "Base seed; seed s of --num_seeds derives from it.")
-flags.DEFINE_integer("num_seeds", 1, "Seeds run together in one process (vmapped).")
+flags.DEFINE_integer("num_seeds", 1, "Seeds run together (vmapped), sharded over --num_devices; "
+                     "a multiple of the device count.")
+flags.DEFINE_integer("num_devices", None, "Devices to shard the seeds over (default: every visible "
+                     "device, of every process under jax.distributed).", lower_bound=1)
 flags.DEFINE_string("workdir", None, "Output directory (default runs/<config>_<algo>_<profile>_s<seed>).")
 flags.DEFINE_bool("overwrite", False, "Replace a finished or unfinished run in --workdir.")
 flags.DEFINE_bool("resume", True, "Continue the unfinished run in --workdir from its newest good "
@@ -30,7 +33,7 @@ flags.DEFINE_bool("resume", True, "Continue the unfinished run in --workdir from
 flags.DEFINE_integer("checkpoint_every", 1, "Checkpoint every this many iterations (and at the "
                      "end, and on SIGTERM / SIGINT).", lower_bound=1)
 flags.DEFINE_enum("env_backend", "auto", ("auto", "gymnasium", "mjx"),
-                  "auto: mjx on an accelerator, gymnasium on CPU.")
+                  "auto: the measured-faster backend (gymnasium for now, see BUILD.md).")
 flags.DEFINE_string("dataset_path", None, "A D4RL HDF5 file or Minari dataset dir instead of ours.")
 flags.DEFINE_enum("dataset_mode", "d4rl", ("d4rl", "exact"),
                   "d4rl: qlearning_dataset semantics; exact: stored next_observations.")
@@ -83,6 +86,8 @@ def build_config() -> config_lib.Config:
 
 def main(argv):
   del argv
+  from adaptive_q import sharding
+  sharding.initialize_distributed()  # before anything touches a JAX backend
   try:
     config = build_config()
   except ValueError as e:
@@ -93,6 +98,7 @@ def main(argv):
   try:
     runner.check_run_args(config, FLAGS.env_backend, FLAGS.dataset_mode, FLAGS.precision,
                           FLAGS.checkpoint_every)
+    sharding.make_layout(config.num_seeds, FLAGS.num_devices)
   except ValueError as e:
     raise app.UsageError(str(e))
   try:
@@ -100,7 +106,7 @@ def main(argv):
                          dataset_path=FLAGS.dataset_path, dataset_mode=FLAGS.dataset_mode,
                          precision=FLAGS.precision, overwrite=FLAGS.overwrite,
                          progress=FLAGS.progress, resume=FLAGS.resume,
-                         checkpoint_every=FLAGS.checkpoint_every)
+                         checkpoint_every=FLAGS.checkpoint_every, num_devices=FLAGS.num_devices)
   except runner.RUN_ERRORS as e:
     print(f"{type(e).__name__}: {e}", file=sys.stderr)
     sys.exit(getattr(e, "exit_code", 1))

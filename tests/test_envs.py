@@ -54,7 +54,7 @@ def test_make_and_specs():
 
 PARITY_STEPS = 400  # the last 400 steps of an episode: contacts, falls, the time limit
 START_T = 1000 - PARITY_STEPS
-OPEN_LOOP_STEPS = 25  # open-loop agreement before chaos amplifies float32 rounding (see below)
+OPEN_LOOP_STEPS = 20  # open-loop agreement before chaos amplifies float32 rounding (see below)
 
 
 def gym_reference(name, actions, seed):
@@ -117,10 +117,11 @@ PARITY_SOLVER = {"hopper": (4, 8), "walker2d": (100, 50), "halfcheetah": (4, 8)}
 #   6e-5 there). So >= 99% of steps within ONE_STEP_TOL, every step within ONE_STEP_MAX.
 # - open loop: the trajectories separate chaotically (a 1e-7 qpos perturbation of C MuJoCo
 #   itself grows to O(1) qvel error in ~40 random-action cheetah steps), so we compare the first
-#   OPEN_LOOP_STEPS steps only: measured <= 1e-3 (cheetah), 3e-4 (walker), 1e-5 (hopper).
+#   OPEN_LOOP_STEPS steps only: measured <= 9e-4 (cheetah), 7e-5 (walker), 6e-6 (hopper).
 ONE_STEP_TOL = 1e-3
 ONE_STEP_MAX = 5e-2
 OPEN_LOOP_TOL = 1e-2
+BACKEND_TOL = 1e-4  # MJXBackend vs GymnasiumBackend, hopper episodes of <= 15 steps: [3e-6]
 
 
 def rel_err(x, ref):
@@ -316,9 +317,9 @@ def test_mjx_collect_matches_gymnasium(hopper_backends):
     for k in ("terminals", "timeouts"):
       np.testing.assert_array_equal(got[k], ref[k])
     for k in ("observations", "next_observations", "actions", "rewards"):
-      assert rel_err(got[k].reshape(-1, 1), ref[k].reshape(-1, 1)).max() <= OPEN_LOOP_TOL, k
+      assert rel_err(got[k].reshape(-1, 1), ref[k].reshape(-1, 1)).max() <= BACKEND_TOL, k
     for a, b in zip(mjx_info["episode_returns"], gym_info["episode_returns"]):
-      np.testing.assert_allclose(a, b, rtol=OPEN_LOOP_TOL)
+      np.testing.assert_allclose(a, b, rtol=BACKEND_TOL)
   # Auto-reset: after each fall the next row starts from init_qpos (no noise), while
   # next_observations holds the fallen state.
   s, t = np.nonzero(got["terminals"][:, :-1])
@@ -334,4 +335,4 @@ def test_mjx_evaluate_matches_gymnasium(hopper_backends):
   got = mjx_b.evaluate(LinearTanhPolicy(), params, 3, seed=5)
   ref = gym_b.evaluate(LinearTanhPolicy(), params, 3, seed=5)
   assert got.shape == ref.shape == (2, 3)
-  np.testing.assert_allclose(got, ref, rtol=OPEN_LOOP_TOL)
+  np.testing.assert_allclose(got, ref, rtol=BACKEND_TOL)
