@@ -26,27 +26,38 @@ from adaptive_q.config import Config, ReplayConfig
 from adaptive_q.learner import make_learner, seed_keys
 from adaptive_q.replay import (FIELDS, DeviceReplay, OnlineOfflineReplay, dataset_to_rows,
                                sample_device, transitions_to_rows)
+from adaptive_q.sharding import AXIS, SeedLayout
 
 
 class TrainingDiverged(RuntimeError):
   """A loss or parameter became NaN/Inf."""
 
 
-def make_train_chunk(learner: Learner, replay_config: ReplayConfig, num_updates: int):
+def make_train_chunk(learner: Learner, replay_config: ReplayConfig, num_updates: int,
+                     layout: Optional[SeedLayout] = None):
   """jit(state, replay, key) -> (state, per-seed means of the metrics over `num_updates`).
 
   The whole chunk is one compiled `lax.scan`: sample (on the device) then update, per step.
   A learner with its own sampling rule (e.g. prioritised replay) defines
   `sample(state, replay, keys, replay_config, batch_size)` (keys: one per seed); the default
   is OORB's rule.
+
+  With a sharded `layout` (adaptive_q/sharding.py), `learner` holds ONE device's seeds (S / D)
+  and the chunk runs under shard_map: device d updates global seeds [d S/D, (d+1) S/D) with
+  their own keys (seed_keys from d S/D), so each seed draws what it draws unsharded (its floats
+  agree up to rounding: tests/test_sharding.py).
   """
   batch_size = learner.config.batch_size
   sample = getattr(learner, "sample", None) or (
       lambda state, replay, keys, cfg, b: sample_device(replay, keys, cfg, b))
 
+  sharded = layout is not None and layout.sharded
+
   def chunk(state, replay: DeviceReplay, key):
+    first = jax.lax.axis_index(AXIS) * learner.num_seeds if sharded else 0
+
     def body(state, key):
-      k_sample, k_update = (seed_keys(k, learner.num_seeds) for k in jax.random.split(key))
+      k_sample, k_update = (seed_keys(k, learner.num_seeds, first) for k in jax.random.split(key))
       batch, weights, from_online = sample(state, replay, k_sample, replay_config, batch_size)
       state, metrics = learner.step(state, batch, weights, k_update)
       metrics["online_fraction"] = from_online.astype(jnp.float32)
@@ -56,7 +67,7 @@ def make_train_chunk(learner: Learner, replay_config: ReplayConfig, num_updates:
     means["finite"] = jnp.all(jnp.stack([jnp.isfinite(v).all(0) for v in metrics.values()]), 0)
     return state, means
 
-  return jax.jit(chunk, donate_argnums=0)
+  return jax.jit(layout.shard_chunk(chunk) if sharded else chunk, donate_argnums=0)
 
 
 def non_finite_leaves(tree) -> list[str]:
@@ -69,18 +80,26 @@ def non_finite_leaves(tree) -> list[str]:
 class Trainer:
   """Holds everything Algorithm 1 needs; `run` drives it and reports each iteration."""
 
-  def __init__(self, config: Config, env, dataset: dict, normalize: Callable[[np.ndarray], np.ndarray]):
+  def __init__(self, config: Config, env, dataset: dict, normalize: Callable[[np.ndarray], np.ndarray],
+               layout: Optional[SeedLayout] = None):
+    """`layout` (adaptive_q/sharding.py): how the seeds spread over devices and processes;
+    default one device. The host side (OORB, collectors, evaluation) holds this process's seeds."""
     self.config, self.env, self.normalize = config, env, normalize
+    self.layout = layout = layout or SeedLayout(config.num_seeds)
+    if layout.num_seeds != config.num_seeds:
+      raise ValueError(f"layout of {layout.num_seeds} seeds for num_seeds={config.num_seeds}")
     spec, s = env.spec, config.schedule
     self.learner = make_learner(config.agent, spec.obs_dim, spec.act_dim, config.num_seeds)
     rows = dataset_to_rows(dataset)
-    self.host_replay = [OnlineOfflineReplay(rows, config.replay) for _ in range(config.num_seeds)]
-    self.device_replay = DeviceReplay.create(rows, config.num_seeds, s.online_steps)
+    self.host_replay = [OnlineOfflineReplay(rows, config.replay) for _ in range(layout.local_seeds)]
+    self.device_replay = layout.device_replay(rows, s.online_steps)
     self.key = jax.random.PRNGKey(config.seed)
     self.key, init_key = jax.random.split(self.key)
-    self.state = self.learner.init(init_key)
-    self.collectors = env.init_collectors(config.num_seeds, config.seed)
-    self._chunk = make_train_chunk(self.learner, config.replay, s.updates_per_call)
+    self.state = layout.init(self.learner, init_key)
+    self.collectors = env.init_collectors(layout.local_seeds, layout.host_seed(config.seed))
+    device_learner = (make_learner(config.agent, spec.obs_dim, spec.act_dim, layout.seeds_per_device)
+                      if layout.sharded else self.learner)
+    self._chunk = make_train_chunk(device_learner, config.replay, s.updates_per_call, layout)
     self.updates, self.env_steps = 0, 0
     self.iteration = 0  # the iteration whose training was dispatched last
     self.pending = None  # its (chunks, info) as dispatched, then its training record
@@ -94,7 +113,7 @@ class Trainer:
     chunks = []
     for _ in range(num_updates // self.config.schedule.updates_per_call):
       self.key, k = jax.random.split(self.key)
-      self.state, metrics = self._chunk(self.state, self.device_replay, k)
+      self.state, metrics = self._chunk(self.state, self.device_replay, self.layout.replicate(k))
       chunks.append(metrics)
     self.updates += num_updates
     return chunks
@@ -105,12 +124,12 @@ class Trainer:
     rows = transitions_to_rows(transitions)
     for s, replay in enumerate(self.host_replay):
       replay.add({k: v[s] for k, v in rows.items()})
-    self.device_replay = self.device_replay.add(rows)
+    self.device_replay = self.layout.add_rows(self.device_replay, rows)
     self.env_steps += self.config.schedule.t_online
     return info
 
   def evaluate(self, actor_host, iteration: int) -> np.ndarray:
-    seed = self.config.seed * 100_003 + iteration
+    seed = self.layout.host_seed(self.config.seed * 100_003 + iteration)
     return self.env.evaluate(self.learner.actor, actor_host, self.config.schedule.eval_episodes, seed)
 
   def run(self, report: Callable[[dict], None], boundary: Optional[Callable] = None,
@@ -138,7 +157,7 @@ class Trainer:
   def _settle(self):
     """Waits for the dispatched training, turns `pending` into its training record and checks
     that losses and parameters are finite. Returns the state on the host."""
-    host_state = jax.device_get(self.state)
+    host_state = self.layout.fetch(self.state)
     if isinstance(self.pending, tuple):
       self.pending = self._train_record(*self.pending)
     bad = non_finite_leaves(host_state)
@@ -152,7 +171,7 @@ class Trainer:
     """Iteration `self.iteration`'s counters, mean training metrics and training episodes."""
     record = {"iteration": self.iteration, "updates": self.updates, "env_steps": self.env_steps}
     if chunks:
-      metrics = jax.device_get(chunks)
+      metrics = self.layout.fetch(chunks)
       names = [k for k in metrics[0] if k != "finite"]
       if not all(bool(np.all(m["finite"])) for m in metrics):
         bad = [k for k in names if not all(np.isfinite(m[k]).all() for m in metrics)]
@@ -175,8 +194,8 @@ class Trainer:
     """(arrays, JSON-able meta) holding everything needed to continue from this boundary, except
     the offline dataset (config.json has its sha256)."""
     from adaptive_q import checkpoint  # needs the env packages, which training alone does not
-    n = int(self.device_replay.num_online[0])
-    online = jax.device_get({k: v[:, :n] for k, v in self.device_replay.online.items()})
+    n = self.host_replay[0].num_online  # rows appended per seed (DeviceReplay.num_online)
+    online = self.layout.fetch({k: v[:, :n] for k, v in self.device_replay.online.items()})
     arrays, collectors = checkpoint.collector_arrays(self.collectors)
     arrays.update(checkpoint.tree_to_arrays("state", host_state))
     arrays.update({f"online/{k}": v for k, v in online.items()})
@@ -190,14 +209,15 @@ class Trainer:
     of the freshly built state."""
     from adaptive_q import checkpoint
     arrays, meta = ckpt.arrays, ckpt.meta
-    state = checkpoint.tree_from_arrays("state", self.state, arrays, ckpt.path)
-    self.state = jax.tree.map(jnp.array, state)  # copies: the train chunk donates its input
+    local = lambda x: jax.ShapeDtypeStruct((self.layout.local_seeds,) + x.shape[1:], x.dtype)
+    state = checkpoint.tree_from_arrays("state", jax.tree.map(local, self.state), arrays, ckpt.path)
+    self.state = self.layout.put_seeds(state)  # copies: the train chunk donates its input
     self.key = jnp.array(arrays["key"])
     online = {k: arrays[f"online/{k}"] for k in FIELDS}
     if online["rewards"].shape[1]:
       for s, replay in enumerate(self.host_replay):
         replay.add({k: v[s] for k, v in online.items()})
-      self.device_replay = self.device_replay.add(online)
+      self.device_replay = self.layout.add_rows(self.device_replay, online)
     self.collectors = checkpoint.restore_collectors(self.collectors, arrays, meta["collectors"],
                                                     ckpt.path)
     self.iteration, self.updates = ckpt.iteration, meta["updates"]

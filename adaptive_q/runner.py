@@ -140,8 +140,8 @@ def run(config: config_lib.Config, workdir: str, profile: str = "paper", env_bac
   when the configuration or dataset differ); `overwrite` starts over, replacing everything.
 
   The seeds are sharded over `num_devices` devices (None: all of them, on every process; see
-  adaptive_q/sharding.py). Results per seed do not depend on it, so a run may resume on another
-  device count. With several processes (jax.distributed), process p writes the run of its seeds
+  adaptive_q/sharding.py). A seed's random draws do not depend on it (its floats only up to
+  rounding, tests/test_sharding.py), so a run may resume on another device count. With several processes (jax.distributed), process p writes the run of its seeds
   to <workdir>/process_<p>."""
   check_run_args(config, env_backend, dataset_mode, precision, checkpoint_every)
   sharding.initialize_distributed()
@@ -173,7 +173,9 @@ def run(config: config_lib.Config, workdir: str, profile: str = "paper", env_bac
       saved = records.read_config()
       check_same_run(saved, info, workdir)
       ckpt = checkpoints.load_latest(warn=lambda msg: print(msg, file=sys.stderr, flush=True))
-      resumed = {"iteration": ckpt.iteration, "commit": info["commit"], "at": info["started"]}
+      sharding.same_on_every_process(ckpt.iteration, "the checkpoint iteration to resume from")
+      resumed = {"iteration": ckpt.iteration, "commit": info["commit"], "at": info["started"],
+                 "devices": layout.num_devices}
       info = {**saved, "resumes": saved.get("resumes", []) + [resumed]}
     records.write_config(info)
     env = envs.make(config.env_name, backend=backend)

@@ -111,7 +111,7 @@ def main(argv):
     print(f"{type(e).__name__}: {e}", file=sys.stderr)
     sys.exit(getattr(e, "exit_code", 1))
   best, final = summary["max_normalized_score"], summary["final_normalized_score"]
-  print(f"{config.task} {config.algo} x{config.num_seeds}: max normalized {best['mean']:.1f} "
+  print(f"{config.task} {config.algo} x{len(best['per_seed'])}: max normalized {best['mean']:.1f} "
         f"+- {best['std']:.1f}, final {final['mean']:.1f} +- {final['std']:.1f} "
         f"({summary['wall_time']:.0f} s) -> {workdir}")
 

@@ -1,0 +1,269 @@
+"""Seeds sharded over devices (adaptive_q/sharding.py), on CPU with 4 simulated devices.
+
+XLA_FLAGS=--xla_force_host_platform_device_count=4 must be set before JAX starts, so every sharded
+run is an `experiments.run` / `experiments.sweep` subprocess; the unsharded reference runs in
+this process (one CPU device).
+
+What is exact and what is within a tolerance: everything a seed draws from its keys (the source
+of every batch and its W, hence `online_fraction` and `conservative_weight`), the counters and the
+record layout are identical. Floats agree to ~1e-6 relative, not bitwise: XLA compiles another
+program when the per-device seed axis is 1 instead of 4 (and for a shard_map'd module), and its
+CPU reduction and fusion code (vectorised partial sums, FMA contraction inside fusions) depends on
+the whole operand shape, so a seed's sums round differently. The CQL block capacities are not the
+cause: padding seeds in a block add exact zeros. Repeating the same sharded run is bitwise
+identical (the resume test).
+"""
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from adaptive_q import runner
+from adaptive_q.checkpoint import Checkpointer
+from adaptive_q.config import make_config
+from adaptive_q.data import generate_random, write_d4rl
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SEEDS, DEVICES, LAST = 4, 4, 6  # online_steps / t_online = 6: records 0..6
+TINY = {"agent": dict(hidden_dims=(32, 32), batch_size=32, cql_num_actions=4),
+        "schedule": dict(t_initial=50, t_online=100, t_offline=50, online_steps=100 * LAST,
+                         updates_per_call=50, eval_episodes=1),
+        "replay": dict(online_capacity=150, t_start=100)}
+ENV = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={DEVICES}",
+       "JAX_PLATFORMS": "cpu", "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "1"}
+RTOL, ATOL = 1e-4, 1e-5  # metrics; observed differences are ~1e-6 relative (see the module doc)
+EXACT = ("iteration", "updates", "env_steps", "online_fraction", "conservative_weight")
+
+
+@pytest.fixture(scope="module")
+def tiny_dataset(tmp_path_factory):
+  path = tmp_path_factory.mktemp("data") / "hopper_tiny.hdf5"
+  write_d4rl(path, generate_random("hopper", 2000, seed=0), {"task": "hopper_random"})
+  return str(path)
+
+
+def flag_args(workdir, dataset, *extra, num_seeds=SEEDS):
+  values = {k: ",".join(map(str, v)) if isinstance(v, tuple) else v
+            for section in TINY.values() for k, v in section.items()}
+  return ["--config=hopper_random", "--profile=quick", "--seed=3", f"--num_seeds={num_seeds}",
+          "--env_backend=gymnasium", f"--dataset_path={dataset}", f"--workdir={workdir}",
+          "--noprogress", *(f"--{k}={v}" for k, v in values.items()), *extra]
+
+
+def cli(module, *args, timeout=300):
+  return subprocess.run([sys.executable, "-m", module, *args], cwd=REPO, env=ENV,
+                        capture_output=True, text=True, timeout=timeout)
+
+
+def metrics(workdir):
+  with open(os.path.join(workdir, "metrics.jsonl")) as f:
+    return [{k: v for k, v in json.loads(line).items() if k != "wall_time"} for line in f]
+
+
+def final_arrays(workdir):
+  return Checkpointer(os.path.join(workdir, "checkpoints")).load(LAST).arrays
+
+
+@pytest.fixture(scope="module")
+def unsharded(tiny_dataset, tmp_path_factory):
+  """The reference: 4 seeds on this process's one CPU device."""
+  workdir = str(tmp_path_factory.mktemp("unsharded") / "run")
+  config = make_config("hopper_random", "gcql", "quick", seed=3, num_seeds=SEEDS, overrides=TINY)
+  runner.run(config, workdir, profile="quick", env_backend="gymnasium", dataset_path=tiny_dataset,
+             progress=False, num_devices=1)
+  return workdir
+
+
+@pytest.fixture(scope="module")
+def sharded(tiny_dataset, tmp_path_factory):
+  """The same run through the CLI, its 4 seeds sharded over 4 devices (one each)."""
+  workdir = str(tmp_path_factory.mktemp("sharded") / "run")
+  out = cli("experiments.run", *flag_args(workdir, tiny_dataset))
+  assert out.returncode == 0, out.stderr
+  return workdir
+
+
+def test_sharded_run_matches_unsharded_per_seed(unsharded, sharded):
+  saved = json.load(open(f"{sharded}/config.json"))
+  assert saved["sharding"] == {"devices": 4, "processes": 1, "seeds_per_device": 1,
+                               "first_seed": 0, "local_seeds": 4}
+  assert json.load(open(f"{unsharded}/config.json"))["sharding"]["devices"] == 1
+  assert saved["config"] == json.load(open(f"{unsharded}/config.json"))["config"]
+  got, want = metrics(sharded), metrics(unsharded)
+  assert [sorted(r) for r in got] == [sorted(r) for r in want]
+  # W differs between seeds within a step, so the per-device CQL blocks differ from the 4-seed one
+  weights = np.array([r["conservative_weight"] for r in want])
+  assert (weights[-1] > 0).all() and (weights[-1] < 1).all() and len(set(weights[-1])) > 1
+  for g, w in zip(got, want):
+    for k in w:
+      if k in EXACT:
+        assert g[k] == w[k], (k, g["iteration"])
+      elif k == "train_episode_returns":
+        assert [len(e) for e in g[k]] == [len(e) for e in w[k]]
+        for a, b in zip(g[k], w[k]):
+          np.testing.assert_allclose(a, b, rtol=RTOL, atol=ATOL, err_msg=k)
+      else:
+        np.testing.assert_allclose(g[k], w[k], rtol=RTOL, atol=ATOL, err_msg=f"{k} {g['iteration']}")
+  a, b = final_arrays(sharded), final_arrays(unsharded)
+  assert sorted(a) == sorted(b)
+  np.testing.assert_array_equal(a["key"], b["key"])
+  for k in b:  # learner state, optimiser states, online rows, collector physics
+    assert a[k].shape == b[k].shape and a[k].dtype == b[k].dtype, k
+    np.testing.assert_allclose(a[k], b[k], rtol=1e-3, atol=1e-4, err_msg=k)
+
+
+def test_num_seeds_must_be_a_multiple_of_the_devices(tiny_dataset, tmp_path):
+  out = cli("experiments.run", *flag_args(str(tmp_path / "run"), tiny_dataset, num_seeds=6))
+  assert out.returncode != 0
+  assert ("num_seeds=6 is not a multiple of the 4 cpu devices the seeds are sharded over; use "
+          "--num_seeds=8 (or 4), or shard over fewer devices with --num_devices=3") in out.stderr
+  assert not os.path.exists(tmp_path / "run")
+
+
+def test_sigkilled_sharded_run_resumes_bit_exactly(tiny_dataset, sharded, tmp_path):
+  workdir = str(tmp_path / "run")
+  args = [sys.executable, "-m", "experiments.run", *flag_args(workdir, tiny_dataset)]
+  proc = subprocess.Popen(args, cwd=REPO, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                          text=True)
+  path, deadline = os.path.join(workdir, "metrics.jsonl"), time.time() + 180
+  while time.time() < deadline and proc.poll() is None:
+    if os.path.exists(path) and sum(1 for _ in open(path)) >= 2:
+      break
+    time.sleep(0.01)
+  assert proc.poll() is None, "the run ended before it could be killed"
+  proc.send_signal(signal.SIGKILL)
+  proc.communicate(timeout=60)
+  assert not os.path.exists(f"{workdir}/summary.json") and len(metrics(workdir)) < LAST + 1
+  out = cli("experiments.run", *flag_args(workdir, tiny_dataset))
+  assert out.returncode == 0, out.stderr
+  assert metrics(workdir) == metrics(sharded)
+  a, b = final_arrays(workdir), final_arrays(sharded)
+  assert sorted(a) == sorted(b)
+  for k in b:
+    np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+  assert len(json.load(open(f"{workdir}/config.json"))["resumes"]) == 1
+
+
+def test_sweep_writes_one_run_directory_per_point(tiny_dataset, sharded, tmp_path):
+  root = str(tmp_path / "sweep")
+  args = [a for a in flag_args(root, tiny_dataset) if not a.startswith("--num_seeds")]
+  out = cli("experiments.sweep", *args, "--sweep=online_prob=0.5,0.2", f"--seeds={SEEDS}")
+  assert out.returncode == 0, out.stderr
+  index = json.load(open(f"{root}/sweep.json"))
+  assert index["sweep"] == {"online_prob": ["0.5", "0.2"]}
+  assert [p["workdir"] for p in index["points"]] == ["online_prob=0.5", "online_prob=0.2"]
+  assert [p["status"] for p in index["points"]] == ["finished", "finished"]
+  single = sorted(os.listdir(sharded))
+  for p, prob in zip(index["points"], (0.5, 0.2)):
+    workdir = os.path.join(root, p["workdir"])
+    assert sorted(os.listdir(workdir)) == single  # config.json, metrics.jsonl, summary.json, ...
+    saved = json.load(open(f"{workdir}/config.json"))
+    assert saved["config"]["replay"]["online_prob"] == prob and saved["config"]["num_seeds"] == SEEDS
+    summary = json.load(open(f"{workdir}/summary.json"))
+    assert summary["evaluations"] == LAST + 1
+    assert p["final_normalized_score"] == summary["final_normalized_score"]["mean"]
+  # the point with experiments.run's values is that run, bit for bit
+  assert metrics(f"{root}/online_prob=0.5") == metrics(sharded)
+  assert metrics(f"{root}/online_prob=0.2") != metrics(sharded)
+  again = cli("experiments.sweep", *args, "--sweep=online_prob=0.5,0.2", f"--seeds={SEEDS}")
+  assert again.returncode == 0, again.stderr
+  statuses = [p["status"] for p in json.load(open(f"{root}/sweep.json"))["points"]]
+  assert statuses == ["done before", "done before"]
+
+
+def test_sweep_rejects_unknown_names_and_bad_points(tiny_dataset, tmp_path):
+  root = str(tmp_path / "sweep")
+  out = cli("experiments.sweep", *flag_args(root, tiny_dataset), "--sweep=online_probability=0.1")
+  assert out.returncode != 0 and "not a flag of experiments.run" in out.stderr
+  out = cli("experiments.sweep", *flag_args(root, tiny_dataset), "--sweep=online_prob=0.5,1.5")
+  assert out.returncode != 0
+  assert "sweep point online_prob=1.5: invalid config: online_prob=1.5 must be in [0, 1]" in out.stderr
+  assert not os.path.exists(f"{root}/online_prob=0.5")  # nothing ran
+
+
+def free_port():
+  with socket.socket() as s:
+    s.bind(("localhost", 0))
+    return s.getsockname()[1]
+
+
+def test_two_processes_split_the_seeds(tiny_dataset, sharded, tmp_path):
+  """jax.distributed on one machine: 2 processes x 2 CPU devices (gloo stands in for NCCL).
+  Process p runs global seeds [2p, 2p + 2), each with the keys of its global index, and writes
+  <workdir>/process_<p>. Its host envs are seeded from (seed, p), so episodes (hence everything
+  after pre-training) differ from the one-process run; what the keys decide does not."""
+  workdir, port = str(tmp_path / "run"), free_port()
+  args = flag_args(workdir, tiny_dataset, "--online_steps=200")
+  procs = [subprocess.Popen(
+      [sys.executable, "-m", "experiments.run", *args], cwd=REPO, stdout=subprocess.PIPE,
+      stderr=subprocess.PIPE, text=True,
+      env={**ENV, "XLA_FLAGS": "--xla_force_host_platform_device_count=2",
+           "JAX_CPU_COLLECTIVES_IMPLEMENTATION": "gloo", "JAX_NUM_PROCESSES": "2",
+           "JAX_COORDINATOR_ADDRESS": f"localhost:{port}", "JAX_PROCESS_ID": str(p)})
+      for p in range(2)]
+  outs = [proc.communicate(timeout=300) for proc in procs]
+  assert [proc.returncode for proc in procs] == [0, 0], [err[-2000:] for _, err in outs]
+  assert sorted(os.listdir(workdir)) == ["process_0", "process_1"]
+  one = metrics(sharded)
+  for p in range(2):
+    run = os.path.join(workdir, f"process_{p}")
+    saved = json.load(open(f"{run}/config.json"))
+    assert saved["sharding"] == {"devices": 4, "processes": 2, "seeds_per_device": 1,
+                                 "first_seed": 2 * p, "local_seeds": 2}
+    mine = slice(2 * p, 2 * p + 2)
+    records = metrics(run)
+    assert [r["iteration"] for r in records] == [0, 1, 2]
+    for r, w in zip(records, one):
+      for k in ("updates", "env_steps"):
+        assert r[k] == w[k]
+      for k in ("online_fraction", "conservative_weight"):  # drawn from the seeds' own keys
+        assert r[k] == w[k][mine], (k, r["iteration"])
+    for k in ("critic_loss", "actor_loss", "q_mean"):  # pre-training: dataset and keys only
+      np.testing.assert_allclose(records[0][k], one[0][k][mine], rtol=RTOL, atol=ATOL, err_msg=k)
+    assert len(json.load(open(f"{run}/summary.json"))["final_normalized_score"]["per_seed"]) == 2
+
+
+def test_sharded_run_resumes_on_another_device_count(tiny_dataset, sharded, tmp_path):
+  """A 4-device run's checkpoint continues on this process's one device."""
+  workdir = str(tmp_path / "run")
+  shutil.copytree(sharded, workdir)
+  os.remove(f"{workdir}/summary.json")
+  shutil.rmtree(f"{workdir}/checkpoints/iter_{LAST:06d}")  # resume from iteration LAST - 1
+  config = make_config("hopper_random", "gcql", "quick", seed=3, num_seeds=SEEDS, overrides=TINY)
+  runner.run(config, workdir, profile="quick", env_backend="gymnasium", dataset_path=tiny_dataset,
+             progress=False, num_devices=1)
+  resumes = json.load(open(f"{workdir}/config.json"))["resumes"]
+  assert [(r["iteration"], r["devices"]) for r in resumes] == [(LAST - 1, 1)]
+  got, want = metrics(workdir), metrics(sharded)
+  assert got[:LAST - 1] == want[:LAST - 1]  # the records written before the checkpoint
+  for g, w in zip(got, want):
+    for k in w:
+      if k in EXACT:
+        assert g[k] == w[k], k
+      elif k != "train_episode_returns":
+        np.testing.assert_allclose(g[k], w[k], rtol=RTOL, atol=ATOL, err_msg=k)
+
+
+def test_multi_process_detection(monkeypatch):
+  from adaptive_q.sharding import _multi_process_env
+  for name in ("JAX_COORDINATOR_ADDRESS", "OMPI_COMM_WORLD_SIZE", "SLURM_NTASKS", "SLURM_JOB_ID",
+               "SLURM_STEP_NODELIST", "SLURM_PROCID", "SLURM_LOCALID", "SLURM_STEP_NUM_TASKS"):
+    monkeypatch.delenv(name, raising=False)
+  assert _multi_process_env() is None
+  monkeypatch.setenv("SLURM_NTASKS", "8")  # a many-task allocation, but not inside srun
+  assert _multi_process_env() is None
+  for name, value in (("SLURM_JOB_ID", "7"), ("SLURM_STEP_NODELIST", "node[1-2]"),
+                      ("SLURM_PROCID", "0"), ("SLURM_LOCALID", "0"), ("SLURM_STEP_NUM_TASKS", "1")):
+    monkeypatch.setenv(name, value)
+  assert _multi_process_env() is None  # a one-task step
+  monkeypatch.setenv("SLURM_STEP_NUM_TASKS", "16")
+  assert _multi_process_env() == "SLURM_STEP_NUM_TASKS"
+  monkeypatch.setenv("JAX_COORDINATOR_ADDRESS", "host0:1234")
+  assert _multi_process_env() == "JAX_COORDINATOR_ADDRESS"
