@@ -1,7 +1,15 @@
 """Builds and caches offline datasets, prints one summary line each, optionally exports to Minari.
 
   python -m experiments.make_datasets --task=hopper_random
+  python -m experiments.make_datasets --task=walker2d_medium_replay
+  python -m experiments.make_datasets --all --envs=walker2d
   python -m experiments.make_datasets --all --num_transitions=1000000 --minari_export_dir=/tmp/m
+
+random: uniform actions. medium / expert: 1M steps of the shipped behaviour policy's stochastic
+actions (adaptive_q/data/policies/<env>_<level>.npz); medium_expert: the two stitched;
+medium_replay: the shipped SAC replay buffer. The policies and buffers come from
+`python -m experiments.train_behavior --env=<env> [--expert]`; a missing one is reported with
+that command. `python -m experiments.dataset_table` tabulates what was built.
 """
 from __future__ import annotations
 
@@ -13,6 +21,7 @@ from adaptive_q import data
 
 _TASK = flags.DEFINE_string("task", None, f"One of: {', '.join(data.TASKS)}.")
 _ALL = flags.DEFINE_bool("all", False, "Build every task (those that cannot be built are listed).")
+_ENVS = flags.DEFINE_list("envs", None, "With --all: only these envs' tasks (e.g. walker2d,hopper).")
 _NUM = flags.DEFINE_integer("num_transitions", None, "Rows to generate (default 1,000,000).")
 _MINARI = flags.DEFINE_string("minari_export_dir", None,
                               "Also export each dataset as Minari 'adaptive_q/<env>/<kind>-v0' "
@@ -45,7 +54,8 @@ def export_minari(task: str, arrays: dict, root: str) -> None:
 
 def build(task: str) -> None:
   """Gets (generating if needed) one task's dataset, prints its summary, exports it."""
-  path = data.get_dataset(task, num_transitions=_NUM.value)
+  n = None if data.TASKS[task][1] == "medium_replay" else _NUM.value  # fixed size
+  path = data.get_dataset(task, num_transitions=n)
   arrays = data.read_d4rl(path, keys=("observations", "actions", "rewards", "next_observations",
                                       "terminals", "timeouts"))
   print(summary(task, path, arrays), flush=True)
@@ -57,7 +67,13 @@ def main(argv):
   del argv
   if _ALL.value == (_TASK.value is not None):
     raise app.UsageError("Pass exactly one of --task=<name> or --all.")
-  tasks = list(data.TASKS) if _ALL.value else [_TASK.value]
+  if _ENVS.value and not _ALL.value:
+    raise app.UsageError("--envs filters --all; with --task, name the task alone.")
+  unknown = set(_ENVS.value or ()) - set(data.registry.ENVS)
+  if unknown:
+    raise app.UsageError(f"unknown env(s) {sorted(unknown)}; valid: {', '.join(data.registry.ENVS)}")
+  tasks = ([t for t, (e, _) in data.TASKS.items() if not _ENVS.value or e in _ENVS.value]
+           if _ALL.value else [_TASK.value])
   failed = []
   for task in tasks:
     try:
