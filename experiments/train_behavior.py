@@ -14,6 +14,12 @@ Artifacts (adaptive_q/data/policies/ by default, see adaptive_q.data.behavior):
 Run log (experiments/results/behavior/<env>_s<seed>/): config.json, metrics.jsonl (one record
 per evaluation), summary.json.
 
+Resumable: every --checkpoint_every env steps and when it stops (budget, --max_wall_minutes, or
+the medium snapshot without --expert) the run writes runs/behavior/<env>_s<seed>/checkpoint.pkl
+(git-ignored; trainer state, exact collector MuJoCo state and RNGs, the whole buffer);
+re-running the same command with --resume continues it, e.g. with more --max_wall_minutes, or
+with --expert to go on from the medium snapshot to expert level.
+
 Schedule per iteration: collect 1K env steps with the current stochastic policy (the first with
 the untrained one, as rlkit's SAC: no uniform warm-up), then 1K updates; every --eval_every
 steps, 10 deterministic episodes. The target test uses that evaluation's mean return.
