@@ -44,9 +44,8 @@ RUN_ERRORS = (data.DatasetError, ResultsExist, WorkdirError, CheckpointError, Tr
 
 
 def default_backend() -> str:
-  """The measured-faster collector for this protocol's few, long rollouts: the host Gymnasium
-  backend (8K env steps/s for 5 collecting seeds on one CPU core, BUILD.md "Environments") until
-  MJX is measured faster on a GPU at this batch size (on the CPU it is about 6x slower)."""
+  """The faster collector for this protocol's few, long rollouts: the host Gymnasium backend
+  (BUILD.md "Environments") until MJX is measured faster on a GPU at this batch size."""
   return "gymnasium"
 
 
