@@ -70,8 +70,9 @@ class Learner:
     if self.capacities is None:
       object.__setattr__(self, "capacities", default_capacities(self.num_seeds))
     caps = self.capacities
-    if caps[0] != 0 or caps[-1] != self.num_seeds or list(caps) != sorted(set(caps)):
-      raise ValueError(f"capacities {caps} must rise strictly from 0 to num_seeds={self.num_seeds}")
+    if not caps or caps[0] < 0 or caps[-1] != self.num_seeds or list(caps) != sorted(set(caps)):
+      raise ValueError(f"capacities {caps} must rise strictly to num_seeds={self.num_seeds} "
+                       "(e.g. (0, num_seeds), or (num_seeds,) for no branch at all)")
 
   # ---- construction -------------------------------------------------------------------------
   @property
