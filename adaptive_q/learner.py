@@ -127,12 +127,11 @@ class Learner:
     c, k = self.config, self.config.cql_num_actions
     k_rand, k_pi, k_next = jax.random.split(key, 3)
     obs, next_obs = batch["observations"], batch["next_observations"]
-    tile = lambda x: jnp.repeat(x[:, None], k, axis=1)  # [B, K, d]
     random_actions = jax.random.uniform(k_rand, (obs.shape[0], k, self.act_dim), minval=-1., maxval=1.)
-    pi_actions, pi_log_prob = self.actor.sample(actor_params, tile(obs), k_pi)
-    next_actions, next_log_prob = self.actor.sample(actor_params, tile(next_obs), k_next)
+    pi_actions, pi_log_prob = self.actor.sample_many(actor_params, obs, k_pi, k)
+    next_actions, next_log_prob = self.actor.sample_many(actor_params, next_obs, k_next, k)
     actions = jax.lax.stop_gradient(jnp.concatenate([random_actions, pi_actions, next_actions], 1))
-    q = self.critic.apply(critic_params, jnp.repeat(obs[:, None], 3 * k, axis=1), actions)
+    q = self.critic.apply_tiled(critic_params, obs, actions)  # [N, B, 3K]: Q(s, a) of s's actions
     q_rand, q_pi, q_next = jnp.split(q, 3, axis=-1)
     return losses.cql_logsumexp(q_rand, q_pi, q_next, pi_log_prob, next_log_prob, self.act_dim,
                                 c.cql_temperature)

@@ -51,6 +51,31 @@ class Critic:
     q = jax.vmap(lambda p: self.module.apply({"params": p}, x))(params)
     return q[..., 0]
 
+  def apply_tiled(self, params, obs, actions):
+    """Q of K actions per state: obs [B, obs_dim], actions [B, K, act_dim] -> [C, B, K].
+
+    The same function as `apply` on the tiled observations, computed without tiling them: the
+    first layer on [s; a] is s @ W_s (once per state) + a @ W_a (per action), and the small
+    a @ W_a is a sum of act_dim broadcast products that XLA fuses with the bias and ReLU.
+    """
+    d, o = self.dtype, obs.shape[-1]
+    depth = len(self.hidden_dims)
+
+    def one(p):
+      kernel, bias = p["Dense_0"]["kernel"].astype(d), p["Dense_0"]["bias"].astype(d)
+      act = actions.astype(d)
+      h = (obs.astype(d) @ kernel[:o] + bias)[:, None, :]
+      for j in range(actions.shape[-1]):
+        h = h + act[..., j:j + 1] * kernel[o + j]
+      h = nn.relu(h)
+      for i in range(1, depth + 1):
+        layer = p[f"Dense_{i}"]
+        h = h @ layer["kernel"].astype(d) + layer["bias"].astype(d)
+        h = nn.relu(h) if i < depth else h
+      return h[..., 0].astype(jnp.float32)
+
+    return jax.vmap(one)(params)
+
 
 def select_critics(params, indices):
   """The sub-ensemble `indices` of stacked critic params (indexes every leaf's leading axis)."""
@@ -79,12 +104,23 @@ class TanhGaussianActor:
   def sample(self, params, obs, key):
     """(action, log_prob) with the tanh change of variables; obs [..., obs_dim]."""
     mean, log_std = self._dist(params, obs)
-    eps = jax.random.normal(key, mean.shape)
+    return self._squash(mean, log_std, jax.random.normal(key, mean.shape))
+
+  def sample_many(self, params, obs, key, num: int):
+    """`num` draws per state: obs [B, obs_dim] -> actions [B, num, act_dim], log_prob [B, num].
+
+    Equals `sample` on obs tiled `num` times (the same noise for the same key), with the
+    network evaluated once per state instead of once per draw.
+    """
+    mean, log_std = (x[:, None] for x in self._dist(params, obs))
+    eps = jax.random.normal(key, (obs.shape[0], num, self.act_dim))
+    return self._squash(mean, log_std, eps)
+
+  def _squash(self, mean, log_std, eps):
     pre = mean + jnp.exp(log_std) * eps
-    action = jnp.tanh(pre)
     log_prob = jnp.sum(-0.5 * eps ** 2 - log_std - 0.5 * jnp.log(2 * jnp.pi)
                        - 2.0 * (jnp.log(2.0) - pre - jax.nn.softplus(-2.0 * pre)), axis=-1)
-    return action, log_prob
+    return jnp.tanh(pre), log_prob
 
   def mode(self, params, obs):
     return jnp.tanh(self._dist(params, obs)[0])

@@ -11,7 +11,8 @@ bytes per update. The optimized HLO goes beside it (gzipped), so a fusion named 
 be read; the raw trace only with --keep_trace.
 
 Variants (third field): `always` computes the CQL block for every learner with no branch (W
-multiplies it), the reference path otherwise.
+multiplies it); `base` is the step of commit acbed50, imported from build/baseline (made by
+`experiments/baseline.sh`), so old and new run side by side in one process on one card.
 """
 from __future__ import annotations
 
@@ -121,17 +122,30 @@ def summarise_trace(path: str, num_updates: int, top: int) -> dict:
   return out
 
 
+def _baseline(algo):
+  """The reference step (commit acbed50) as package adaptive_q_base under build/baseline."""
+  import sys
+  sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "build", "baseline"))
+  from adaptive_q_base import config, learner, loop, replay
+  cfg = config.make_config("hopper_random", algo, FLAGS.profile,
+                           overrides={"agent": {"compute_dtype": FLAGS.dtype}})
+  return learner.Learner, replay.DeviceReplay, loop.make_train_chunk, cfg
+
+
 def profile_case(case: str, rows) -> dict:
   parts = case.split(":")
   algo, num, variant = parts[0], int(parts[1]), (parts[2] if len(parts) > 2 else "default")
   cfg = make_config("hopper_random", algo, FLAGS.profile, overrides={"agent": {"compute_dtype": FLAGS.dtype}})
-  caps = {"default": None, "always": (num,), "plain": (0, num)}[variant]
-  learner = Learner(cfg.agent, 11, 3, num, caps) if cfg.agent.learner == "gcql" else None
-  if learner is None:
+  caps = {"default": None, "base": None, "always": (num,), "plain": (0, num)}[variant]
+  if cfg.agent.learner != "gcql":
     raise ValueError(f"{algo}: profile_step covers the GCQL learner family (gcql, cql, redq, gcql_*)")
-  replay = DeviceReplay.create(rows, num, 20_000)
+  learner_cls, replay_cls, chunk_fn = Learner, DeviceReplay, make_train_chunk
+  if variant == "base":
+    learner_cls, replay_cls, chunk_fn, cfg = _baseline(algo)
+  learner = learner_cls(cfg.agent, 11, 3, num, caps)
+  replay = replay_cls.create(rows, num, 20_000)
   replay = replay.add({k: np.stack([v[:20_000]] * num) for k, v in rows.items()})
-  chunk = make_train_chunk(learner, cfg.replay, FLAGS.updates)
+  chunk = chunk_fn(learner, cfg.replay, FLAGS.updates)
   state = learner.init(jax.random.PRNGKey(0))
   t0 = time.perf_counter()
   compiled = chunk.lower(state, replay, jax.random.PRNGKey(0)).compile()
