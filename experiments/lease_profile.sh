@@ -1,0 +1,13 @@
+#!/usr/bin/env bash
+# One lease's profile and benchmark of the update step (issue 13), started on the device by
+#   bash experiments/device.sh start prof bash experiments/lease_profile.sh
+# and polled with `bash experiments/device.sh wait SECONDS`. Each step writes its own
+# profile.json as soon as a case finishes, so a machine taken back keeps what was polled.
+# Needs build/baseline (experiments/baseline.sh) carried for the acbed50 reference step.
+set -u
+out=/tmp/aq/prof
+mkdir -p "$out"
+run() { name=$1; shift; python3 -m experiments.profile_step --out_dir="$out/$name" "$@"; }
+run f32 --keep_trace --cases=gcql:1:base,gcql:1,gcql:1:always,gcql:20:base,gcql:20 --updates=200
+run bf16 --dtype=bfloat16 --cases=gcql:20,gcql:1 --updates=200
+run more --cases=gcql:20:always,redq:1:base --updates=200
