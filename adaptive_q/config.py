@@ -3,8 +3,12 @@
 Names follow the paper (section 5.1, Algorithm 1). Where the paper leaves a value open, the
 default says where it comes from:
   hidden_dims (256, 256)  REDQ's and SAC's critic/actor size (the paper "follows the baselines").
-  cql_alpha 5.0           original CQL for MuJoCo (min_q_weight=5, Lagrange off, CQL(H) with
-                          importance sampling, 10 random + 10 pi(s) + 10 pi(s') actions).
+  cql_alpha 10.0          the CQL(H) weight in the CQL authors' code units (min_q_weight; the Bellman
+                          term is plain squared error, losses.ensemble_bellman_loss): 10 is one of the
+                          two values their README gives for Gym MuJoCo (5 or 10, Lagrange off) and
+                          CORL's for all 15 D4RL MuJoCo configs; CQL(H) with importance sampling,
+                          10 random + 10 pi(s) + 10 pi(s') actions. The same weight for GCQL, CQL,
+                          the ablations and Off2On's pre-training (BUILD.md "Loss scale").
   actor_lr 1e-4           original CQL's policy learning rate for MuJoCo; critics 3e-4 (REDQ/CQL).
   init_temperature 1.0    SAC / REDQ (log alpha = 0); target entropy -|A| (SAC).
   t_start 5000            T_s of Algorithm 1: the online buffer is sampled only once it holds more
@@ -37,7 +41,7 @@ class AgentConfig:
   init_temperature: float = 1.0
   target_entropy: Optional[float] = None  # None: -act_dim
   backup_entropy: bool = True
-  cql_alpha: float = 5.0         # the alpha of eq. 3 (weight of the CQL(H) penalty)
+  cql_alpha: float = 10.0        # alpha of eq. 3 in CQL-code units (min_q_weight; no 1/2 on the Bellman term)
   cql_num_actions: int = 10      # per source: random, pi(s), pi(s')
   cql_temperature: float = 1.0
   batch_size: int = 256

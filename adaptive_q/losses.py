@@ -24,10 +24,15 @@ def bellman_target(rewards, dones, next_q, next_log_prob, alpha, discount: float
 
 
 def ensemble_bellman_loss(q, target):
-  """Sum over critics of 1/2 E[(Q_i(s, a) - y)^2] (eq. 3, first term); q [N, B], target [B]."""
+  """Sum over critics of E[(Q_i(s, a) - y)^2]; q [N, B], target [B].
+
+  Plain squared error, as the CQL, REDQ, TD3+BC and CORL code computes it (MSELoss per critic,
+  summed), not eq. 3's 1/2 E[...]: penalty weights (`cql_alpha`) are thus in the CQL authors'
+  code units (min_q_weight). BUILD.md "Loss scale" says why.
+  """
   chex.assert_rank(q, 2)
   chex.assert_equal_shape([q[0], target])
-  return jnp.sum(0.5 * jnp.mean((q - target[None]) ** 2, axis=1))
+  return jnp.sum(jnp.mean((q - target[None]) ** 2, axis=1))
 
 
 def cql_logsumexp(q_random, q_policy, q_policy_next, log_prob_policy, log_prob_policy_next,

@@ -128,7 +128,7 @@ def test_target_uses_min_over_m_random_critics():
 
 def test_cql_pushes_ood_q_down():
   """Data actions sit at +0.5; after conservative updates Q(s, OOD) falls below Q(s, data)."""
-  cfg = dataclasses.replace(CFG, cql_alpha=5.0, batch_size=32, critic_lr=1e-3)
+  cfg = dataclasses.replace(CFG, cql_alpha=10.0, batch_size=32, critic_lr=1e-3)
   r = np.random.default_rng(0)
   batch = dict(observations=r.normal(size=(32, OBS)).astype(np.float32),
                actions=np.full((32, ACT), 0.5, np.float32), rewards=np.zeros(32, np.float32),

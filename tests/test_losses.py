@@ -31,8 +31,14 @@ def test_bellman_target_hand_computed():
 def test_ensemble_bellman_loss_sums_critics():
   q = RNG.normal(size=(5, 11)).astype(np.float32)
   y = RNG.normal(size=11).astype(np.float32)
-  expect = sum(0.5 * np.mean((q[i] - y) ** 2) for i in range(5))
+  expect = sum(np.mean((q[i] - y) ** 2) for i in range(5))
   np.testing.assert_allclose(losses.ensemble_bellman_loss(q, y), expect, rtol=1e-5)
+
+
+def test_ensemble_bellman_loss_is_plain_squared_error_hand_computed():
+  """No 1/2: errors (1, -2) and (3, 0) give (1 + 4) / 2 + (9 + 0) / 2 = 7 (REDQ: MSE * N)."""
+  q = jnp.array([[1.0, 0.0], [3.0, 2.0]])
+  np.testing.assert_allclose(losses.ensemble_bellman_loss(q, jnp.array([0.0, 2.0])), 7.0)
 
 
 def test_cql_logsumexp_matches_numpy():

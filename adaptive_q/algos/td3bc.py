@@ -1,7 +1,7 @@
 """TD3+BC (Fujimoto & Gu 2021) and its greedy-conservative variant TD3BCGC (Appendix D).
 
 One update of S seeds does, per seed:
-  critics  <- grad of sum_i 1/2 E[(Q_i(s, a) - y)^2],
+  critics  <- grad of sum_i E[(Q_i(s, a) - y)^2],
               y = r + gamma (1 - d) min_i Q'_i(s', clip(pi'(s') + clip(sigma eps, -c, c), -1, 1))
   and on every `td3bc_policy_freq`-th update only:
   actor    <- grad of -E[lambda Q_1(s, pi(s)) - W (pi(s) - a)^2],  lambda = alpha / E|Q_1| (detached)
@@ -10,8 +10,8 @@ W is eq. 6's weight of the seed's batch, the policy-penalty form of eq. 2 (Appen
 always (preset `td3bc`) this is TD3+BC, with OORB's W (preset `td3bc_gc`) it is TD3BCGC.
 
 As in Appendix D, states are not normalized. As in the TD3+BC code, (pi(s) - a)^2 is averaged over
-the action dimensions too (F.mse_loss). The critic loss carries GCQL's factor 1/2
-(adaptive_q.losses); Adam is invariant to that scale. The policy delay is a `lax.cond` on the traced
+the action dimensions too (F.mse_loss), and the critic loss is the sum of the critics' mean
+squared errors (adaptive_q.losses). The policy delay is a `lax.cond` on the traced
 step counter, so the actor's gradient is not computed on the skipped updates (its loss still is,
 for the metrics).
 """
