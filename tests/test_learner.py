@@ -181,7 +181,9 @@ def test_update_many_scans_k_updates():
 
 def test_bad_capacities_rejected():
   with pytest.raises(ValueError, match="capacities"):
-    Learner(CFG, OBS, ACT, num_seeds=3, capacities=(1, 3))
+    Learner(CFG, OBS, ACT, num_seeds=3, capacities=(0, 2))  # must end at num_seeds
+  with pytest.raises(ValueError, match="capacities"):
+    Learner(CFG, OBS, ACT, num_seeds=3, capacities=(2, 1, 3))
 
 
 def test_public_api_covers_the_policy_penalty_form():
