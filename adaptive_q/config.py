@@ -41,11 +41,16 @@ class AgentConfig:
   init_temperature: float = 1.0
   target_entropy: Optional[float] = None  # None: -act_dim
   backup_entropy: bool = True
-  cql_alpha: float = 10.0        # alpha of eq. 3 in CQL-code units (min_q_weight; no 1/2 on the Bellman term)
+  log_std_min: float = -5.0      # actor's log-std floor (CQL code's policy; REDQ, CORL: -20)
+  actor_after_critic_update: bool = True  # actor step on this update's new critics (Algorithm 1
+                                          # lines 23-24); False: on the ones before (REDQ, CQL)
+  policy_update_delay: int = 1   # actor and temperature move on every k-th update only (REDQ: 20)
+  cql_alpha: float = 10.0        # eq. 3's alpha in CQL-code units (min_q_weight; Bellman term w/o 1/2)
   cql_num_actions: int = 10      # per source: random, pi(s), pi(s')
   cql_temperature: float = 1.0
   batch_size: int = 256
   compute_dtype: str = "float32"  # matmul dtype: float32 | bfloat16
+  cql_policy_eval_start: int = 0  # `cql`: the actor clones the data while update t (1-based) < this
   td3bc_alpha: float = 2.5       # TD3+BC paper and code: lambda = alpha / mean|Q|
   td3bc_policy_noise: float = 0.2  # TD3 / TD3+BC code: std of the target policy smoothing noise
   td3bc_noise_clip: float = 0.5  # TD3 / TD3+BC code: clip of that noise
@@ -81,6 +86,9 @@ class ScheduleConfig:
   online_steps: int = 90_000     # interaction budget
   eval_episodes: int = 10
   updates_per_call: int = 10_000  # updates fused into one compiled call (a divisor of the above)
+  random_steps: int = 0          # REDQ's start_steps: env steps of uniform actions before the policy
+                                 # acts; no iteration trains until more online steps than this are
+                                 # stored (a multiple of t_online)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -102,10 +110,15 @@ class Config:
     return self.task.split("_", 1)[1]
 
 
-# Each method is a configuration of the same learner and loop (sections 5.2-5.3).
+# Each method is a configuration of one loop over an update rule (sections 5.2-5.3); BUILD.md
+# "Hyper-parameters" gives every value with its source.
 ALGOS = {
     "gcql": {},
-    "cql": dict(agent=dict(num_critics=2), replay=dict(online_prob=0.0)),
+    # CQL as its authors' D4RL MuJoCo code runs it (adaptive_q.algos.cql), offline buffer only.
+    "cql": dict(agent=dict(learner="cql", num_critics=2, hidden_dims=(256, 256, 256),
+                           backup_entropy=False, alpha_lr=1e-4, actor_after_critic_update=False,
+                           cql_policy_eval_start=40_000),
+                replay=dict(online_prob=0.0)),
     "redq": dict(replay=dict(online_prob=0.0, weight_offline=0.0)),
     "gcql_we": dict(agent=dict(num_critics=2)),
     "gcql_wo": dict(replay=dict(online_prob=0.0)),
@@ -122,12 +135,21 @@ ALGOS = {
     # Off2On fine-tunes at UTD 1 (1K updates per 1K env steps; its SAC lr 3e-4).
     "off2on": dict(agent=dict(learner="off2on", actor_lr=3e-4), replay=dict(online_prob=0.0),
                    schedule=dict(t_offline=1_000, updates_per_call=100)),
-    # Appendix F: official REDQ from scratch, N=10, M=2, lr 3e-4, UTD 20 (20K updates per
-    # t_online = 1K steps), with no dataset.
-    "redq_online": dict(agent=dict(num_critics=10, actor_lr=3e-4),
+    # Appendix F: official REDQ (redq/algos/redq_sac.py) from scratch with no dataset: N=10, M=2,
+    # lr 3e-4, UTD 20 (20K updates per t_online = 1K steps), policy delay 20, 5K uniform-action
+    # steps before updates start, log-std floor -20, actor on the pre-update critics; target
+    # entropy "mbpo" per env (ENV_PRESETS).
+    "redq_online": dict(agent=dict(num_critics=10, actor_lr=3e-4, log_std_min=-20.0,
+                                   actor_after_critic_update=False, policy_update_delay=20),
                         replay=dict(online_prob=0.0, weight_offline=0.0, use_dataset=False),
-                        schedule=dict(t_initial=0, t_offline=20_000)),
+                        schedule=dict(t_initial=0, t_offline=20_000, random_steps=5_000)),
 }
+
+# REDQ's target_entropy='mbpo' (redq/algos/core.py mbpo_target_entropy_dict).
+MBPO_TARGET_ENTROPY = {"hopper": -1.0, "walker2d": -3.0, "halfcheetah": -3.0}
+# Per-environment values of a method's preset.
+ENV_PRESETS = {"redq_online": {env: dict(agent=dict(target_entropy=value))
+                               for env, value in MBPO_TARGET_ENTROPY.items()}}
 
 PROFILES = {
     "paper": {},
@@ -138,6 +160,12 @@ PROFILES = {
         schedule=dict(t_initial=300, t_online=200, t_offline=200, online_steps=600,
                       eval_episodes=2, updates_per_call=100)),
 }
+# A profile's values for one method, over the method's preset: the quick profile keeps cql's
+# depth and BC warm start (40% of T_initial, as 40K of 100K), redq_online's UTD 20 over its
+# T_on = 200 and a warm-up of one iteration.
+PROFILE_PRESETS = {"quick": {
+    "cql": dict(agent=dict(hidden_dims=(64, 64, 64), cql_policy_eval_start=120)),
+    "redq_online": dict(schedule=dict(t_offline=4_000, random_steps=200))}}
 
 SECTIONS = {"agent": AgentConfig, "replay": ReplayConfig, "schedule": ScheduleConfig}
 
@@ -158,7 +186,9 @@ def make_config(task: str, algo: str = "gcql", profile: str = "paper", seed: int
       raise ValueError(f"unknown {name} {value!r}; choose one of: {', '.join(valid)}")
   sections = {k: cls() for k, cls in SECTIONS.items()}
   # A method's preset comes after the profile: its schedule (e.g. redq_online's UTD 20) wins.
-  for layer in (PROFILES[profile], ALGOS[algo], overrides or {}):
+  env = task.split("_", 1)[0]
+  for layer in (PROFILES[profile], ALGOS[algo], ENV_PRESETS.get(algo, {}).get(env, {}),
+                PROFILE_PRESETS.get(profile, {}).get(algo, {}), overrides or {}):
     for key, values in layer.items():
       if key not in sections:
         raise ValueError(f"unknown config section {key!r}; sections are {sorted(SECTIONS)}")
@@ -210,6 +240,12 @@ def validate(config: Config) -> None:
        f"cql_num_actions={a.cql_num_actions} must be >= 1 and cql_temperature="
        f"{a.cql_temperature} > 0"),
       (all(h >= 1 for h in a.hidden_dims), f"hidden_dims={list(a.hidden_dims)} must all be >= 1"),
+      (a.log_std_min < 2.0, f"log_std_min={a.log_std_min} must be below the log-std ceiling 2"),
+      (a.policy_update_delay >= 1, f"policy_update_delay={a.policy_update_delay} must be >= 1"),
+      (a.cql_policy_eval_start >= 0,
+       f"cql_policy_eval_start={a.cql_policy_eval_start} must be >= 0"),
+      (s.random_steps >= 0 and s.random_steps % s.t_online == 0,
+       f"random_steps={s.random_steps} must be a non-negative multiple of t_online={s.t_online}"),
   ]
   errors = [msg for ok, msg in checks if not ok]
   if errors:

@@ -4,6 +4,10 @@ Every state carries a leading seed axis S. One update (`Learner.step`) does, per
   critics  <- grad of ensemble Bellman loss + W * cql_alpha * CQL(H)        (eq. 3, 4)
   actor    <- grad of alpha log pi - mean_i Q_i                             (eq. 5)
   alpha    <- SAC's temperature loss;  target critics <- Polyak average.
+The actor step uses the critics after this update's critic step (Algorithm 1 lines 23-24) or,
+with `actor_after_critic_update=False`, the ones before it (REDQ's and CQL's code); with
+`policy_update_delay=k` the actor and temperature keep their new values on every k-th update
+only (REDQ), a mask over the computed step.
 
 Why the CQL term is computed the way it is: it costs ~5x the rest of the update, and each seed
 draws its own W. Under a plain `vmap` a per-seed `cond` becomes a `select` that computes the
@@ -81,7 +85,8 @@ class Learner:
 
   @property
   def actor(self) -> TanhGaussianActor:
-    return TanhGaussianActor(tuple(self.config.hidden_dims), self.act_dim, self.dtype)
+    return TanhGaussianActor(tuple(self.config.hidden_dims), self.act_dim, self.dtype,
+                             self.config.log_std_min)
 
   @property
   def critic(self) -> Critic:
@@ -182,8 +187,9 @@ class Learner:
     critic = optax.apply_updates(state.critic, updates)
 
     actor_grad_fn = jax.vmap(jax.value_and_grad(self._actor_loss, has_aux=True))
-    (actor_loss, log_prob), actor_grads = actor_grad_fn(state.actor, critic, state.log_alpha,
-                                                        batch["observations"], keys[2])
+    (actor_loss, log_prob), actor_grads = actor_grad_fn(
+        state.actor, critic if cfg.actor_after_critic_update else state.critic, state.log_alpha,
+        batch["observations"], keys[2])
     updates, actor_opt_state = jax.vmap(actor_opt.update)(actor_grads, state.actor_opt)
     actor = optax.apply_updates(state.actor, updates)
 
@@ -191,6 +197,12 @@ class Learner:
         state.log_alpha, log_prob, self.target_entropy)
     updates, alpha_opt_state = jax.vmap(alpha_opt.update)(alpha_grads, state.alpha_opt)
     log_alpha = optax.apply_updates(state.log_alpha, updates)
+    if cfg.policy_update_delay > 1:  # a per-step mask: REDQ moves them on every k-th update only
+      due = (state.steps[0] + 1) % cfg.policy_update_delay == 0
+      actor, actor_opt_state, log_alpha, alpha_opt_state = jax.tree.map(
+          lambda new, old: jnp.where(due, new, old),
+          (actor, actor_opt_state, log_alpha, alpha_opt_state),
+          (state.actor, state.actor_opt, state.log_alpha, state.alpha_opt))
 
     new_state = TrainState(
         actor=actor, critic=critic, target_critic=losses.polyak(state.target_critic, critic, cfg.tau),

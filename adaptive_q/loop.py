@@ -3,6 +3,8 @@
 The data path runs one way:
   dataset --> OORB (host, NumPy; one per seed) --mirror--> DeviceReplay
   per iteration: env.collect(actor) -> transitions -> OORB.add + DeviceReplay.add
+                 (uniform actions instead while env_steps < random_steps; an iteration trains
+                 only once more than random_steps online steps are stored: REDQ's warm-up)
                  train_chunk(state, DeviceReplay) : T_off updates in compiled scans, batches
                                                     sampled on the device
                  env.evaluate(actor) -> returns -> records
@@ -15,6 +17,7 @@ there re-runs iteration i's evaluation and then exactly what an uninterrupted ru
 """
 from __future__ import annotations
 
+import dataclasses
 import time
 from typing import Any, Callable, Optional
 
@@ -70,6 +73,20 @@ def make_train_chunk(learner: Learner, replay_config: ReplayConfig, num_updates:
   return jax.jit(layout.shard_chunk(chunk) if sharded else chunk, donate_argnums=0)
 
 
+@dataclasses.dataclass(frozen=True)
+class UniformPolicy:
+  """The Policy (adaptive_q.envs.base) of REDQ's start_steps warm-up: uniform actions in
+  [-1, 1]^act_dim whatever the params, as env.action_space.sample() on these envs' boxes."""
+  act_dim: int
+
+  def act_numpy(self, params, obs: np.ndarray, rng: np.random.Generator,
+                deterministic: bool) -> np.ndarray:
+    return rng.uniform(-1.0, 1.0, np.shape(obs)[:-1] + (self.act_dim,)).astype(np.float32)
+
+  def act_jax(self, params, obs, key, deterministic: bool):
+    return jax.random.uniform(key, obs.shape[:-1] + (self.act_dim,), minval=-1.0, maxval=1.0)
+
+
 def non_finite_leaves(tree) -> list[str]:
   """Key paths of the floating-point leaves of a host pytree that hold NaN/Inf."""
   leaves = jax.tree_util.tree_flatten_with_path(tree)[0]
@@ -119,8 +136,10 @@ class Trainer:
     return chunks
 
   def collect(self, actor_host):
+    warm_up = self.env_steps < self.config.schedule.random_steps
+    policy = UniformPolicy(self.env.spec.act_dim) if warm_up else self.learner.actor
     transitions, self.collectors, info = self.env.collect(
-        self.learner.actor, actor_host, self.collectors, self.config.schedule.t_online)
+        policy, actor_host, self.collectors, self.config.schedule.t_online)
     rows = transitions_to_rows(transitions)
     for s, replay in enumerate(self.host_replay):
       replay.add({k: v[s] for k, v in rows.items()})
@@ -148,7 +167,8 @@ class Trainer:
       if self.iteration < self.num_iterations:
         info = self.collect(host_state.actor)
         self.iteration += 1
-        self.pending = (self.train(self.config.schedule.t_offline), info)
+        s = self.config.schedule
+        self.pending = (self.train(s.t_offline if self.env_steps > s.random_steps else 0), info)
       returns = self.evaluate(host_state.actor, done["iteration"])  # overlaps with the training
       report(self._record(done, returns, time.time() - start))
       if done["iteration"] == self.num_iterations:

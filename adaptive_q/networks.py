@@ -84,10 +84,12 @@ def select_critics(params, indices):
 
 @dataclasses.dataclass(frozen=True)
 class TanhGaussianActor:
-  """pi(a|s) = tanh(N(mu(s), sigma(s))); deterministic action tanh(mu(s))."""
+  """pi(a|s) = tanh(N(mu(s), sigma(s))), log sigma clipped to [log_std_min, 2]; deterministic
+  action tanh(mu(s))."""
   hidden_dims: Sequence[int]
   act_dim: int
   dtype: Any = jnp.float32
+  log_std_min: float = LOG_STD_MIN
 
   @property
   def module(self) -> MLP:
@@ -99,7 +101,7 @@ class TanhGaussianActor:
   def _dist(self, params, obs):
     out = self.module.apply({"params": params}, obs)
     mean, log_std = jnp.split(out, 2, axis=-1)
-    return mean, jnp.clip(log_std, LOG_STD_MIN, LOG_STD_MAX)
+    return mean, jnp.clip(log_std, self.log_std_min, LOG_STD_MAX)
 
   def sample(self, params, obs, key):
     """(action, log_prob) with the tanh change of variables; obs [..., obs_dim]."""
@@ -145,5 +147,5 @@ class TanhGaussianActor:
     mean, log_std = np.split(x, 2, axis=-1)
     if deterministic:
       return np.tanh(mean)
-    std = np.exp(np.clip(log_std, LOG_STD_MIN, LOG_STD_MAX))
+    std = np.exp(np.clip(log_std, self.log_std_min, LOG_STD_MAX))
     return np.tanh(mean + std * rng.standard_normal(mean.shape).astype(np.float32))

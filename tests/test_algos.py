@@ -13,7 +13,7 @@ from adaptive_q.algos.td3bc import TD3BCLearner
 from adaptive_q.config import AgentConfig, make_config
 from adaptive_q.envs.base import EnvSpec
 from adaptive_q.learner import make_learner
-from adaptive_q.loop import Trainer, make_train_chunk
+from adaptive_q.loop import Trainer, UniformPolicy, make_train_chunk
 from adaptive_q.replay import DeviceReplay
 
 OBS, ACT, B = 4, 2, 8
@@ -308,7 +308,7 @@ def test_off2on_update_sets_priorities_of_sampled_and_new_rows(off2on):
 
 
 # ---- every learner in the loop --------------------------------------------------------------
-@pytest.mark.parametrize("algo", ["td3bc", "td3bc_gc", "awac", "off2on"])
+@pytest.mark.parametrize("algo", ["cql", "td3bc", "td3bc_gc", "awac", "off2on"])
 def test_learners_run_train_chunks(algo):
   """A pre-training chunk (no online rows) then one with online rows, through
   loop.make_train_chunk; metrics finite. (redq_online: the Trainer test below.)"""
@@ -349,13 +349,37 @@ class RandomWalkEnv:
     return -(policy.act_numpy(params, obs, np.random.default_rng(seed), True) ** 2).sum(-1)
 
 
-def test_trainer_runs_redq_online_from_an_empty_dataset():
+class PolicyLog(RandomWalkEnv):
+  """RandomWalkEnv that records the policy of each collection."""
+
+  def __init__(self):
+    self.policies = []
+
+  def collect(self, policy, params, rng, num_steps):
+    self.policies.append(policy)
+    return super().collect(policy, params, rng, num_steps)
+
+
+def test_trainer_runs_redq_online_from_an_empty_dataset_after_a_random_warm_up():
+  """REDQ's start_steps: uniform actions while fewer than random_steps = 16 env steps were taken,
+  and no training until more than 16 are stored (iterations 1 and 2 of T_on = 8)."""
   config = make_config("hopper_random", "redq_online", "quick", num_seeds=2, overrides=dict(
-      agent=TINY, schedule=dict(t_online=8, t_offline=4, online_steps=16, updates_per_call=2,
-                                eval_episodes=2)))
+      agent=TINY, schedule=dict(t_online=8, t_offline=4, online_steps=32, updates_per_call=2,
+                                eval_episodes=2, random_steps=16)))
   empty = {k: np.zeros((0,) + v.shape[1:], np.float32) for k, v in rows(0, 1).items()}
   empty = dict(empty, terminals=empty.pop("dones"))
-  records = []
-  Trainer(config, RandomWalkEnv(), empty, lambda r: r).run(records.append)
-  assert [r["updates"] for r in records] == [0, 4, 8] and records[-1]["env_steps"] == 16
-  assert np.isfinite(records[-1]["critic_loss"]).all()
+  records, env = [], PolicyLog()
+  trainer = Trainer(config, env, empty, lambda r: r)
+  trainer.run(records.append)
+  assert [r["updates"] for r in records] == [0, 0, 0, 4, 8] and records[-1]["env_steps"] == 32
+  assert "critic_loss" not in records[2] and np.isfinite(records[-1]["critic_loss"]).all()
+  assert env.policies == [UniformPolicy(ACT)] * 2 + [trainer.learner.actor] * 2
+
+
+def test_uniform_policy_is_uniform_on_the_action_box():
+  policy, obs = UniformPolicy(ACT), np.zeros((2, 20_000, OBS), np.float32)
+  for a in (policy.act_numpy(None, obs, np.random.default_rng(0), False),
+            np.asarray(policy.act_jax(None, obs, jax.random.PRNGKey(0), False))):
+    assert a.shape == (2, 20_000, ACT) and a.dtype == np.float32
+    assert a.min() >= -1 and a.max() <= 1
+    np.testing.assert_allclose([a.mean(), a.var()], [0.0, 1 / 3], atol=0.01)

@@ -3,8 +3,9 @@ online in Algorithm 1's loop with one buffer (preset `awac`: online_prob 0, so e
 from the offline buffer, the dataset plus all online rows, as AWAC and CORL keep one buffer).
 
 One update of S seeds does, per seed (following CORL's algorithms/finetune/awac.py):
-  critics <- grad of sum_i E[(Q_i(s, a) - y)^2]  (CORL: mse_loss(q1) + mse_loss(q2)),  y = r + gamma (1 - d) min_i Q'_i(s', a'),
-             a' ~ pi(.|s'): SAC's target without the entropy term
+  critics <- grad of sum_i E[(Q_i(s, a) - y)^2]  (CORL: mse_loss(q1) + mse_loss(q2)),
+             y = r + gamma (1 - d) min_i Q'_i(s', a'), a' ~ pi(.|s'): SAC's target without the
+             entropy term
   actor   <- grad of -E[w(s, a) log pi(a|s)],  w = min(exp(A / lambda), awac_exp_adv_max),
              A = min_i Q_i(s, a) - min_i Q_i(s, a_pi), a_pi ~ pi(.|s), all of w detached
   targets <- Polyak average.
@@ -14,7 +15,8 @@ Samples are clipped to [-1, 1]; the deterministic action is clip(mu(s), -1, 1).
 
 Deviations, all small: w is exp(A / lambda) clipped at 100 (CORL's exp_adv_max), not the AWAC
 code's softmax over the batch; networks use `hidden_dims` (CORL: 3 hidden layers of 256) and
-states are not normalized (CORL normalizes them). W of eq. 6 is ignored: AWAC has no penalty term for it to weight.
+states are not normalized (CORL normalizes them). W of eq. 6 is ignored: AWAC has no penalty term
+for it to weight.
 """
 from __future__ import annotations
 
