@@ -69,10 +69,15 @@ TINY = {"agent": dict(hidden_dims=(32, 32), batch_size=32),
 @pytest.mark.parametrize("algo", sorted(ALGOS))
 def test_every_algo_runs_end_to_end(algo, tiny_dataset, tmp_path):
   overrides = {k: dict(v) for k, v in TINY.items()}
+  iterations = 1
   if not make_config("hopper_random", algo).replay.use_dataset:
     overrides["schedule"]["t_initial"] = 0
+  if make_config("hopper_random", algo).schedule.random_steps:  # one warm-up, one trained iteration
+    iterations = 2
+    overrides["schedule"].update(random_steps=100, online_steps=200)
   config = make_config("hopper_random", algo, "quick", num_seeds=1, overrides=overrides)
   summary = runner.run(config, str(tmp_path / algo), env_backend="gymnasium",
                        dataset_path=tiny_dataset, progress=False)
-  assert summary["evaluations"] == 2 and summary["env_steps"] == 100
+  assert summary["evaluations"] == iterations + 1 and summary["env_steps"] == 100 * iterations
+  assert summary["updates"] == overrides["schedule"]["t_initial"] + 50  # one iteration trains
   assert np.isfinite(summary["final_normalized_score"]["mean"])
