@@ -1,20 +1,22 @@
 """Configuration: three small frozen dataclasses, one preset per method, two profiles.
 
 Names follow the paper (section 5.1, Algorithm 1). Where the paper leaves a value open, the
-default says where it comes from:
+default says where it comes from (BUILD.md "Hyper-parameters" has every method's full table):
   hidden_dims (256, 256)  REDQ's and SAC's critic/actor size (the paper "follows the baselines").
-  cql_alpha 10.0          the CQL(H) weight in the CQL authors' code units (min_q_weight; the Bellman
-                          term is plain squared error, losses.ensemble_bellman_loss): 10 is one of the
-                          two values their README gives for Gym MuJoCo (5 or 10, Lagrange off) and
-                          CORL's for all 15 D4RL MuJoCo configs; CQL(H) with importance sampling,
-                          10 random + 10 pi(s) + 10 pi(s') actions. The same weight for GCQL, CQL,
-                          the ablations and Off2On's pre-training (BUILD.md "Loss scale").
+  cql_alpha 10.0          the CQL(H) weight in the CQL authors' code units (min_q_weight: the
+                          Bellman term is plain squared error, losses.ensemble_bellman_loss); 10 is
+                          one of the two values their README gives for Gym MuJoCo (5 or 10,
+                          Lagrange off) and CORL's for all 15 D4RL MuJoCo configs. CQL(H) with
+                          importance sampling, 10 random + 10 pi(s) + 10 pi(s') actions. One weight
+                          for GCQL, CQL, the ablations and Off2On's pre-training.
   actor_lr 1e-4           original CQL's policy learning rate for MuJoCo; critics 3e-4 (REDQ/CQL).
-  init_temperature 1.0    SAC / REDQ (log alpha = 0); target entropy -|A| (SAC).
+  init_temperature 1.0    SAC / REDQ (log alpha = 0); target entropy -|A| (SAC, CQL).
   t_start 5000            T_s of Algorithm 1: the online buffer is sampled only once it holds more
                           than this; 5K is the warm-up size REDQ and RLPD use before learning from
                           fresh data ("many updates on very little data cause bias accumulation").
   backup_entropy True     the SAC entropy term in the Bellman target (REDQ; the brief's eq. 4).
+  log_std_min -5          the CQL code's policy (rlkit policies.py LOG_SIG_MIN); REDQ uses -20.
+  actor_after_critic_update True   Algorithm 1 updates Q (line 23), then pi (line 24).
 """
 from __future__ import annotations
 
@@ -45,7 +47,7 @@ class AgentConfig:
   actor_after_critic_update: bool = True  # actor step on this update's new critics (Algorithm 1
                                           # lines 23-24); False: on the ones before (REDQ, CQL)
   policy_update_delay: int = 1   # actor and temperature move on every k-th update only (REDQ: 20)
-  cql_alpha: float = 10.0        # eq. 3's alpha in CQL-code units (min_q_weight; Bellman term w/o 1/2)
+  cql_alpha: float = 10.0        # eq. 3's alpha in CQL-code units (min_q_weight; no 1/2)
   cql_num_actions: int = 10      # per source: random, pi(s), pi(s')
   cql_temperature: float = 1.0
   batch_size: int = 256
@@ -130,7 +132,8 @@ ALGOS = {
                   replay=dict(online_prob=0.0)),
     "td3bc_gc": dict(agent=dict(learner="td3bc", num_critics=2, actor_lr=3e-4),
                      replay=dict(online_prob=0.1)),
-    "awac": dict(agent=dict(learner="awac", num_critics=2, actor_lr=3e-4),
+    "awac": dict(agent=dict(learner="awac", num_critics=2, actor_lr=3e-4,
+                            hidden_dims=(256, 256, 256)),  # CORL finetune/awac.py: 3 x 256
                  replay=dict(online_prob=0.0)),
     # Off2On fine-tunes at UTD 1 (1K updates per 1K env steps; its SAC lr 3e-4).
     "off2on": dict(agent=dict(learner="off2on", actor_lr=3e-4), replay=dict(online_prob=0.0),
@@ -160,11 +163,12 @@ PROFILES = {
         schedule=dict(t_initial=300, t_online=200, t_offline=200, online_steps=600,
                       eval_episodes=2, updates_per_call=100)),
 }
-# A profile's values for one method, over the method's preset: the quick profile keeps cql's
-# depth and BC warm start (40% of T_initial, as 40K of 100K), redq_online's UTD 20 over its
-# T_on = 200 and a warm-up of one iteration.
+# A profile's values for one method, over the method's preset: the quick profile keeps cql's and
+# awac's depth, cql's BC warm start (40% of T_initial, as 40K of 100K), redq_online's UTD 20 over
+# its T_on = 200 and a warm-up of one iteration.
 PROFILE_PRESETS = {"quick": {
     "cql": dict(agent=dict(hidden_dims=(64, 64, 64), cql_policy_eval_start=120)),
+    "awac": dict(agent=dict(hidden_dims=(64, 64, 64))),
     "redq_online": dict(schedule=dict(t_offline=4_000, random_steps=200))}}
 
 SECTIONS = {"agent": AgentConfig, "replay": ReplayConfig, "schedule": ScheduleConfig}

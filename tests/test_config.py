@@ -59,11 +59,15 @@ def test_one_cql_weight_in_cql_code_units():
 
 
 def test_cql_preset_is_the_cql_code_setting():
-  a, r = make_config("walker2d_medium", "cql").agent, make_config("walker2d_medium", "cql").replay
-  assert (a.learner, a.num_critics, tuple(a.hidden_dims), a.backup_entropy) == ("cql", 2, (256,) * 3, False)
+  c = make_config("walker2d_medium", "cql")
+  a, r = c.agent, c.replay
+  assert (a.learner, a.num_critics, tuple(a.hidden_dims), a.backup_entropy) == (
+      "cql", 2, (256,) * 3, False)
   assert (a.actor_lr, a.critic_lr, a.alpha_lr, a.tau, a.discount) == (1e-4, 3e-4, 1e-4, 5e-3, 0.99)
-  assert (a.cql_num_actions, a.cql_temperature, a.cql_policy_eval_start, a.log_std_min) == (10, 1.0, 40_000, -5.0)
-  assert (a.actor_after_critic_update, a.target_entropy, r.online_prob, r.weight_offline) == (False, None, 0.0, 1.0)
+  assert (a.cql_num_actions, a.cql_temperature, a.cql_policy_eval_start, a.log_std_min) == (
+      10, 1.0, 40_000, -5.0)
+  assert (a.actor_after_critic_update, a.target_entropy, r.online_prob, r.weight_offline) == (
+      False, None, 0.0, 1.0)
 
 
 @pytest.mark.parametrize("task,entropy", [("hopper_random", -1.0), ("walker2d_expert", -3.0),

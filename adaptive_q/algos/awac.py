@@ -14,8 +14,8 @@ log std clipped to [-20, 2] and no tanh, so log pi of a dataset action needs no 
 Samples are clipped to [-1, 1]; the deterministic action is clip(mu(s), -1, 1).
 
 Deviations, all small: w is exp(A / lambda) clipped at 100 (CORL's exp_adv_max), not the AWAC
-code's softmax over the batch; networks use `hidden_dims` (CORL: 3 hidden layers of 256) and
-states are not normalized (CORL normalizes them). W of eq. 6 is ignored: AWAC has no penalty term
+code's softmax over the batch; states are not normalized (CORL normalizes them; no other method
+here does). Networks: `hidden_dims`, 3 x 256 in the preset as CORL's. W of eq. 6 is ignored: AWAC has no penalty term
 for it to weight.
 """
 from __future__ import annotations
