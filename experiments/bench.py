@@ -21,7 +21,7 @@ import numpy as np
 from absl import app, flags
 
 from adaptive_q.config import make_config
-from adaptive_q.learner import Learner, default_capacities, make_update_fn
+from adaptive_q.learner import Learner, default_capacities, make_learner, make_update_fn
 from adaptive_q.loop import make_train_chunk
 from adaptive_q.replay import DeviceReplay, OnlineOfflineReplay
 
@@ -73,7 +73,9 @@ def _block(tree):
 
 def time_fused(config, num_seeds, rows, capacities=None):
   spec_obs, spec_act = rows["observations"].shape[1], rows["actions"].shape[1]
-  learner = Learner(config.agent, spec_obs, spec_act, num_seeds, capacities)
+  learner = (Learner(config.agent, spec_obs, spec_act, num_seeds, capacities)
+             if config.agent.learner == "gcql" else make_learner(config.agent, spec_obs, spec_act,
+                                                                 num_seeds))
   replay = DeviceReplay.create(rows, num_seeds, 20_000)
   online = {k: np.stack([v[:20_000]] * num_seeds) for k, v in rows.items()}
   replay = replay.add(online)  # 20K online rows per seed: p is live (> T_s)
@@ -96,7 +98,7 @@ def time_fused(config, num_seeds, rows, capacities=None):
   sec = float(np.median(times))
   cql_fraction = float(np.mean(m["conservative_weight"]))  # W is 0 or 1 in every preset
   model = model_flops(config.agent, spec_obs, spec_act, cql_fraction)
-  return {"num_seeds": num_seeds, "capacities": list(learner.capacities),
+  return {"num_seeds": num_seeds, "capacities": list(getattr(learner, "capacities", ())),
           "model_flops_per_update": model, "cql_fraction": cql_fraction,
           "model_flops_per_s": model * num_seeds * FLAGS.updates / sec,
           "updates_per_s_total": num_seeds * FLAGS.updates / sec,

@@ -138,7 +138,7 @@ def profile_case(case: str, rows) -> dict:
   cfg = make_config("hopper_random", algo, FLAGS.profile, overrides={"agent": {"compute_dtype": FLAGS.dtype}})
   caps = {"default": None, "base": None, "always": (num,), "plain": (0, num)}[variant]
   if cfg.agent.learner != "gcql":
-    raise ValueError(f"{algo}: profile_step covers the GCQL learner family (gcql, cql, redq, gcql_*)")
+    raise ValueError(f"{algo}: profile_step covers the GCQL learner family (gcql, redq, gcql_*, redq_online)")
   learner_cls, replay_cls, chunk_fn = Learner, DeviceReplay, make_train_chunk
   if variant == "base":
     learner_cls, replay_cls, chunk_fn, cfg = _baseline(algo)
