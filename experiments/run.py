@@ -1,7 +1,7 @@
 r"""Runs one method on one task for --num_seeds seeds: `python -m experiments.run --config=hopper_random`.
 
 Every field of the agent, replay and schedule configs is also a flag (e.g. --online_prob=0.3,
---t_initial=200000, --cql_alpha=10), so absl sweeps work; unset flags keep the preset of
+--t_initial=200000, --cql_alpha=5), so absl sweeps work; unset flags keep the preset of
 --algo and --profile. See adaptive_q/config.py for what each one means and where defaults come
 from.
 """
