@@ -38,6 +38,17 @@ class RunInterrupted(RuntimeError):
     self.exit_code = 128 + signum
 
 
+class RunPaused(RunInterrupted):
+  """The run's wall-clock limit (`deadline`, --max_minutes) would pass during the next
+  iteration: it stopped at an iteration boundary, after a checkpoint. Exit status 75."""
+
+  EXIT_CODE = 75  # EX_TEMPFAIL: unfinished, rerun the same command to continue
+
+  def __init__(self, message: str):
+    RuntimeError.__init__(self, message)
+    self.exit_code = self.EXIT_CODE
+
+
 # What the command line reports as a one-line error (others keep their traceback).
 RUN_ERRORS = (data.DatasetError, ResultsExist, WorkdirError, CheckpointError, TrainingDiverged,
               RunInterrupted)
@@ -133,7 +144,8 @@ def _git_commit() -> str:
 def run(config: config_lib.Config, workdir: str, profile: str = "paper", env_backend: str = "auto",
         dataset_path: Optional[str] = None, dataset_mode: str = "d4rl", precision: str = "default",
         overwrite: bool = False, progress: bool = True, resume: bool = True,
-        checkpoint_every: int = 1, num_devices: Optional[int] = None) -> dict:
+        checkpoint_every: int = 1, num_devices: Optional[int] = None,
+        deadline: Optional[float] = None) -> dict:
   """Runs Algorithm 1 for `config` and writes config.json, metrics.jsonl, checkpoints/ and
   summary.json. A workdir with checkpoints of an unfinished run is resumed (`resume`, refused
   when the configuration or dataset differ); `overwrite` starts over, replacing everything.
@@ -141,7 +153,10 @@ def run(config: config_lib.Config, workdir: str, profile: str = "paper", env_bac
   The seeds are sharded over `num_devices` devices (None: all of them, on every process; see
   adaptive_q/sharding.py). A seed's random draws do not depend on it (its floats only up to
   rounding, tests/test_sharding.py), so a run may resume on another device count. With several processes (jax.distributed), process p writes the run of its seeds
-  to <workdir>/process_<p>."""
+  to <workdir>/process_<p>.
+
+  `deadline` (a time.time() value): stop with a checkpoint and RunPaused at the first iteration
+  boundary from which the next iteration (timed like the last one) would end after it."""
   check_run_args(config, env_backend, dataset_mode, precision, checkpoint_every)
   sharding.initialize_distributed()
   layout = sharding.make_layout(config.num_seeds, num_devices)
@@ -186,15 +201,18 @@ def run(config: config_lib.Config, workdir: str, profile: str = "paper", env_bac
       written = list(ckpt.meta["records"])
     records.start_metrics(written)
     with stop_on_signals() as received:
-      _drive(trainer, records, checkpoints, written, ckpt, checkpoint_every, received, progress)
+      _drive(trainer, records, checkpoints, written, ckpt, checkpoint_every, received, progress,
+             deadline)
     summary = summarize(records.read_metrics())
     records.write_summary(summary)
   return summary
 
 
 def _drive(trainer: Trainer, records: RunRecords, checkpoints: Checkpointer, written: list,
-           ckpt, checkpoint_every: int, received: list, progress: bool) -> None:
-  """trainer.run with its records, checkpoints, the stop signal and a progress bar."""
+           ckpt, checkpoint_every: int, received: list, progress: bool,
+           deadline: Optional[float] = None) -> None:
+  """trainer.run with its records, checkpoints, the stop signal, the deadline and a progress
+  bar."""
   config = trainer.config
   bar = None
   if progress:
@@ -209,9 +227,16 @@ def _drive(trainer: Trainer, records: RunRecords, checkpoints: Checkpointer, wri
       bar.update(1)
       bar.set_postfix(score=f"{np.mean(record['normalized_score']):.1f}", steps=record["env_steps"])
 
+  last = [time.time(), trainer.updates]  # the previous boundary: when, and updates by then
+
   def boundary(trainer, host_state, elapsed):
     i = trainer.iteration
-    due = i % checkpoint_every == 0 or i == trainer.num_iterations or received
+    now, updates = time.time(), trainer.updates
+    per_update = (now - last[0]) / max(updates - last[1], 1) if updates > last[1] else 0.0
+    last[:] = now, updates
+    next_s = per_update * trainer.config.schedule.t_offline
+    out_of_time = deadline is not None and i < trainer.num_iterations and now + next_s > deadline
+    due = i % checkpoint_every == 0 or i == trainer.num_iterations or received or out_of_time
     if due and (ckpt is None or i != ckpt.iteration):
       arrays, meta = trainer.snapshot(host_state)
       checkpoints.save(i, arrays, {**meta, "records": written, "wall_time": elapsed})
@@ -220,6 +245,10 @@ def _drive(trainer: Trainer, records: RunRecords, checkpoints: Checkpointer, wri
       raise RunInterrupted(f"stopped by {name} after the record of iteration {i - 1}; "
                            f"{checkpoints.path(i)} holds iteration {i}; rerun the same command "
                            "to resume", received[0])
+    if out_of_time:
+      raise RunPaused(f"the time limit would pass during iteration {i + 1} of "
+                      f"{trainer.num_iterations}; {checkpoints.path(i)} holds iteration {i}; "
+                      "rerun the same command to resume")
 
   start = time.time() - (ckpt.meta["wall_time"] if ckpt is not None else 0.0)
   try:

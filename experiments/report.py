@@ -1,16 +1,20 @@
 r"""Turns run directories into learning curves and a table next to the paper's Table 1.
 
   python -m experiments.report --runs=DIR[,DIR...] --out=experiments/results/NAME
+  python -m experiments.report --campaign=experiments/results/table1_random   [--out=...]
 
 Each DIR is an `experiments.run` workdir (config.json + metrics.jsonl, all seeds of one run).
 Writes NAME/report.md (max-over-training and final normalized score, mean +- std over seeds, with
 the paper's Table 1 value beside ours) and, when matplotlib is installed, NAME/curves.png (one
 panel per task: mean and a one-std band over seeds against online steps, like the paper's
 Figure 4).
+With --campaign, the runs are the finished run directories of an experiments.campaign folder,
+the seeds of one task and method merged into one row and one curve (output: that folder).
 """
 from __future__ import annotations
 
 import collections
+import glob
 import json
 import os
 
@@ -19,7 +23,8 @@ from absl import app, flags
 
 FLAGS = flags.FLAGS
 flags.DEFINE_list("runs", None, "Run directories.")
-flags.DEFINE_string("out", None, "Output directory.")
+flags.DEFINE_string("out", None, "Output directory (default with --campaign: its folder).")
+flags.DEFINE_string("campaign", None, "A campaign folder (<results_root>/<name>) instead of --runs.")
 
 # The paper's Table 1 (max normalized score over training, mean +- std over 5 seeds, D4RL v0
 # datasets), for the methods we run under the same protocol.
@@ -51,6 +56,28 @@ def load_run(path: str) -> dict:
   return {"task": config["task"], "algo": config["algo"], "path": path,
           "steps": np.array([r["env_steps"] for r in records]),
           "scores": np.array([r["normalized_score"] for r in records])}
+
+
+def merge_runs(runs: list[dict]) -> list[dict]:
+  """One entry per (task, algo): the seeds of its runs side by side (their steps must agree)."""
+  groups = collections.defaultdict(list)
+  for r in runs:
+    groups[(r["task"], r["algo"])].append(r)
+  out = []
+  for (task, algo), group in groups.items():
+    for r in group[1:]:
+      if not np.array_equal(r["steps"], group[0]["steps"]):
+        raise ValueError(f"{r['path']} and {group[0]['path']} evaluate at different online steps")
+    out.append({"task": task, "algo": algo, "path": ", ".join(r["path"] for r in group),
+                "steps": group[0]["steps"], "scores": np.hstack([r["scores"] for r in group])})
+  return out
+
+
+def campaign_runs(root: str) -> tuple[list[dict], list[str]]:
+  """(merged finished runs of a campaign folder, its unfinished run directories)."""
+  dirs = sorted(os.path.dirname(p) for p in glob.glob(os.path.join(root, "*", "*", "*", "config.json")))
+  finished = [d for d in dirs if os.path.isfile(os.path.join(d, "summary.json"))]
+  return merge_runs([load_run(d) for d in finished]), [d for d in dirs if d not in finished]
 
 
 def table(runs: list[dict]) -> str:
@@ -89,16 +116,26 @@ def plot(runs: list[dict], path: str) -> bool:
 
 def main(argv):
   del argv
-  runs = [load_run(p) for p in FLAGS.runs]
-  os.makedirs(FLAGS.out, exist_ok=True)
+  if bool(FLAGS.runs) == bool(FLAGS.campaign):
+    raise app.UsageError("give --runs=DIR[,DIR...] or --campaign=DIR")
+  out, unfinished = FLAGS.out or FLAGS.campaign, []
+  if FLAGS.campaign:
+    runs, unfinished = campaign_runs(FLAGS.campaign)
+  else:
+    runs = [load_run(p) for p in FLAGS.runs]
+  if not out or not runs:
+    raise app.UsageError("--out is required with --runs" if not out else
+                         f"{FLAGS.campaign} holds no finished run yet")
+  os.makedirs(out, exist_ok=True)
   text = "# Results\n\n" + table(runs) + "\nRuns: " + ", ".join(r["path"] for r in runs) + "\n"
-  if plot(runs, os.path.join(FLAGS.out, "curves.png")):
+  if unfinished:
+    text += "\nNot finished (left out): " + ", ".join(unfinished) + "\n"
+  if plot(runs, os.path.join(out, "curves.png")):
     text += "\n![learning curves](curves.png)\n"
-  with open(os.path.join(FLAGS.out, "report.md"), "w") as f:
+  with open(os.path.join(out, "report.md"), "w") as f:
     f.write(text)
   print(text)
 
 
 if __name__ == "__main__":
-  flags.mark_flags_as_required(["runs", "out"])
   app.run(main)

@@ -17,6 +17,7 @@ from absl import app, flags
 
 from adaptive_q import config as config_lib
 
+_START = time.time()  # --max_minutes counts from here
 FLAGS = flags.FLAGS
 flags.DEFINE_enum("config", None, config_lib.TASKS, "Task: <env>_<dataset>.")
 flags.DEFINE_enum("algo", "gcql", tuple(config_lib.ALGOS), "Method (a preset of the same learner).")
@@ -40,6 +41,9 @@ flags.DEFINE_enum("dataset_mode", "d4rl", ("d4rl", "exact"),
 flags.DEFINE_enum("precision", "default", ("default", "tensorfloat32", "highest"),
                   "jax_default_matmul_precision for float32 matmuls.")
 flags.DEFINE_bool("progress", True, "Progress bar on stderr.")
+flags.DEFINE_float("max_minutes", None, "Wall-clock limit of this process: stop at the last "
+                   "iteration boundary before it with a checkpoint, exit status 75 (RunPaused); "
+                   "rerun the same command to resume.", lower_bound=0)
 
 _SECTION_FLAGS = {}
 
@@ -86,6 +90,7 @@ def build_config() -> config_lib.Config:
 
 def main(argv):
   del argv
+  deadline = None if FLAGS.max_minutes is None else _START + 60 * FLAGS.max_minutes
   from adaptive_q import sharding
   sharding.initialize_distributed()  # before anything touches a JAX backend
   try:
@@ -106,7 +111,8 @@ def main(argv):
                          dataset_path=FLAGS.dataset_path, dataset_mode=FLAGS.dataset_mode,
                          precision=FLAGS.precision, overwrite=FLAGS.overwrite,
                          progress=FLAGS.progress, resume=FLAGS.resume,
-                         checkpoint_every=FLAGS.checkpoint_every, num_devices=FLAGS.num_devices)
+                         checkpoint_every=FLAGS.checkpoint_every, num_devices=FLAGS.num_devices,
+                         deadline=deadline)
   except runner.RUN_ERRORS as e:
     print(f"{type(e).__name__}: {e}", file=sys.stderr)
     sys.exit(getattr(e, "exit_code", 1))

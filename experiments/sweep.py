@@ -37,7 +37,7 @@ flags.DEFINE_multi_string("sweep", [], "NAME=V1,V2,...: a flag of experiments.ru
                           "repeat for a cartesian product.")
 flags.DEFINE_integer("seeds", None, "Seeds per point (same as --num_seeds).", lower_bound=1)
 
-_NOT_SWEPT = ("sweep", "seeds", "workdir", "overwrite", "resume", "progress")
+_NOT_SWEPT = ("sweep", "seeds", "workdir", "overwrite", "resume", "progress", "max_minutes")
 
 
 def parse_sweeps(specs: list[str]) -> list[tuple[str, list[str]]]:
@@ -124,10 +124,11 @@ def main(argv):
             dataset_path=FLAGS.dataset_path, dataset_mode=FLAGS.dataset_mode,
             precision=FLAGS.precision, overwrite=FLAGS.overwrite, progress=FLAGS.progress,
             resume=FLAGS.resume, checkpoint_every=FLAGS.checkpoint_every,
-            num_devices=FLAGS.num_devices)
+            num_devices=FLAGS.num_devices, deadline=None if FLAGS.max_minutes is None
+            else run_cli._START + 60 * FLAGS.max_minutes)
         entry["status"] = "finished"
       except runner.RunInterrupted as e:
-        print(f"RunInterrupted: {e}; rerun the same sweep to continue", file=sys.stderr)
+        print(f"{type(e).__name__}: {e}; rerun the same sweep to continue", file=sys.stderr)
         sys.exit(e.exit_code)
       except runner.RUN_ERRORS as e:
         print(f"{type(e).__name__}: {e}", file=sys.stderr)

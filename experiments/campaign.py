@@ -1,0 +1,561 @@
+r"""Lease-sized campaigns: a grid of experiments.run jobs, each sized to finish inside one GPU lease.
+
+  python -m experiments.campaign plan    --campaign=table1_random --budget_min=20
+  python -m experiments.campaign run     --campaign=table1_random --budget_min=20 [--minutes=20]
+  python -m experiments.campaign status  --campaign=table1_random
+  python -m experiments.campaign submit  --campaign=table1_random --executor=slurm
+  python -m experiments.campaign pack    --campaign=table1_random --out=$OUT/table1_random.tgz
+  python -m experiments.campaign collect --archive=DIR/table1_random.tgz
+
+A campaign is experiments/campaigns/<name>.py (or a path to such a file): get_config() returns
+{tasks, algos, seeds, profile, overrides}; overrides are experiments.run flags for every job.
+Cell (task, algo, seed) lives in <results_root>/<name>/<task>/<algo>/s<first>[-<last>]/, the
+standard run directory of the job that packs seeds first..last (`--seed=first --num_seeds=n`;
+cell seed first+k is learner k of that run). The plan is recomputed from the grid and the run
+directories found, so finished cells are never planned again and an unfinished run directory
+is resumed by the same command. Time estimates: startup_s + updates x (seconds per update of an
+S-seed program, from the bench table) / efficiency, plus dataset_s when the job's dataset is
+not on the machine (its first job builds it).
+"""
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+import json
+import math
+import os
+import shlex
+import signal
+import subprocess
+import sys
+import time
+from typing import Optional
+
+from absl import app, flags
+
+from adaptive_q import config as config_lib
+
+FLAGS = flags.FLAGS
+flags.DEFINE_string("campaign", None, "A name in experiments/campaigns/ or a path to a .py file.")
+flags.DEFINE_string("results_root", "experiments/results", "Campaign folders go here.")
+flags.DEFINE_float("budget_min", 20.0, "GPU-minutes one job may take (a lease's usable time).")
+flags.DEFINE_float("minutes", None, "run: stop before a job that would not fit this many minutes "
+                   "(default --budget_min).")
+flags.DEFINE_string("bench", "experiments/results/bench_updates_h200_2026-12-13.json",
+                    "Throughput table (experiments.bench output); '' for none.")
+flags.DEFINE_multi_string("updates_per_s", [], "ALGO:S=RATE: updates/s of all S seeds together, "
+                          "overriding the table (repeatable).")
+flags.DEFINE_float("efficiency", 0.75, "Run throughput / bench throughput (0.77 measured: the "
+                   "short protocol's 455 vs 593 steps/s; env steps and evaluation).")
+flags.DEFINE_float("startup_s", 90.0, "Seconds per process before training: imports, dataset "
+                   "load, compilation (about 65 measured for the short protocol).")
+flags.DEFINE_float("dataset_s", 150.0, "Seconds to build a missing 1M-row dataset (README).")
+flags.DEFINE_enum("executor", "local", ("local", "slurm"), "submit: submitit executor.")
+flags.DEFINE_string("slurm_partition", None, "submit --executor=slurm: the partition.")
+flags.DEFINE_string("out", None, "pack: the archive to write.")
+flags.DEFINE_string("logs", None, "pack: a folder of job logs to include (device.sh's /tmp/aq).")
+flags.DEFINE_float("max_checkpoint_mib", 8.0, "pack: include an unfinished run's newest "
+                   "checkpoint only when it is at most this big.")
+flags.DEFINE_string("archive", None, "collect: an archive written by pack.")
+
+CAMPAIGN_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "campaigns")
+PAUSED = 75  # exit status: stopped with jobs left (experiments.run --max_minutes uses it too)
+FALLBACK_UPDATES_PER_S = 500.0  # all seeds together, when the table knows nothing at all
+RUN_FLAGS = ("env_backend", "dataset_mode", "precision", "checkpoint_every")  # besides config fields
+_FIELDS = {f.name: s for s, cls in config_lib.SECTIONS.items() for f in dataclasses.fields(cls)}
+
+
+class CampaignError(ValueError):
+  """A campaign that cannot be planned or run; the message names the fix."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Campaign:
+  name: str
+  tasks: tuple
+  algos: tuple
+  seeds: tuple
+  profile: str
+  overrides: dict
+
+  def config(self, task: str, algo: str, seed: int = 0, num_seeds: int = 1):
+    sections = {}
+    for name, value in self.overrides.items():
+      if name in _FIELDS:
+        sections.setdefault(_FIELDS[name], {})[name] = tuple(value) if isinstance(value, list) else value
+    return config_lib.make_config(task, algo, self.profile, seed, num_seeds, sections)
+
+
+def load_campaign(spec: str) -> Campaign:
+  """The campaign named `spec` (or in file `spec`), checked: every (task, algo) builds a config."""
+  path = spec if spec.endswith(".py") else os.path.join(CAMPAIGN_DIR, f"{spec}.py")
+  if not os.path.isfile(path):
+    known = sorted(f[:-3] for f in os.listdir(CAMPAIGN_DIR) if f.endswith(".py"))
+    raise CampaignError(f"no campaign {spec!r} ({path} does not exist); known: {', '.join(known)}")
+  module_spec = importlib.util.spec_from_file_location(f"_campaign_{os.getpid()}", path)
+  module = importlib.util.module_from_spec(module_spec)
+  module_spec.loader.exec_module(module)
+  raw = dict(module.get_config())
+  unknown = set(raw) - {"tasks", "algos", "seeds", "profile", "overrides"}
+  if unknown:
+    raise CampaignError(f"{path}: unknown keys {sorted(unknown)}; use tasks, algos, seeds, "
+                        "profile, overrides")
+  seeds = raw.get("seeds", 1)
+  seeds = tuple(range(seeds)) if isinstance(seeds, int) else tuple(seeds)
+  c = Campaign(os.path.basename(path)[:-3], tuple(raw.get("tasks", ())), tuple(raw.get("algos", ())),
+               seeds, raw.get("profile", "paper"), dict(raw.get("overrides", {})))
+  checks = [(c.tasks, f"tasks: give at least one of {', '.join(config_lib.TASKS)}"),
+            (c.algos, f"algos: give at least one of {', '.join(config_lib.ALGOS)}"),
+            (c.seeds and all(isinstance(s, int) and s >= 0 for s in c.seeds)
+             and len(set(c.seeds)) == len(c.seeds), f"seeds={seeds!r} must be a count >= 1 or "
+             "distinct integers >= 0")]
+  for name in c.overrides:
+    checks.append((name in _FIELDS or name in RUN_FLAGS, f"overrides: {name!r} is not a config "
+                   f"field nor one of {', '.join(RUN_FLAGS)}"))
+  for ok, msg in checks:
+    if not ok:
+      raise CampaignError(f"{path}: {msg}")
+  for task in c.tasks:
+    for algo in c.algos:
+      try:
+        c.config(task, algo)
+      except ValueError as e:
+        raise CampaignError(f"{path}: {task} x {algo}: {e}") from None
+  return c
+
+
+class TimeModel:
+  """How long a job takes: startup plus updates at the measured speed of an S-seed program
+  ((algo, dtype, S) points of a bench table), plus building a missing dataset."""
+
+  def __init__(self, points: dict, efficiency: float, startup_s: float, dataset_s: float):
+    self.points = points  # {(algo, dtype): {S: updates/s of all S seeds}}
+    self.efficiency, self.startup_s, self.dataset_s = efficiency, startup_s, dataset_s
+
+  @classmethod
+  def from_flags(cls, path: str, overrides: list[str], efficiency: float, startup_s: float,
+                 dataset_s: float):
+    points = {}
+    if path:
+      with open(path) as f:
+        bench = json.load(f)
+      for run in bench["runs"]:
+        for r in run["fused"]:
+          key = (r["algo"], r["compute_dtype"])
+          rate = min(r["updates_per_s_total"], points.get(key, {}).get(r["num_seeds"], math.inf))
+          points.setdefault(key, {})[r["num_seeds"]] = rate
+    for spec in overrides:
+      try:
+        head, rate = spec.split("=")
+        algo, s = head.split(":")
+        points.setdefault((algo, "float32"), {})[int(s)] = float(rate)
+      except ValueError:
+        raise CampaignError(f"--updates_per_s={spec!r} must look like ALGO:S=RATE, e.g. gcql:5=2967")
+    if not 0 < efficiency <= 1 or min(startup_s, dataset_s) < 0:
+      raise CampaignError(f"--efficiency={efficiency} must be in (0, 1], --startup_s={startup_s} "
+                          f"and --dataset_s={dataset_s} >= 0")
+    return cls(points, efficiency, startup_s, dataset_s)
+
+  def step_s(self, algo: str, dtype: str, seeds: int) -> tuple[float, str]:
+    """(seconds per update of all `seeds` seeds, where the number came from)."""
+    for key, source in (((algo, dtype), "table"), ((algo, "float32"), "table (float32)")):
+      if key in self.points:
+        return _interpolate(self.points[key], seeds), source
+    if self.points:  # an unmeasured method: twice the slowest measured one
+      return 2 * max(_interpolate(p, seeds) for p in self.points.values()), "fallback"
+    return seeds / FALLBACK_UPDATES_PER_S, "fallback"
+
+  def seconds(self, algo: str, dtype: str, seeds: int, updates: int) -> float:
+    return self.startup_s + updates * self.step_s(algo, dtype, seeds)[0] / self.efficiency
+
+
+def _interpolate(rates: dict, s: int) -> float:
+  """Seconds per step at `s` seeds, linear in s between measured points (and beyond the last
+  two; one point scales linearly from 0); below the first point, the first point's."""
+  xs = sorted(rates)
+  ts = [x / rates[x] for x in xs]
+  if s <= xs[0]:
+    return ts[0] if len(xs) > 1 or s == xs[0] else ts[0] * s / xs[0]
+  if len(xs) == 1:
+    return ts[0] * s / xs[0]
+  i = next((k for k in range(1, len(xs)) if s <= xs[k]), len(xs) - 1)
+  return ts[i - 1] + (ts[i] - ts[i - 1]) * (s - xs[i - 1]) / (xs[i] - xs[i - 1])
+
+
+@dataclasses.dataclass
+class RunDir:
+  """One run directory of the campaign and how far it got."""
+  path: str
+  task: str
+  algo: str
+  seeds: tuple
+  done: bool
+  evaluations: int
+  total_evaluations: int
+  updates_done: int
+
+
+def campaign_dir(campaign: Campaign, root: str) -> str:
+  return os.path.join(root, campaign.name)
+
+
+def run_name(seed: int, num_seeds: int) -> str:
+  return f"s{seed}" if num_seeds == 1 else f"s{seed}-{seed + num_seeds - 1}"
+
+
+def scan(campaign: Campaign, root: str) -> list[RunDir]:
+  """Run directories (those with a config.json) of the campaign's (task, algo) pairs."""
+  out = []
+  for task in campaign.tasks:
+    for algo in campaign.algos:
+      base = os.path.join(campaign_dir(campaign, root), task, algo)
+      for name in sorted(os.listdir(base)) if os.path.isdir(base) else ():
+        path = os.path.join(base, name)
+        if not os.path.isfile(os.path.join(path, "config.json")):
+          continue
+        with open(os.path.join(path, "config.json")) as f:
+          config = json.load(f)["config"]
+        records = _records(os.path.join(path, "metrics.jsonl"))
+        s = config["schedule"]
+        out.append(RunDir(path, task, algo,
+                          tuple(range(config["seed"], config["seed"] + config["num_seeds"])),
+                          os.path.isfile(os.path.join(path, "summary.json")), len(records),
+                          s["online_steps"] // s["t_online"] + 1,
+                          records[-1]["updates"] if records else 0))
+  return out
+
+
+def _records(path: str) -> list[dict]:
+  """metrics.jsonl's records (a torn last line from a kill is dropped)."""
+  out = []
+  if os.path.isfile(path):
+    with open(path) as f:
+      for line in f:
+        try:
+          out.append(json.loads(line))
+        except json.JSONDecodeError:
+          break
+  return out
+
+
+def cells(campaign: Campaign, runs: list[RunDir]) -> dict:
+  """{(task, algo, seed): the RunDir holding it}; finished runs claim their cells first, then an
+  unfinished one that overlaps no claimed cell."""
+  claimed = {}
+  for run in sorted(runs, key=lambda r: not r.done):
+    keys = [(run.task, run.algo, s) for s in run.seeds if s in campaign.seeds]
+    if keys and (run.done or not any(k in claimed for k in keys)):
+      for k in keys:
+        claimed.setdefault(k, run)
+  return claimed
+
+
+@dataclasses.dataclass
+class Job:
+  task: str
+  algo: str
+  seed: int
+  num_seeds: int
+  workdir: str
+  resume: bool         # continues an unfinished run directory
+  updates: int         # per learner, whole run
+  updates_left: int
+  estimate_s: float    # one process from here to the end (without building a dataset)
+  segment_s: float     # one process up to its next checkpoint (the least a lease must hold)
+  split: bool          # does not fit one budget: continued by resume across leases
+  leases: int
+  source: str          # where the throughput came from
+
+  def argv(self, campaign: Campaign, python: str = "python") -> list[str]:
+    args = [python, "-m", "experiments.run", f"--config={self.task}", f"--algo={self.algo}",
+            f"--profile={campaign.profile}", f"--num_seeds={self.num_seeds}",
+            f"--seed={self.seed}", f"--workdir={self.workdir}", "--noprogress"]
+    for name, value in sorted(campaign.overrides.items()):
+      if isinstance(value, bool):
+        args.append(f"--{'' if value else 'no'}{name}")
+      else:
+        args.append(f"--{name}={','.join(map(str, value)) if isinstance(value, (list, tuple)) else value}")
+    return args
+
+
+def plan(campaign: Campaign, root: str, budget_s: float, model: TimeModel) -> list[Job]:
+  """Jobs for every cell not finished: unfinished run directories first (resumed), then the
+  pending seeds of each (task, algo), packed as many per job as fit `budget_s`. A pair whose
+  single learner does not fit becomes one job of all its pending seeds, continued across
+  leases. CampaignError when even one checkpoint segment cannot fit."""
+  claimed = cells(campaign, scan(campaign, root))
+  jobs = [_job(campaign, root, model, budget_s, r.task, r.algo, r.seeds[0], len(r.seeds), r)
+          for r in {id(r): r for r in claimed.values() if not r.done}.values()]
+  for task in campaign.tasks:
+    for algo in campaign.algos:
+      pending = [s for s in campaign.seeds if (task, algo, s) not in claimed]
+      make = lambda seed, n: _job(campaign, root, model, budget_s, task, algo, seed, n)
+      fits = [n for n in range(1, len(pending) + 1) if not make(pending[0], n).split]
+      size = max(fits, default=len(pending))
+      for group in _contiguous(pending):
+        k = math.ceil(len(group) / size)
+        sizes = [len(group) // k + (i < len(group) % k) for i in range(k)]
+        jobs += [make(group[sum(sizes[:i])], n) for i, n in enumerate(sizes)]
+  return jobs
+
+
+def _job(campaign, root, model, budget_s, task, algo, seed, n, run: Optional[RunDir] = None) -> Job:
+  s = campaign.config(task, algo, seed, n).schedule
+  dtype = campaign.config(task, algo).agent.compute_dtype
+  updates = s.t_initial + s.online_steps // s.t_online * s.t_offline
+  done = run.updates_done if run else 0
+  first = s.t_offline if done else max(s.t_initial, s.t_offline)
+  estimate = model.seconds(algo, dtype, n, updates - done)
+  segment = model.seconds(algo, dtype, n, first)
+  if segment + model.dataset_s > budget_s:
+    raise CampaignError(
+        f"budget_min={budget_s / 60:g} is too small for {task} {algo} x{n}: a process needs "
+        f"{(segment + model.dataset_s) / 60:.1f} min to reach its first checkpoint (startup, "
+        f"dataset and {first} updates); raise --budget_min or lower t_initial / t_offline")
+  split = estimate + model.dataset_s > budget_s
+  usable = budget_s - model.startup_s - model.dataset_s
+  leases = math.ceil((estimate - model.startup_s) / usable) if split else 1
+  workdir = run.path if run else os.path.join(campaign_dir(campaign, root), task, algo,
+                                              run_name(seed, n))
+  return Job(task, algo, seed, n, workdir, run is not None, updates, updates - done, estimate,
+             segment, split, leases, model.step_s(algo, dtype, n)[1])
+
+
+def _contiguous(seeds: list[int]) -> list[list[int]]:
+  groups = []
+  for s in seeds:
+    if groups and groups[-1][-1] == s - 1:
+      groups[-1].append(s)
+    else:
+      groups.append([s])
+  return groups
+
+
+def cell_states(campaign: Campaign, root: str) -> dict:
+  """{(task, algo, seed): 'done' | 'partial' | 'pending'}."""
+  claimed = cells(campaign, scan(campaign, root))
+  return {(t, a, s): "pending" if (t, a, s) not in claimed else
+          "done" if claimed[(t, a, s)].done else "partial"
+          for t in campaign.tasks for a in campaign.algos for s in campaign.seeds}
+
+
+def status_text(campaign: Campaign, root: str) -> str:
+  """One table: a row per (task, algo), a column per seed: done, evaluations k/N, or pending."""
+  claimed = cells(campaign, scan(campaign, root))
+  states = list(cell_states(campaign, root).values())
+  lines = [f"campaign {campaign.name} ({campaign_dir(campaign, root)}): {len(states)} cells, "
+           + ", ".join(f"{states.count(k)} {k}" for k in ("done", "partial", "pending")),
+           f"{'task':<28}{'algo':<12}" + "".join(f"{'s' + str(s):>9}" for s in campaign.seeds)]
+  for t in campaign.tasks:
+    for a in campaign.algos:
+      row = []
+      for s in campaign.seeds:
+        r = claimed.get((t, a, s))
+        row.append("pending" if r is None else "done" if r.done else
+                   f"{r.evaluations}/{r.total_evaluations}")
+      lines.append(f"{t:<28}{a:<12}" + "".join(f"{c:>9}" for c in row))
+  return "\n".join(lines)
+
+
+def describe(campaign: Campaign, root: str, jobs: list[Job], model: TimeModel, budget_s: float) -> str:
+  """The plan as a table, a note per job that needs several leases, and the commands."""
+  states = list(cell_states(campaign, root).values())
+  lines = [f"campaign {campaign.name}: {len(campaign.tasks)} tasks x {len(campaign.algos)} algos x "
+           f"{len(campaign.seeds)} seeds, profile {campaign.profile}, at most {budget_s / 60:g} "
+           f"min per job; cells: " + ", ".join(f"{states.count(k)} {k}" for k in
+                                             ("done", "partial", "pending")),
+           f"{'#':>3}  {'job':<40}{'seeds':>6}{'updates left':>14}{'est min':>9}  throughput"]
+  for i, j in enumerate(jobs, 1):
+    name = os.path.relpath(j.workdir, campaign_dir(campaign, root))
+    lines.append(f"{i:>3}  {name + (' (resume)' if j.resume else ''):<40}{j.num_seeds:>6}"
+                 f"{j.updates_left:>14}{j.estimate_s / 60:>9.1f}  {j.source}"
+                 + (f"; ~{j.leases} leases" if j.split else ""))
+  for i, j in enumerate(jobs, 1):
+    if j.split:
+      lines.append(f"note: job {i} ({j.task} {j.algo} x{j.num_seeds}) needs {j.estimate_s / 60:.1f} "
+                   f"min, more than one {budget_s / 60:g}-min job: it runs across ~{j.leases} "
+                   "leases, each stopping at an iteration boundary with a checkpoint "
+                   "(experiments.run --max_minutes) and resumed by the next")
+  total = sum(j.estimate_s for j in jobs) / 60
+  lines.append(f"{len(jobs)} jobs, ~{total:.0f} GPU-min, plus {model.dataset_s / 60:.1f} min for "
+               f"each task's dataset on a machine that lacks it: about "
+               f"{leases_needed(jobs, budget_s, model)} leases of {budget_s / 60:g} min, run in order")
+  lines += [" ".join(j.argv(campaign)) for j in jobs]
+  return "\n".join(lines)
+
+
+def leases_needed(jobs: list[Job], budget_s: float, model: TimeModel) -> int:
+  """Leases `campaign run` takes for `jobs` in order, each a fresh machine (no datasets yet)."""
+  n, left, tasks = 0, 0.0, set()
+  for j in jobs:
+    if j.split:
+      n, left = n + j.leases, 0.0
+      continue
+    if j.estimate_s + (0 if j.task in tasks else model.dataset_s) > left:
+      n, left, tasks = n + 1, budget_s, set()
+    left -= j.estimate_s + (0 if j.task in tasks else model.dataset_s)
+    tasks.add(j.task)
+  return n
+
+
+def _has_dataset(campaign: Campaign, task: str, algo: str) -> bool:
+  from adaptive_q.data import registry
+  return not campaign.config(task, algo).replay.use_dataset or registry.dataset_path(task).exists()
+
+
+def _die_with_parent():
+  """In the child: SIGKILL when the campaign process dies (a killed campaign kills its job)."""
+  try:
+    import ctypes
+    ctypes.CDLL(None).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG (Linux)
+  except (OSError, AttributeError):
+    pass
+
+
+def _log(path: str, **entry) -> None:
+  with open(path, "a") as f:
+    f.write(json.dumps({"at": time.strftime("%Y-%m-%dT%H:%M:%S%z"), **entry}) + "\n")
+
+
+def execute(campaign: Campaign, root: str, jobs: list[Job], model: TimeModel, minutes: float) -> int:
+  """Runs `jobs` in order as subprocesses, each with --max_minutes of the time left, stopping
+  before one that would not fit. Exit status: 0 all done, 75 stopped with jobs left, 1 a job
+  failed (the others still ran), 128 + signal when stopped by SIGTERM / SIGINT (forwarded to the
+  job, which checkpoints)."""
+  os.makedirs(campaign_dir(campaign, root), exist_ok=True)
+  log = os.path.join(campaign_dir(campaign, root), "campaign_log.jsonl")
+  _log(log, event="start", command=shlex.join(["python", "-m", "experiments.campaign"] + sys.argv[1:]),
+       cwd=os.getcwd(), host=os.uname().nodename)
+  start, failed, child, received = time.time(), [], [None], []
+
+  def forward(signum, frame):
+    received.append(signum)
+    if child[0] is not None and child[0].poll() is None:
+      child[0].send_signal(signum)
+
+  previous = {s: signal.signal(s, forward) for s in (signal.SIGTERM, signal.SIGINT)}
+  try:
+    for i, job in enumerate(jobs, 1):
+      left = minutes * 60 - (time.time() - start)
+      need = (job.segment_s if job.split else job.estimate_s) + (
+          0 if _has_dataset(campaign, job.task, job.algo) else model.dataset_s)
+      if need > left or received:
+        print(f"stopping before {job.workdir}: it needs ~{need / 60:.1f} min and "
+              f"{max(left, 0) / 60:.1f} are left; rerun to continue", flush=True)
+        _log(log, event="stop", before=job.workdir, need_s=round(need), left_s=round(left))
+        return 128 + received[0] if received else PAUSED
+      argv = job.argv(campaign, sys.executable) + [f"--max_minutes={left / 60:.3f}"]
+      print(f"[{i}/{len(jobs)}] python {' '.join(argv[1:])}", flush=True)
+      os.makedirs(job.workdir, exist_ok=True)
+      t0 = time.time()
+      with open(os.path.join(job.workdir, "log.txt"), "a") as out:
+        child[0] = subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT,
+                                    start_new_session=True, preexec_fn=_die_with_parent)
+        rc = child[0].wait()
+      child[0] = None
+      rc = 128 - rc if rc < 0 else rc
+      _log(log, event="job", workdir=job.workdir, command=shlex.join(["python"] + argv[1:]), rc=rc,
+           seconds=round(time.time() - t0, 1))
+      print(f"  rc={rc} after {time.time() - t0:.0f} s: {_last_line(job.workdir)}", flush=True)
+      if rc == PAUSED or rc >= 128:
+        return rc
+      if rc != 0:
+        failed.append(job.workdir)
+  finally:
+    for s, h in previous.items():
+      signal.signal(s, h)
+  if failed:
+    print(f"failed: {', '.join(failed)} (see log.txt there)", file=sys.stderr)
+  return 1 if failed else 0
+
+
+def _last_line(workdir: str) -> str:
+  with open(os.path.join(workdir, "log.txt"), errors="replace") as f:
+    lines = [line.strip() for line in f if line.strip()]
+  return lines[-1][:300] if lines else ""
+
+
+def run_command(argv: list[str], cwd: str, log_path: str) -> int:
+  """One job as a submitit task: the command, its output appended to `log_path`; its exit status."""
+  os.makedirs(os.path.dirname(log_path), exist_ok=True)
+  with open(log_path, "a") as out:
+    return subprocess.run(argv, cwd=cwd, stdout=out, stderr=subprocess.STDOUT).returncode
+
+
+def submit(campaign: Campaign, root: str, jobs: list[Job], executor: str, budget_min: float,
+           partition: Optional[str] = None) -> int:
+  """The jobs as one submitit job array (SLURM), or local processes; each with --max_minutes
+  of the budget. Waits for local jobs; rerun after a SLURM array ended to continue."""
+  try:
+    import submitit
+  except ImportError:
+    raise CampaignError("submit needs submitit: pip install -e '.[campaign]'") from None
+  folder = os.path.join(campaign_dir(campaign, root), "submitit")
+  if executor == "local":
+    ex = submitit.LocalExecutor(folder)
+  else:
+    ex = submitit.AutoExecutor(folder, cluster="slurm")
+    ex.update_parameters(gpus_per_node=1, slurm_partition=partition)
+  ex.update_parameters(timeout_min=math.ceil(budget_min) + 5)
+  argvs = [j.argv(campaign, sys.executable) + [f"--max_minutes={budget_min}"] for j in jobs]
+  handles = ex.map_array(run_command, argvs, [os.getcwd()] * len(jobs),
+                         [os.path.join(j.workdir, "log.txt") for j in jobs])
+  for job, handle in zip(jobs, handles):
+    print(f"submitted {handle.job_id}: {job.workdir}", flush=True)
+  if executor != "local":
+    return 0
+  rcs = [h.result() for h in handles]
+  for job, rc in zip(jobs, rcs):
+    print(f"  rc={rc}: {job.workdir}")
+  return 0 if all(rc == 0 for rc in rcs) else PAUSED if all(rc in (0, PAUSED) for rc in rcs) else 1
+
+
+COMMANDS = ("plan", "run", "status", "submit", "pack", "collect")
+
+
+def main(argv):
+  if len(argv) != 2 or argv[1] not in COMMANDS:
+    raise app.UsageError(f"give one command: {', '.join(COMMANDS)}")
+  command = argv[1]
+  from experiments import campaign_archive
+  try:
+    if command == "collect":
+      if not FLAGS.archive:
+        raise CampaignError("collect needs --archive=PATH (written by `campaign pack`)")
+      sys.exit(campaign_archive.collect_main(FLAGS.archive, FLAGS.results_root))
+    if not FLAGS.campaign:
+      raise CampaignError("--campaign is required: a name in experiments/campaigns/ or a .py file")
+    campaign = load_campaign(FLAGS.campaign)
+    if command == "status":
+      print(status_text(campaign, FLAGS.results_root))
+      return
+    if command == "pack":
+      if not FLAGS.out:
+        raise CampaignError("pack needs --out=PATH.tgz")
+      campaign_archive.pack(campaign_dir(campaign, FLAGS.results_root), FLAGS.out, FLAGS.logs,
+                            FLAGS.max_checkpoint_mib)
+      return
+    if FLAGS.budget_min <= 0:
+      raise CampaignError(f"--budget_min={FLAGS.budget_min:g} must be > 0")
+    try:
+      model = TimeModel.from_flags(FLAGS.bench, FLAGS.updates_per_s, FLAGS.efficiency,
+                                   FLAGS.startup_s, FLAGS.dataset_s)
+    except (OSError, KeyError, json.JSONDecodeError) as e:
+      raise CampaignError(f"cannot read the throughput table --bench={FLAGS.bench} ({e}); pass "
+                          "another, or --bench='' for the fallback") from None
+    jobs = plan(campaign, FLAGS.results_root, FLAGS.budget_min * 60, model)
+    if command == "plan":
+      print(describe(campaign, FLAGS.results_root, jobs, model, FLAGS.budget_min * 60))
+    elif command == "run":
+      minutes = FLAGS.budget_min if FLAGS.minutes is None else FLAGS.minutes
+      sys.exit(execute(campaign, FLAGS.results_root, jobs, model, minutes))
+    else:
+      sys.exit(submit(campaign, FLAGS.results_root, jobs, FLAGS.executor, FLAGS.budget_min,
+                      FLAGS.slurm_partition))
+  except CampaignError as e:
+    print(f"CampaignError: {e}", file=sys.stderr)
+    sys.exit(1)
+
+
+if __name__ == "__main__":
+  app.run(main)
