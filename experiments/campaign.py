@@ -20,6 +20,7 @@ not on the machine (its first job builds it).
 from __future__ import annotations
 
 import dataclasses
+import glob
 import importlib.util
 import json
 import math
@@ -192,7 +193,7 @@ class RunDir:
   done: bool
   evaluations: int
   total_evaluations: int
-  updates_done: int
+  updates_done: int    # in its newest checkpoint
 
 
 def campaign_dir(campaign: Campaign, root: str) -> str:
@@ -215,14 +216,25 @@ def scan(campaign: Campaign, root: str) -> list[RunDir]:
           continue
         with open(os.path.join(path, "config.json")) as f:
           config = json.load(f)["config"]
-        records = _records(os.path.join(path, "metrics.jsonl"))
         s = config["schedule"]
         out.append(RunDir(path, task, algo,
                           tuple(range(config["seed"], config["seed"] + config["num_seeds"])),
-                          os.path.isfile(os.path.join(path, "summary.json")), len(records),
-                          s["online_steps"] // s["t_online"] + 1,
-                          records[-1]["updates"] if records else 0))
+                          os.path.isfile(os.path.join(path, "summary.json")),
+                          len(_records(os.path.join(path, "metrics.jsonl"))),
+                          s["online_steps"] // s["t_online"] + 1, _checkpoint_updates(path)))
   return out
+
+
+def _checkpoint_updates(run: str) -> int:
+  """Updates per learner in the newest complete checkpoint (0 without one: a resume starts over)."""
+  metas = sorted(glob.glob(os.path.join(run, "checkpoints", "iter_*", "meta.json")))
+  for meta in reversed(metas):
+    try:
+      with open(meta) as f:
+        return int(json.load(f)["updates"])
+    except (OSError, ValueError, KeyError):
+      continue
+  return 0
 
 
 def _records(path: str) -> list[dict]:

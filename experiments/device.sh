@@ -5,10 +5,15 @@
 #   bash experiments/device.sh start NAME CMD...  run CMD in the background (setsid), log in /tmp/aq/NAME
 #   bash experiments/device.sh wait SECONDS      wait until every job ended or SECONDS passed, then
 #                                                copy logs and results of all jobs to $OUT
+#   bash experiments/device.sh poll SECONDS CAMPAIGN [RESULTS_ROOT]
+#                                                wait as above, then write ONE archive
+#                                                $OUT/CAMPAIGN.tgz: the campaign's runs so far (an
+#                                                unfinished run's newest checkpoint when small) and
+#                                                the job logs; `campaign collect` unpacks it
 #
 # Background jobs survive between calls while the machine stays warm; each call re-runs setup.
 set -uo pipefail
-JOBS=/tmp/aq
+JOBS=${AQ_JOBS:-/tmp/aq}  # AQ_JOBS: for tests
 mkdir -p "$JOBS"
 export PYTHONPATH=/tmp/site:${PYTHONPATH:-}
 export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
@@ -24,7 +29,7 @@ case "$1" in
     mkdir -p "$JOBS/$name"
     setsid bash -c "$* > $JOBS/$name/log 2>&1; echo \$? > $JOBS/$name/rc" < /dev/null &
     echo "started $name" ;;
-  wait)
+  wait|poll)
     end=$(( $(date +%s) + $2 ))
     while [ "$(date +%s)" -lt "$end" ]; do
       running=0
@@ -39,5 +44,10 @@ case "$1" in
       echo "== $n rc=$(cat "$d/rc" 2>/dev/null || echo running)"; tail -n 4 "$d/log" | cut -c1-300
     done
     # one archive: $OUT takes at most 8 files
-    [ ${#jobs[@]} -gt 0 ] && tar -C "$JOBS" -czf "$OUT/results.tgz" "${jobs[@]}" ;;
+    if [ "$1" = poll ]; then
+      python3 -m experiments.campaign pack --campaign="$3" --results_root="${4:-experiments/results}" \
+        --logs="$JOBS" --out="$OUT/$(basename "$3" .py).tgz"
+    elif [ ${#jobs[@]} -gt 0 ]; then
+      tar -C "$JOBS" -czf "$OUT/results.tgz" "${jobs[@]}"
+    fi ;;
 esac

@@ -1,0 +1,231 @@
+"""experiments.campaign: a tiny campaign planned within its budget, run, killed mid-job, resumed,
+packed on the "device", collected and reported; experiments.run --max_minutes; submitit."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import tarfile
+import time
+
+import numpy as np
+import pytest
+
+from adaptive_q import runner
+from adaptive_q.data import generate_random, write_d4rl
+from experiments import campaign as cl
+from experiments import campaign_archive
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+TINY = dict(hidden_dims=[32, 32], batch_size=32, t_initial=50, t_online=100, t_offline=50,
+            online_steps=200, updates_per_call=50, eval_episodes=1, online_capacity=200, t_start=50,
+            env_backend="gymnasium")
+# Two tasks of one env share compiled programs. A learner makes 50 + 2 x 50 = 150 updates; at
+# 10 updates/s for one seed, 16 for two (0.1 / 0.125 s a step) and 1 s startup, a job of one
+# seed takes 16 s, of two 19.75 s.
+RATES = ["--bench=", "--updates_per_s=gcql:1=10", "--updates_per_s=gcql:2=16",
+         "--updates_per_s=redq:1=10", "--updates_per_s=redq:2=16", "--startup_s=1",
+         "--efficiency=1", "--dataset_s=0"]
+MODEL = cl.TimeModel({(a, "float32"): {1: 10.0, 2: 16.0} for a in ("gcql", "redq")}, 1.0, 1.0, 0.0)
+
+
+def write_campaign(path, tasks=("hopper_random", "hopper_medium"), algos=("gcql", "redq"), seeds=2,
+                   overrides=TINY):
+  path.write_text(f"def get_config():\n  return dict(tasks={list(tasks)!r}, algos={list(algos)!r}, "
+                  f"seeds={seeds!r}, profile='quick', overrides={overrides!r})\n")
+  return str(path)
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+  """(campaign file, environment with a data dir holding both tasks' tiny datasets)."""
+  root = tmp_path_factory.mktemp("campaign")
+  (root / "data").mkdir()
+  arrays = generate_random("hopper", 2000, seed=0)
+  for task in ("hopper_random", "hopper_medium"):
+    write_d4rl(root / "data" / f"{task}-v0aq.hdf5", arrays, {"task": task})
+  env = dict(os.environ, ADAPTIVE_Q_DATA=str(root / "data"),
+             PATH=os.path.dirname(sys.executable) + os.pathsep + os.environ["PATH"])
+  return write_campaign(root / "tiny.py"), env
+
+
+def cli(env, *args, timeout=300):
+  return subprocess.run([sys.executable, "-m", "experiments.campaign", *args], cwd=REPO, env=env,
+                        capture_output=True, text=True, timeout=timeout)
+
+
+def test_plan_packs_seeds_within_the_budget(setup, tmp_path):
+  campaign = cl.load_campaign(setup[0])
+  every = {(t, a, s) for t in campaign.tasks for a in campaign.algos for s in (0, 1)}
+  for budget, seeds, estimate in ((21, 2, 19.75), (18, 1, 16.0)):
+    jobs = cl.plan(campaign, str(tmp_path), budget, MODEL)
+    assert len(jobs) == 8 // seeds and {j.num_seeds for j in jobs} == {seeds}
+    assert all(j.estimate_s == pytest.approx(estimate) and not j.split for j in jobs)
+    assert sorted((j.task, j.algo, j.seed + k) for j in jobs for k in range(j.num_seeds)) == sorted(every)
+  jobs = cl.plan(campaign, str(tmp_path), 12, MODEL)  # one learner (16 s) does not fit: split
+  assert [(j.num_seeds, j.split, j.leases) for j in jobs] == [(2, True, 2)] * 4  # 18.75 s / 11 s
+  assert "runs across ~2 leases" in cl.describe(campaign, str(tmp_path), jobs, MODEL, 12)
+  with pytest.raises(cl.CampaignError, match="too small.*first checkpoint"):
+    cl.plan(campaign, str(tmp_path), 5, MODEL)  # 1 s + 50 updates x 0.1 s > 5 s
+
+  paper = cl.load_campaign("table1_random")
+  model = cl.TimeModel.from_flags(os.path.join(REPO, cl.FLAGS["bench"].default), [], 0.75, 90, 150)
+  assert model.step_s("gcql", "float32", 5) == (pytest.approx(5 / 2967, rel=1e-4), "table")  # slower of 2
+  assert model.step_s("gcql", "bfloat16", 1)[0] == pytest.approx(1 / 3040, rel=1e-3)
+  assert model.step_s("td3bc", "float32", 1) == (pytest.approx(2 / 2282, rel=1e-3), "fallback")
+  jobs = cl.plan(paper, str(tmp_path), 20 * 60, model)
+  assert len({(j.task, j.algo, j.seed + k) for j in jobs for k in range(j.num_seeds)}) == 45
+  assert sum(j.num_seeds for j in jobs) == 45 and not any(j.split for j in jobs)
+  assert all(j.estimate_s + 150 <= 20 * 60 for j in jobs)
+  assert [j.num_seeds for j in jobs[:10]] == [1] * 5 + [2, 2, 1] + [3, 2]  # gcql, cql, redq
+  jobs = cl.plan(paper, str(tmp_path), 10 * 60, model)  # one gcql learner needs 11.2 min: pack 5
+  # 1M updates x 5 / 2967 s / 0.75 = 2247 s over leases of 600 - 90 - 150 s: 7
+  assert jobs[0].split and jobs[0].num_seeds == 5 and jobs[0].leases == 7
+
+
+def test_cli_rejects_bad_campaigns_in_one_line(setup, tmp_path):
+  env = setup[1]
+  bad = write_campaign(tmp_path / "bad.py", algos=("gcql", "nope"))
+  for args, message in (([f"--campaign={bad}"], "unknown algo 'nope'"),
+                        (["--campaign=nope"], "no campaign 'nope'"),
+                        ([f"--campaign={setup[0]}", "--budget_min=0.05"], "too small")):
+    out = cli(env, "plan", *args, *RATES)
+    assert out.returncode == 1 and out.stderr.strip().startswith("CampaignError:"), out.stderr
+    assert message in out.stderr and len(out.stderr.strip().splitlines()) == 1
+
+
+def test_max_minutes_stops_at_a_boundary_with_exit_75(setup, tmp_path, monkeypatch):
+  env, workdir = setup[1], str(tmp_path / "run")
+  args = ["--config=hopper_random", "--profile=quick", "--num_seeds=2", f"--workdir={workdir}",
+          "--noprogress"] + [f"--{k}={','.join(map(str, v)) if isinstance(v, list) else v}"
+                             for k, v in TINY.items()]
+  out = subprocess.run([sys.executable, "-m", "experiments.run", *args, "--max_minutes=0"],
+                       cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
+  assert out.returncode == 75 and "RunPaused:" in out.stderr, out.stderr
+  assert os.listdir(f"{workdir}/checkpoints") == ["iter_000000"]
+  assert not os.path.exists(f"{workdir}/summary.json")
+  config = cl.Campaign("t", (), (), (0,), "quick", TINY).config("hopper_random", "gcql", 0, 2)
+  monkeypatch.setenv("ADAPTIVE_Q_DATA", env["ADAPTIVE_Q_DATA"])
+  summary = runner.run(config, workdir, profile="quick", env_backend="gymnasium", progress=False)
+  assert summary["evaluations"] == 3
+  assert [r["iteration"] for r in map(json.loads, open(f"{workdir}/metrics.jsonl"))] == [0, 1, 2]
+  assert [r["iteration"] for r in json.load(open(f"{workdir}/config.json"))["resumes"]] == [0]
+
+
+def _running(pid: int) -> bool:
+  """Whether a process runs (a zombie, left unreaped by some init processes, does not)."""
+  try:
+    with open(f"/proc/{pid}/status") as f:
+      return "\nState:\tZ" not in f.read()
+  except FileNotFoundError:
+    return False
+
+
+def _wait_for(path, timeout=240):
+  end = time.time() + timeout
+  while not os.path.exists(path):
+    assert time.time() < end, f"{path} did not appear"
+    time.sleep(0.05)
+
+
+def test_campaign_run_kill_resume_pack_collect_report(setup, tmp_path):
+  spec, env = setup
+  root, here = str(tmp_path / "device"), str(tmp_path / "repo")
+  common = [f"--campaign={spec}", f"--results_root={root}", "--budget_min=0.35", *RATES]
+  out = cli(env, "plan", *common)
+  assert out.returncode == 0 and out.stdout.count("python -m experiments.run") == 4, out.stderr
+  first, second = (f"{root}/tiny/hopper_random/{a}/s0-1" for a in ("gcql", "redq"))
+
+  # Kill the campaign (and with it its job) once the second job has its first checkpoint.
+  proc = subprocess.Popen([sys.executable, "-m", "experiments.campaign", "run", *common,
+                           "--minutes=10"], cwd=REPO, env=env, stdout=subprocess.DEVNULL,
+                          stderr=subprocess.DEVNULL, start_new_session=True)
+  _wait_for(f"{second}/checkpoints/iter_000000/meta.json")
+  os.killpg(proc.pid, signal.SIGKILL)
+  proc.wait()
+  job_pid = int(open(f"{second}/.lock").read())
+  time.sleep(1)
+  assert not _running(job_pid)  # the job died with the campaign
+  campaign = cl.load_campaign(spec)
+  states = cl.cell_states(campaign, root)
+  assert [list(states.values()).count(k) for k in ("done", "partial", "pending")] == [2, 2, 4]
+  assert not os.path.exists(f"{second}/summary.json")
+  done_bytes, done_mtime = open(f"{first}/summary.json", "rb").read(), os.stat(f"{first}/summary.json").st_mtime_ns
+
+  # The device's poll: one archive with the finished run and the unfinished one's checkpoint.
+  jobs, device_out = tmp_path / "jobs", tmp_path / "out"
+  (jobs / "c1").mkdir(parents=True)
+  (jobs / "c1" / "log").write_text("campaign output\n")
+  (jobs / "c1" / "rc").write_text("0\n")
+  device_out.mkdir()
+  out = subprocess.run(["bash", "experiments/device.sh", "poll", "0", spec, root], cwd=REPO,
+                       env=dict(env, AQ_JOBS=str(jobs), OUT=str(device_out)),
+                       capture_output=True, text=True, timeout=120)
+  assert out.returncode == 0 and os.listdir(device_out) == ["tiny.tgz"], out.stdout + out.stderr
+  with tarfile.open(device_out / "tiny.tgz") as tar:
+    names = tar.getnames()
+  assert "tiny/hopper_random/gcql/s0-1/summary.json" in names and "logs/c1.log" in names
+  assert not any(n.startswith("tiny/hopper_random/gcql/s0-1/checkpoints") for n in names)
+  assert [n for n in names if n.endswith(".npz")] == ["tiny/hopper_random/redq/s0-1/checkpoints/iter_000000/arrays.npz"]
+  out = campaign_archive.collect(str(device_out / "tiny.tgz"), here)
+  assert out["added"] == ["hopper_random/gcql/s0-1", "hopper_random/redq/s0-1"]
+  assert os.path.isfile(f"{here}/tiny/hopper_random/redq/s0-1/checkpoints/iter_000000/arrays.npz")
+  provenance = json.load(open(f"{here}/tiny/provenance.json"))
+  assert len(provenance) == 1 and provenance[0]["device"]["card"]
+  assert any("experiments.campaign run" in c for c in provenance[0]["commands"])
+
+  # Too little time for the next job: stop before it, exit 75, nothing started.
+  out = cli(env, "run", *common, "--minutes=0.01")
+  assert out.returncode == 75 and "stopping before" in out.stdout
+  assert not os.path.exists(f"{root}/tiny/hopper_medium")
+
+  # Resume: the unfinished job continues from its checkpoint, the finished one is not rerun.
+  out = cli(env, "run", *common, "--minutes=10")
+  assert out.returncode == 0, out.stdout + out.stderr
+  assert out.stdout.count("rc=0") == 3 and f"--workdir={second}" in out.stdout.splitlines()[0]
+  assert open(f"{first}/summary.json", "rb").read() == done_bytes
+  assert os.stat(f"{first}/summary.json").st_mtime_ns == done_mtime
+  assert [r["iteration"] for r in json.load(open(f"{second}/config.json"))["resumes"]] == [0]
+  assert set(cl.cell_states(campaign, root).values()) == {"done"}
+  assert "0 jobs" in cli(env, "plan", *common).stdout
+
+  # Collect again: the rest is added, the resumed run replaces its unfinished copy, the finished
+  # run is unchanged; a finished run that differs here is refused, not overwritten.
+  archive = str(tmp_path / "all.tgz")
+  campaign_archive.pack(f"{root}/tiny", archive)
+  out = campaign_archive.collect(archive, here)
+  assert out["updated"] == ["hopper_random/redq/s0-1"] and out["unchanged"] == ["hopper_random/gcql/s0-1"]
+  assert len(out["added"]) == 2 and not out["refused"]
+  assert not os.path.exists(f"{here}/tiny/hopper_random/redq/s0-1/checkpoints")
+  tampered = f"{here}/tiny/hopper_medium/gcql/s0-1/summary.json"
+  open(tampered, "w").write("{}")
+  out = cli(env, "collect", f"--archive={archive}", f"--results_root={here}")
+  assert out.returncode == 1 and "refused: hopper_medium/gcql/s0-1" in out.stdout
+  assert open(tampered).read() == "{}"
+  os.remove(tampered)
+  campaign_archive.collect(archive, here)
+
+  # Report: one row per (task, method) with both seeds, max and final from the records.
+  out = subprocess.run([sys.executable, "-m", "experiments.report", f"--campaign={here}/tiny"],
+                       cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
+  assert out.returncode == 0, out.stderr
+  report = open(f"{here}/tiny/report.md").read()
+  rows = [line for line in report.splitlines() if line.startswith("| hopper_")]
+  assert len(rows) == 4 and all("| 2 | 3 |" in r for r in rows)
+  scores = np.array([json.loads(l)["normalized_score"] for l in open(f"{second}/metrics.jsonl")])
+  best, final = scores.max(0), scores[-1]
+  row = next(r for r in rows if r.startswith("| hopper_random | redq |"))
+  assert f"{best.mean():.1f} ± {best.std():.1f} | {final.mean():.1f} ± {final.std():.1f} | 12±17 |" in row
+  assert os.path.getsize(f"{here}/tiny/curves.png") > 0
+
+
+def test_submitit_local_executor_runs_the_plan(setup, tmp_path):
+  pytest.importorskip("submitit")
+  env = setup[1]
+  spec = write_campaign(tmp_path / "one.py", tasks=("hopper_random",), algos=("gcql",))
+  out = cli(env, "submit", f"--campaign={spec}", f"--results_root={tmp_path}", "--budget_min=0.35",
+            "--executor=local", *RATES)
+  assert out.returncode == 0, out.stdout + out.stderr
+  assert out.stdout.count("submitted") == 1
+  summary = json.load(open(f"{tmp_path}/one/hopper_random/gcql/s0-1/summary.json"))
+  assert summary["evaluations"] == 3 and len(summary["max_normalized_score"]["per_seed"]) == 2
