@@ -37,27 +37,34 @@ from absl import app, flags
 from adaptive_q import config as config_lib
 
 FLAGS = flags.FLAGS
-flags.DEFINE_string("campaign", None, "A name in experiments/campaigns/ or a path to a .py file.")
-flags.DEFINE_string("results_root", "experiments/results", "Campaign folders go here.")
-flags.DEFINE_float("budget_min", 20.0, "GPU-minutes one job may take (a lease's usable time).")
-flags.DEFINE_float("minutes", None, "run: stop before a job that would not fit this many minutes "
-                   "(default --budget_min).")
-flags.DEFINE_string("bench", "experiments/results/bench_updates_h200_2026-12-13.json",
-                    "Throughput table (experiments.bench output); '' for none.")
-flags.DEFINE_multi_string("updates_per_s", [], "ALGO:S=RATE: updates/s of all S seeds together, "
-                          "overriding the table (repeatable).")
-flags.DEFINE_float("efficiency", 0.75, "Run throughput / bench throughput (0.77 measured: the "
-                   "short protocol's 455 vs 593 steps/s; env steps and evaluation).")
-flags.DEFINE_float("startup_s", 90.0, "Seconds per process before training: imports, dataset "
-                   "load, compilation (about 65 measured for the short protocol).")
-flags.DEFINE_float("dataset_s", 150.0, "Seconds to build a missing 1M-row dataset (README).")
-flags.DEFINE_enum("executor", "local", ("local", "slurm"), "submit: submitit executor.")
-flags.DEFINE_string("slurm_partition", None, "submit --executor=slurm: the partition.")
-flags.DEFINE_string("out", None, "pack: the archive to write.")
-flags.DEFINE_string("logs", None, "pack: a folder of job logs to include (device.sh's /tmp/aq).")
-flags.DEFINE_float("max_checkpoint_mib", 8.0, "pack: include an unfinished run's newest "
-                   "checkpoint only when it is at most this big.")
-flags.DEFINE_string("archive", None, "collect: an archive written by pack.")
+DEFAULT_BENCH = "experiments/results/bench_updates_h200_2026-12-13.json"
+
+
+def _define_flags():
+  """The command line's flags (defined only when run as a program: experiments.report has
+  --campaign and --out too)."""
+  flags.DEFINE_string("campaign", None, "A name in experiments/campaigns/ or a path to a .py file.")
+  flags.DEFINE_string("results_root", "experiments/results", "Campaign folders go here.")
+  flags.DEFINE_float("budget_min", 20.0, "GPU-minutes one job may take (a lease's usable time).")
+  flags.DEFINE_float("minutes", None, "run: stop before a job that would not fit this many minutes "
+                     "(default --budget_min).")
+  flags.DEFINE_string("bench", DEFAULT_BENCH, "Throughput table (experiments.bench output); '' "
+                      "for none.")
+  flags.DEFINE_multi_string("updates_per_s", [], "ALGO:S=RATE: updates/s of all S seeds together "
+                            "(float32), overriding the table (repeatable).")
+  flags.DEFINE_float("efficiency", 0.75, "Run throughput / bench throughput (0.77 measured: the "
+                     "short protocol's 455 vs 593 steps/s; env steps and evaluation).")
+  flags.DEFINE_float("startup_s", 90.0, "Seconds per process before training: imports, dataset "
+                     "load, compilation (about 65 measured for the short protocol).")
+  flags.DEFINE_float("dataset_s", 150.0, "Seconds to build a missing 1M-row dataset (README).")
+  flags.DEFINE_enum("executor", "local", ("local", "slurm"), "submit: submitit executor.")
+  flags.DEFINE_string("slurm_partition", None, "submit --executor=slurm: the partition.")
+  flags.DEFINE_string("out", None, "pack: the archive to write.")
+  flags.DEFINE_string("logs", None, "pack: a folder of job logs to include (device.sh's /tmp/aq).")
+  flags.DEFINE_float("max_checkpoint_mib", 8.0, "pack: include an unfinished run's newest "
+                     "checkpoint only when it is at most this big.")
+  flags.DEFINE_string("archive", None, "collect: an archive written by pack.")
+
 
 CAMPAIGN_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "campaigns")
 PAUSED = 75  # exit status: stopped with jobs left (experiments.run --max_minutes uses it too)
@@ -83,7 +90,8 @@ class Campaign:
     sections = {}
     for name, value in self.overrides.items():
       if name in _FIELDS:
-        sections.setdefault(_FIELDS[name], {})[name] = tuple(value) if isinstance(value, list) else value
+        value = tuple(value) if isinstance(value, list) else value
+        sections.setdefault(_FIELDS[name], {})[name] = value
     return config_lib.make_config(task, algo, self.profile, seed, num_seeds, sections)
 
 
@@ -116,6 +124,12 @@ def load_campaign(spec: str) -> Campaign:
   for ok, msg in checks:
     if not ok:
       raise CampaignError(f"{path}: {msg}")
+  from experiments import run as run_cli  # its flags' parsers check the values
+  for name, value in c.overrides.items():
+    try:
+      run_cli.FLAGS[name].parser.parse(_flag_text(value))
+    except ValueError as e:
+      raise CampaignError(f"{path}: overrides: {name}={value!r}: {e}") from None
   for task in c.tasks:
     for algo in c.algos:
       try:
@@ -171,12 +185,12 @@ class TimeModel:
 
 
 def _interpolate(rates: dict, s: int) -> float:
-  """Seconds per step at `s` seeds, linear in s between measured points (and beyond the last
-  two; one point scales linearly from 0); below the first point, the first point's."""
+  """Seconds per step at `s` seeds: linear in s between measured points and beyond the last two
+  (beyond a single point: linear from 0); below the first point, the first point's."""
   xs = sorted(rates)
   ts = [x / rates[x] for x in xs]
   if s <= xs[0]:
-    return ts[0] if len(xs) > 1 or s == xs[0] else ts[0] * s / xs[0]
+    return ts[0]
   if len(xs) == 1:
     return ts[0] * s / xs[0]
   i = next((k for k in range(1, len(xs)) if s <= xs[k]), len(xs) - 1)
@@ -283,11 +297,13 @@ class Job:
             f"--profile={campaign.profile}", f"--num_seeds={self.num_seeds}",
             f"--seed={self.seed}", f"--workdir={self.workdir}", "--noprogress"]
     for name, value in sorted(campaign.overrides.items()):
-      if isinstance(value, bool):
-        args.append(f"--{'' if value else 'no'}{name}")
-      else:
-        args.append(f"--{name}={','.join(map(str, value)) if isinstance(value, (list, tuple)) else value}")
+      args.append(f"--{'' if value else 'no'}{name}" if isinstance(value, bool)
+                  else f"--{name}={_flag_text(value)}")
     return args
+
+
+def _flag_text(value) -> str:
+  return ",".join(map(str, value)) if isinstance(value, (list, tuple)) else str(value)
 
 
 def plan(campaign: Campaign, root: str, budget_s: float, model: TimeModel) -> list[Job]:
@@ -369,7 +385,8 @@ def status_text(campaign: Campaign, root: str) -> str:
   return "\n".join(lines)
 
 
-def describe(campaign: Campaign, root: str, jobs: list[Job], model: TimeModel, budget_s: float) -> str:
+def describe(campaign: Campaign, root: str, jobs: list[Job], model: TimeModel,
+             budget_s: float) -> str:
   """The plan as a table, a note per job that needs several leases, and the commands."""
   states = list(cell_states(campaign, root).values())
   lines = [f"campaign {campaign.name}: {len(campaign.tasks)} tasks x {len(campaign.algos)} algos x "
@@ -391,7 +408,8 @@ def describe(campaign: Campaign, root: str, jobs: list[Job], model: TimeModel, b
   total = sum(j.estimate_s for j in jobs) / 60
   lines.append(f"{len(jobs)} jobs, ~{total:.0f} GPU-min, plus {model.dataset_s / 60:.1f} min for "
                f"each task's dataset on a machine that lacks it: about "
-               f"{leases_needed(jobs, budget_s, model)} leases of {budget_s / 60:g} min, run in order")
+               f"{leases_needed(jobs, budget_s, model)} leases of {budget_s / 60:g} min, run in "
+               "order")
   lines += [" ".join(j.argv(campaign)) for j in jobs]
   return "\n".join(lines)
 
@@ -436,8 +454,8 @@ def execute(campaign: Campaign, root: str, jobs: list[Job], model: TimeModel, mi
   job, which checkpoints)."""
   os.makedirs(campaign_dir(campaign, root), exist_ok=True)
   log = os.path.join(campaign_dir(campaign, root), "campaign_log.jsonl")
-  _log(log, event="start", command=shlex.join(["python", "-m", "experiments.campaign"] + sys.argv[1:]),
-       cwd=os.getcwd(), host=os.uname().nodename)
+  _log(log, event="start", cwd=os.getcwd(), host=os.uname().nodename,
+       command=shlex.join(["python", "-m", "experiments.campaign"] + sys.argv[1:]))
   start, failed, child, received = time.time(), [], [None], []
 
   def forward(signum, frame):
@@ -570,4 +588,5 @@ def main(argv):
 
 
 if __name__ == "__main__":
+  _define_flags()
   app.run(main)

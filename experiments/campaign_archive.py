@@ -120,7 +120,8 @@ def pack(campaign_dir: str, out: str, logs: str | None = None, max_checkpoint_mi
 
 def _same(a: str, b: str) -> bool:
   """Whether two run directories hold the same summary.json and metrics.jsonl."""
-  read = lambda d, f: open(os.path.join(d, f), "rb").read() if os.path.isfile(os.path.join(d, f)) else None
+  def read(d, f):
+    return open(os.path.join(d, f), "rb").read() if os.path.isfile(os.path.join(d, f)) else None
   return all(read(a, f) == read(b, f) for f in ("summary.json", "metrics.jsonl"))
 
 

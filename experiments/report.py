@@ -75,7 +75,8 @@ def merge_runs(runs: list[dict]) -> list[dict]:
 
 def campaign_runs(root: str) -> tuple[list[dict], list[str]]:
   """(merged finished runs of a campaign folder, its unfinished run directories)."""
-  dirs = sorted(os.path.dirname(p) for p in glob.glob(os.path.join(root, "*", "*", "*", "config.json")))
+  dirs = sorted(os.path.dirname(p)
+                for p in glob.glob(os.path.join(root, "*", "*", "*", "config.json")))
   finished = [d for d in dirs if os.path.isfile(os.path.join(d, "summary.json"))]
   return merge_runs([load_run(d) for d in finished]), [d for d in dirs if d not in finished]
 

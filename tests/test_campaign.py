@@ -69,7 +69,7 @@ def test_plan_packs_seeds_within_the_budget(setup, tmp_path):
     cl.plan(campaign, str(tmp_path), 5, MODEL)  # 1 s + 50 updates x 0.1 s > 5 s
 
   paper = cl.load_campaign("table1_random")
-  model = cl.TimeModel.from_flags(os.path.join(REPO, cl.FLAGS["bench"].default), [], 0.75, 90, 150)
+  model = cl.TimeModel.from_flags(os.path.join(REPO, cl.DEFAULT_BENCH), [], 0.75, 90, 150)
   assert model.step_s("gcql", "float32", 5) == (pytest.approx(5 / 2967, rel=1e-4), "table")  # slower of 2
   assert model.step_s("gcql", "bfloat16", 1)[0] == pytest.approx(1 / 3040, rel=1e-3)
   assert model.step_s("td3bc", "float32", 1) == (pytest.approx(2 / 2282, rel=1e-3), "fallback")
@@ -86,7 +86,9 @@ def test_plan_packs_seeds_within_the_budget(setup, tmp_path):
 def test_cli_rejects_bad_campaigns_in_one_line(setup, tmp_path):
   env = setup[1]
   bad = write_campaign(tmp_path / "bad.py", algos=("gcql", "nope"))
+  badflag = write_campaign(tmp_path / "badflag.py", overrides=dict(TINY, env_backend="cuda"))
   for args, message in (([f"--campaign={bad}"], "unknown algo 'nope'"),
+                        ([f"--campaign={badflag}"], "env_backend='cuda': value should be one of"),
                         (["--campaign=nope"], "no campaign 'nope'"),
                         ([f"--campaign={setup[0]}", "--budget_min=0.05"], "too small")):
     out = cli(env, "plan", *args, *RATES)
@@ -128,7 +130,7 @@ def _wait_for(path, timeout=240):
     time.sleep(0.05)
 
 
-def test_campaign_run_kill_resume_pack_collect_report(setup, tmp_path):
+def test_campaign_run_kill_resume_pack_collect_report(setup, tmp_path, monkeypatch, capsys):
   spec, env = setup
   root, here = str(tmp_path / "device"), str(tmp_path / "repo")
   common = [f"--campaign={spec}", f"--results_root={root}", "--budget_min=0.35", *RATES]
@@ -150,7 +152,8 @@ def test_campaign_run_kill_resume_pack_collect_report(setup, tmp_path):
   states = cl.cell_states(campaign, root)
   assert [list(states.values()).count(k) for k in ("done", "partial", "pending")] == [2, 2, 4]
   assert not os.path.exists(f"{second}/summary.json")
-  done_bytes, done_mtime = open(f"{first}/summary.json", "rb").read(), os.stat(f"{first}/summary.json").st_mtime_ns
+  done_bytes = open(f"{first}/summary.json", "rb").read()
+  done_mtime = os.stat(f"{first}/summary.json").st_mtime_ns
 
   # The device's poll: one archive with the finished run and the unfinished one's checkpoint.
   jobs, device_out = tmp_path / "jobs", tmp_path / "out"
@@ -166,7 +169,8 @@ def test_campaign_run_kill_resume_pack_collect_report(setup, tmp_path):
     names = tar.getnames()
   assert "tiny/hopper_random/gcql/s0-1/summary.json" in names and "logs/c1.log" in names
   assert not any(n.startswith("tiny/hopper_random/gcql/s0-1/checkpoints") for n in names)
-  assert [n for n in names if n.endswith(".npz")] == ["tiny/hopper_random/redq/s0-1/checkpoints/iter_000000/arrays.npz"]
+  assert [n for n in names if n.endswith(".npz")] == [
+      "tiny/hopper_random/redq/s0-1/checkpoints/iter_000000/arrays.npz"]
   out = campaign_archive.collect(str(device_out / "tiny.tgz"), here)
   assert out["added"] == ["hopper_random/gcql/s0-1", "hopper_random/redq/s0-1"]
   assert os.path.isfile(f"{here}/tiny/hopper_random/redq/s0-1/checkpoints/iter_000000/arrays.npz")
@@ -174,9 +178,14 @@ def test_campaign_run_kill_resume_pack_collect_report(setup, tmp_path):
   assert len(provenance) == 1 and provenance[0]["device"]["card"]
   assert any("experiments.campaign run" in c for c in provenance[0]["commands"])
 
-  # Too little time for the next job: stop before it, exit 75, nothing started.
-  out = cli(env, "run", *common, "--minutes=0.01")
-  assert out.returncode == 75 and "stopping before" in out.stdout
+  # Too little time for the next job (the resumed one, 1 s + 100 updates x 0.125 s): stop
+  # before it, exit 75, nothing started.
+  jobs = cl.plan(campaign, root, 21, MODEL)
+  assert [(j.workdir, j.resume, j.updates_left) for j in jobs[:2]] == [
+      (second, True, 100), (f"{root}/tiny/hopper_medium/gcql/s0-1", False, 150)]
+  monkeypatch.setenv("ADAPTIVE_Q_DATA", env["ADAPTIVE_Q_DATA"])
+  assert cl.execute(campaign, root, jobs, MODEL, minutes=13.4 / 60) == 75
+  assert "stopping before " + second in capsys.readouterr().out
   assert not os.path.exists(f"{root}/tiny/hopper_medium")
 
   # Resume: the unfinished job continues from its checkpoint, the finished one is not rerun.
@@ -187,14 +196,15 @@ def test_campaign_run_kill_resume_pack_collect_report(setup, tmp_path):
   assert os.stat(f"{first}/summary.json").st_mtime_ns == done_mtime
   assert [r["iteration"] for r in json.load(open(f"{second}/config.json"))["resumes"]] == [0]
   assert set(cl.cell_states(campaign, root).values()) == {"done"}
-  assert "0 jobs" in cli(env, "plan", *common).stdout
+  assert cl.plan(campaign, root, 21, MODEL) == []
 
   # Collect again: the rest is added, the resumed run replaces its unfinished copy, the finished
   # run is unchanged; a finished run that differs here is refused, not overwritten.
   archive = str(tmp_path / "all.tgz")
   campaign_archive.pack(f"{root}/tiny", archive)
   out = campaign_archive.collect(archive, here)
-  assert out["updated"] == ["hopper_random/redq/s0-1"] and out["unchanged"] == ["hopper_random/gcql/s0-1"]
+  assert out["updated"] == ["hopper_random/redq/s0-1"]
+  assert out["unchanged"] == ["hopper_random/gcql/s0-1"]
   assert len(out["added"]) == 2 and not out["refused"]
   assert not os.path.exists(f"{here}/tiny/hopper_random/redq/s0-1/checkpoints")
   tampered = f"{here}/tiny/hopper_medium/gcql/s0-1/summary.json"
@@ -215,7 +225,8 @@ def test_campaign_run_kill_resume_pack_collect_report(setup, tmp_path):
   scores = np.array([json.loads(l)["normalized_score"] for l in open(f"{second}/metrics.jsonl")])
   best, final = scores.max(0), scores[-1]
   row = next(r for r in rows if r.startswith("| hopper_random | redq |"))
-  assert f"{best.mean():.1f} ± {best.std():.1f} | {final.mean():.1f} ± {final.std():.1f} | 12±17 |" in row
+  assert (f"{best.mean():.1f} ± {best.std():.1f} | {final.mean():.1f} ± {final.std():.1f} "
+          "| 12±17 |") in row
   assert os.path.getsize(f"{here}/tiny/curves.png") > 0
 
 
