@@ -309,8 +309,8 @@ def _flag_text(value) -> str:
 def plan(campaign: Campaign, root: str, budget_s: float, model: TimeModel) -> list[Job]:
   """Jobs for every cell not finished: unfinished run directories first (resumed), then the
   pending seeds of each (task, algo), packed as many per job as fit `budget_s`. A pair whose
-  single learner does not fit becomes one job of all its pending seeds, continued across
-  leases. CampaignError when even one checkpoint segment cannot fit."""
+  single learner does not fit becomes one job of as many pending seeds as reach their first
+  checkpoint within `budget_s`, continued across leases; CampaignError when one seed does not."""
   claimed = cells(campaign, scan(campaign, root))
   jobs = [_job(campaign, root, model, budget_s, r.task, r.algo, r.seeds[0], len(r.seeds), r)
           for r in {id(r): r for r in claimed.values() if not r.done}.values()]
@@ -318,8 +318,15 @@ def plan(campaign: Campaign, root: str, budget_s: float, model: TimeModel) -> li
     for algo in campaign.algos:
       pending = [s for s in campaign.seeds if (task, algo, s) not in claimed]
       make = lambda seed, n: _job(campaign, root, model, budget_s, task, algo, seed, n)
-      fits = [n for n in range(1, len(pending) + 1) if not make(pending[0], n).split]
-      size = max(fits, default=len(pending))
+      splits = []  # for 1, 2, ... seeds while a process reaches its first checkpoint in time
+      for n in range(1, len(pending) + 1):
+        try:
+          splits.append(make(pending[0], n).split)
+        except CampaignError:
+          if n == 1:
+            raise
+          break
+      size = max((n for n, split in enumerate(splits, 1) if not split), default=len(splits))
       for group in _contiguous(pending):
         k = math.ceil(len(group) / size)
         sizes = [len(group) // k + (i < len(group) % k) for i in range(k)]
@@ -404,7 +411,8 @@ def describe(campaign: Campaign, root: str, jobs: list[Job], model: TimeModel,
       lines.append(f"note: job {i} ({j.task} {j.algo} x{j.num_seeds}) needs {j.estimate_s / 60:.1f} "
                    f"min, more than one {budget_s / 60:g}-min job: it runs across ~{j.leases} "
                    "leases, each stopping at an iteration boundary with a checkpoint "
-                   "(experiments.run --max_minutes) and resumed by the next")
+                   "(experiments.run --max_minutes) and resumed by the next; that checkpoint must "
+                   "come back from each lease (pack takes it up to --max_checkpoint_mib)")
   total = sum(j.estimate_s for j in jobs) / 60
   lines.append(f"{len(jobs)} jobs, ~{total:.0f} GPU-min, plus {model.dataset_s / 60:.1f} min for "
                f"each task's dataset on a machine that lacks it: about "

@@ -65,6 +65,8 @@ def test_plan_packs_seeds_within_the_budget(setup, tmp_path):
   jobs = cl.plan(campaign, str(tmp_path), 12, MODEL)  # one learner (16 s) does not fit: split
   assert [(j.num_seeds, j.split, j.leases) for j in jobs] == [(2, True, 2)] * 4  # 18.75 s / 11 s
   assert "runs across ~2 leases" in cl.describe(campaign, str(tmp_path), jobs, MODEL, 12)
+  jobs = cl.plan(campaign, str(tmp_path), 7, MODEL)  # 2 seeds reach no checkpoint (7.25 s): 1
+  assert [(j.num_seeds, j.split, j.leases) for j in jobs] == [(1, True, 3)] * 8  # 15 s / 6 s
   with pytest.raises(cl.CampaignError, match="too small.*first checkpoint"):
     cl.plan(campaign, str(tmp_path), 5, MODEL)  # 1 s + 50 updates x 0.1 s > 5 s
 
