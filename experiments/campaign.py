@@ -15,7 +15,8 @@ cell seed first+k is learner k of that run). The plan is recomputed from the gri
 directories found, so finished cells are never planned again and an unfinished run directory
 is resumed by the same command. Time estimates: startup_s + updates x (seconds per update of an
 S-seed program, from the bench table) / efficiency, plus dataset_s when the job's dataset is
-not on the machine (its first job builds it).
+not on the machine (its first job builds it). experiments/campaign_jobs.py runs the jobs,
+experiments/campaign_archive.py packs and collects them (BUILD.md "Campaigns").
 """
 from __future__ import annotations
 
@@ -25,11 +26,7 @@ import importlib.util
 import json
 import math
 import os
-import shlex
-import signal
-import subprocess
 import sys
-import time
 from typing import Optional
 
 from absl import app, flags
@@ -436,118 +433,6 @@ def leases_needed(jobs: list[Job], budget_s: float, model: TimeModel) -> int:
   return n
 
 
-def _has_dataset(campaign: Campaign, task: str, algo: str) -> bool:
-  from adaptive_q.data import registry
-  return not campaign.config(task, algo).replay.use_dataset or registry.dataset_path(task).exists()
-
-
-def _die_with_parent():
-  """In the child: SIGKILL when the campaign process dies (a killed campaign kills its job)."""
-  try:
-    import ctypes
-    ctypes.CDLL(None).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG (Linux)
-  except (OSError, AttributeError):
-    pass
-
-
-def _log(path: str, **entry) -> None:
-  with open(path, "a") as f:
-    f.write(json.dumps({"at": time.strftime("%Y-%m-%dT%H:%M:%S%z"), **entry}) + "\n")
-
-
-def execute(campaign: Campaign, root: str, jobs: list[Job], model: TimeModel, minutes: float) -> int:
-  """Runs `jobs` in order as subprocesses, each with --max_minutes of the time left, stopping
-  before one that would not fit. Exit status: 0 all done, 75 stopped with jobs left, 1 a job
-  failed (the others still ran), 128 + signal when stopped by SIGTERM / SIGINT (forwarded to the
-  job, which checkpoints)."""
-  os.makedirs(campaign_dir(campaign, root), exist_ok=True)
-  log = os.path.join(campaign_dir(campaign, root), "campaign_log.jsonl")
-  _log(log, event="start", cwd=os.getcwd(), host=os.uname().nodename,
-       command=shlex.join(["python", "-m", "experiments.campaign"] + sys.argv[1:]))
-  start, failed, child, received = time.time(), [], [None], []
-
-  def forward(signum, frame):
-    received.append(signum)
-    if child[0] is not None and child[0].poll() is None:
-      child[0].send_signal(signum)
-
-  previous = {s: signal.signal(s, forward) for s in (signal.SIGTERM, signal.SIGINT)}
-  try:
-    for i, job in enumerate(jobs, 1):
-      left = minutes * 60 - (time.time() - start)
-      need = (job.segment_s if job.split else job.estimate_s) + (
-          0 if _has_dataset(campaign, job.task, job.algo) else model.dataset_s)
-      if need > left or received:
-        print(f"stopping before {job.workdir}: it needs ~{need / 60:.1f} min and "
-              f"{max(left, 0) / 60:.1f} are left; rerun to continue", flush=True)
-        _log(log, event="stop", before=job.workdir, need_s=round(need), left_s=round(left))
-        return 128 + received[0] if received else PAUSED
-      argv = job.argv(campaign, sys.executable) + [f"--max_minutes={left / 60:.3f}"]
-      print(f"[{i}/{len(jobs)}] python {' '.join(argv[1:])}", flush=True)
-      os.makedirs(job.workdir, exist_ok=True)
-      t0 = time.time()
-      with open(os.path.join(job.workdir, "log.txt"), "a") as out:
-        child[0] = subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT,
-                                    start_new_session=True, preexec_fn=_die_with_parent)
-        rc = child[0].wait()
-      child[0] = None
-      rc = 128 - rc if rc < 0 else rc
-      _log(log, event="job", workdir=job.workdir, command=shlex.join(["python"] + argv[1:]), rc=rc,
-           seconds=round(time.time() - t0, 1))
-      print(f"  rc={rc} after {time.time() - t0:.0f} s: {_last_line(job.workdir)}", flush=True)
-      if rc == PAUSED or rc >= 128:
-        return rc
-      if rc != 0:
-        failed.append(job.workdir)
-  finally:
-    for s, h in previous.items():
-      signal.signal(s, h)
-  if failed:
-    print(f"failed: {', '.join(failed)} (see log.txt there)", file=sys.stderr)
-  return 1 if failed else 0
-
-
-def _last_line(workdir: str) -> str:
-  with open(os.path.join(workdir, "log.txt"), errors="replace") as f:
-    lines = [line.strip() for line in f if line.strip()]
-  return lines[-1][:300] if lines else ""
-
-
-def run_command(argv: list[str], cwd: str, log_path: str) -> int:
-  """One job as a submitit task: the command, its output appended to `log_path`; its exit status."""
-  os.makedirs(os.path.dirname(log_path), exist_ok=True)
-  with open(log_path, "a") as out:
-    return subprocess.run(argv, cwd=cwd, stdout=out, stderr=subprocess.STDOUT).returncode
-
-
-def submit(campaign: Campaign, root: str, jobs: list[Job], executor: str, budget_min: float,
-           partition: Optional[str] = None) -> int:
-  """The jobs as one submitit job array (SLURM), or local processes; each with --max_minutes
-  of the budget. Waits for local jobs; rerun after a SLURM array ended to continue."""
-  try:
-    import submitit
-  except ImportError:
-    raise CampaignError("submit needs submitit: pip install -e '.[campaign]'") from None
-  folder = os.path.join(campaign_dir(campaign, root), "submitit")
-  if executor == "local":
-    ex = submitit.LocalExecutor(folder)
-  else:
-    ex = submitit.AutoExecutor(folder, cluster="slurm")
-    ex.update_parameters(gpus_per_node=1, slurm_partition=partition)
-  ex.update_parameters(timeout_min=math.ceil(budget_min) + 5)
-  argvs = [j.argv(campaign, sys.executable) + [f"--max_minutes={budget_min}"] for j in jobs]
-  handles = ex.map_array(run_command, argvs, [os.getcwd()] * len(jobs),
-                         [os.path.join(j.workdir, "log.txt") for j in jobs])
-  for job, handle in zip(jobs, handles):
-    print(f"submitted {handle.job_id}: {job.workdir}", flush=True)
-  if executor != "local":
-    return 0
-  rcs = [h.result() for h in handles]
-  for job, rc in zip(jobs, rcs):
-    print(f"  rc={rc}: {job.workdir}")
-  return 0 if all(rc == 0 for rc in rcs) else PAUSED if all(rc in (0, PAUSED) for rc in rcs) else 1
-
-
 COMMANDS = ("plan", "run", "status", "submit", "pack", "collect")
 
 
@@ -555,7 +440,7 @@ def main(argv):
   if len(argv) != 2 or argv[1] not in COMMANDS:
     raise app.UsageError(f"give one command: {', '.join(COMMANDS)}")
   command = argv[1]
-  from experiments import campaign_archive
+  from experiments import campaign_archive, campaign_jobs
   try:
     if command == "collect":
       if not FLAGS.archive:
@@ -586,15 +471,16 @@ def main(argv):
       print(describe(campaign, FLAGS.results_root, jobs, model, FLAGS.budget_min * 60))
     elif command == "run":
       minutes = FLAGS.budget_min if FLAGS.minutes is None else FLAGS.minutes
-      sys.exit(execute(campaign, FLAGS.results_root, jobs, model, minutes))
+      sys.exit(campaign_jobs.execute(campaign, FLAGS.results_root, jobs, model, minutes))
     else:
-      sys.exit(submit(campaign, FLAGS.results_root, jobs, FLAGS.executor, FLAGS.budget_min,
-                      FLAGS.slurm_partition))
+      sys.exit(campaign_jobs.submit(campaign, FLAGS.results_root, jobs, FLAGS.executor,
+                                    FLAGS.budget_min, FLAGS.slurm_partition))
   except CampaignError as e:
     print(f"CampaignError: {e}", file=sys.stderr)
     sys.exit(1)
 
 
 if __name__ == "__main__":
-  _define_flags()
-  app.run(main)
+  from experiments import campaign  # the instance campaign_jobs imports: one CampaignError
+  campaign._define_flags()
+  app.run(campaign.main)

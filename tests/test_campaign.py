@@ -14,7 +14,7 @@ import pytest
 from adaptive_q import runner
 from adaptive_q.data import generate_random, write_d4rl
 from experiments import campaign as cl
-from experiments import campaign_archive
+from experiments import campaign_archive, campaign_jobs
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TINY = dict(hidden_dims=[32, 32], batch_size=32, t_initial=50, t_online=100, t_offline=50,
@@ -186,7 +186,7 @@ def test_campaign_run_kill_resume_pack_collect_report(setup, tmp_path, monkeypat
   assert [(j.workdir, j.resume, j.updates_left) for j in jobs[:2]] == [
       (second, True, 100), (f"{root}/tiny/hopper_medium/gcql/s0-1", False, 150)]
   monkeypatch.setenv("ADAPTIVE_Q_DATA", env["ADAPTIVE_Q_DATA"])
-  assert cl.execute(campaign, root, jobs, MODEL, minutes=13.4 / 60) == 75
+  assert campaign_jobs.execute(campaign, root, jobs, MODEL, minutes=13.4 / 60) == 75
   assert "stopping before " + second in capsys.readouterr().out
   assert not os.path.exists(f"{root}/tiny/hopper_medium")
 
