@@ -232,7 +232,7 @@ def _drive(trainer: Trainer, records: RunRecords, checkpoints: Checkpointer, wri
   def boundary(trainer, host_state, elapsed):
     i = trainer.iteration
     now, updates = time.time(), trainer.updates
-    per_update = (now - last[0]) / max(updates - last[1], 1) if updates > last[1] else 0.0
+    per_update = (now - last[0]) / (updates - last[1]) if updates > last[1] else 0.0
     last[:] = now, updates
     next_s = per_update * trainer.config.schedule.t_offline
     out_of_time = deadline is not None and i < trainer.num_iterations and now + next_s > deadline
