@@ -121,18 +121,21 @@ def load_campaign(spec: str) -> Campaign:
   for ok, msg in checks:
     if not ok:
       raise CampaignError(f"{path}: {msg}")
-  from experiments import run as run_cli  # its flags' parsers check the values
-  for name, value in c.overrides.items():
-    try:
-      run_cli.FLAGS[name].parser.parse(_flag_text(value))
-    except ValueError as e:
-      raise CampaignError(f"{path}: overrides: {name}={value!r}: {e}") from None
   for task in c.tasks:
     for algo in c.algos:
       try:
         c.config(task, algo)
-      except ValueError as e:
+      except (ValueError, TypeError) as e:
         raise CampaignError(f"{path}: {task} x {algo}: {e}") from None
+  run_args = {k: c.overrides[k] for k in RUN_FLAGS if k in c.overrides}
+  if run_args:
+    from adaptive_q import runner  # experiments.run's check of these flags
+    args = {"env_backend": "auto", "dataset_mode": "d4rl", "precision": "default",
+            "checkpoint_every": 1, **run_args}
+    try:
+      runner.check_run_args(c.config(c.tasks[0], c.algos[0]), **args)
+    except (ValueError, TypeError) as e:
+      raise CampaignError(f"{path}: overrides: {e}") from None
   return c
 
 

@@ -90,7 +90,7 @@ def test_cli_rejects_bad_campaigns_in_one_line(setup, tmp_path):
   bad = write_campaign(tmp_path / "bad.py", algos=("gcql", "nope"))
   badflag = write_campaign(tmp_path / "badflag.py", overrides=dict(TINY, env_backend="cuda"))
   for args, message in (([f"--campaign={bad}"], "unknown algo 'nope'"),
-                        ([f"--campaign={badflag}"], "env_backend='cuda': value should be one of"),
+                        ([f"--campaign={badflag}"], "env_backend='cuda' must be one of auto"),
                         (["--campaign=nope"], "no campaign 'nope'"),
                         ([f"--campaign={setup[0]}", "--budget_min=0.05"], "too small")):
     out = cli(env, "plan", *args, *RATES)
@@ -193,7 +193,8 @@ def test_campaign_run_kill_resume_pack_collect_report(setup, tmp_path, monkeypat
   # Resume: the unfinished job continues from its checkpoint, the finished one is not rerun.
   out = cli(env, "run", *common, "--minutes=10")
   assert out.returncode == 0, out.stdout + out.stderr
-  assert out.stdout.count("rc=0") == 3 and f"--workdir={second}" in out.stdout.splitlines()[0]
+  started = [line for line in out.stdout.splitlines() if line.startswith("[")]
+  assert len(started) == 3 and out.stdout.count("rc=0") == 3 and f"--workdir={second}" in started[0]
   assert open(f"{first}/summary.json", "rb").read() == done_bytes
   assert os.stat(f"{first}/summary.json").st_mtime_ns == done_mtime
   assert [r["iteration"] for r in json.load(open(f"{second}/config.json"))["resumes"]] == [0]
