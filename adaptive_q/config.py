@@ -15,6 +15,7 @@ default says where it comes from:
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Optional, Sequence
 
 ENVS = ("hopper", "walker2d", "halfcheetah")
@@ -167,7 +168,14 @@ def make_config(task: str, algo: str = "gcql", profile: str = "paper", seed: int
 def validate(config: Config) -> None:
   """Rejects inconsistent values before any heavy work, naming the flag and the fix."""
   a, r, s = config.agent, config.replay, config.schedule
+  not_finite = [f"{f.name}={getattr(c, f.name)}" for c in (a, r, s) for f in dataclasses.fields(c)
+                if isinstance(getattr(c, f.name), float) and not math.isfinite(getattr(c, f.name))]
+  if not_finite:
+    raise ValueError(f"invalid config: {', '.join(not_finite)} must be finite")
   checks = [
+      (a.cql_alpha >= 0, f"cql_alpha={a.cql_alpha} must be >= 0 (0 turns the penalty off)"),
+      (a.awac_lambda > 0 and a.off2on_temperature > 0,
+       f"awac_lambda={a.awac_lambda} and off2on_temperature={a.off2on_temperature} must be > 0"),
       (0.0 <= r.online_prob <= 1.0, f"online_prob={r.online_prob} must be in [0, 1]"),
       (a.num_critics >= 1, f"num_critics={a.num_critics} must be >= 1"),
       (1 <= a.num_target_critics <= a.num_critics,

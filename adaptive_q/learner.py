@@ -228,6 +228,19 @@ def _dims(config, obs_dim, act_dim):
   return obs_dim, act_dim
 
 
+def check_batch(batch) -> dict:
+  """`batch` with the keys an update needs; our dataset loaders' `terminals` is taken as
+  `dones`. ValueError naming the expected keys when one is missing."""
+  if "dones" not in batch and "terminals" in batch:
+    batch = {**batch, "dones": batch["terminals"]}
+  missing = [k for k in BATCH_KEYS if k not in batch]
+  if missing:
+    raise ValueError(f"the batch has no {', '.join(map(repr, missing))}; an update needs "
+                     f"{', '.join(BATCH_KEYS)} ('terminals', as adaptive_q.data's loaders name "
+                     f"it, is accepted for 'dones')")
+  return batch
+
+
 def make_update_fn(config, obs_dim: Optional[int] = None, act_dim: Optional[int] = None):
   """The public single-agent API: `init_fn, update_fn = make_update_fn(config)`.
 
@@ -237,7 +250,7 @@ def make_update_fn(config, obs_dim: Optional[int] = None, act_dim: Optional[int]
   init_fn(key) -> TrainState
   update_fn(state, batch, conservative_weight, key) -> (state, metrics)
     batch: observations [B, obs], actions [B, act], rewards [B], next_observations [B, obs],
-    dones [B]; conservative_weight: W of eq. 6, a traced scalar (the CQL work is skipped, not
+    dones [B] (or terminals [B], as adaptive_q.data's loaders return); conservative_weight: W of eq. 6, a traced scalar (the CQL work is skipped, not
     just zeroed, when it is 0). Pure and jittable. For many seeds prefer `make_update_many_fn`,
     which keeps that skipping under a seed axis.
   """
@@ -250,7 +263,7 @@ def make_update_fn(config, obs_dim: Optional[int] = None, act_dim: Optional[int]
 
   def update_fn(state, batch, conservative_weight, key):
     w = jnp.asarray(conservative_weight, jnp.float32).reshape(1)
-    new_state, metrics = learner.step(add(state), add(batch), w, key[None])
+    new_state, metrics = learner.step(add(state), add(check_batch(batch)), w, key[None])
     return drop(new_state), drop(metrics)
 
   return init_fn, update_fn
@@ -268,6 +281,7 @@ def make_update_many_fn(config, num_seeds: int = 1, obs_dim: Optional[int] = Non
     def body(state, xs):
       batch, w, k = xs
       return learner.step(state, batch, w, seed_keys(k, num_seeds))
-    return jax.lax.scan(body, state, (batches, weights, jax.random.split(key, weights.shape[0])))
+    return jax.lax.scan(body, state, (check_batch(batches), weights,
+                                      jax.random.split(key, weights.shape[0])))
 
   return learner.init, update_many_fn

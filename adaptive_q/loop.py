@@ -108,13 +108,16 @@ class Trainer:
   def num_iterations(self) -> int:
     return self.config.schedule.online_steps // self.config.schedule.t_online
 
-  def train(self, num_updates: int):
-    """Dispatches `num_updates` updates (asynchronously); returns device metrics."""
-    chunks = []
-    for _ in range(num_updates // self.config.schedule.updates_per_call):
+  def train(self, num_updates: int, dispatched: Optional[Callable] = None):
+    """Dispatches `num_updates` updates (asynchronously); returns device metrics.
+    `dispatched(metrics, updates)` follows each chunk (updates: the count once it is done)."""
+    chunks, per_call = [], self.config.schedule.updates_per_call
+    for _ in range(num_updates // per_call):
       self.key, k = jax.random.split(self.key)
       self.state, metrics = self._chunk(self.state, self.device_replay, self.layout.replicate(k))
       chunks.append(metrics)
+      if dispatched is not None:
+        dispatched(metrics, self.updates + len(chunks) * per_call)
     self.updates += num_updates
     return chunks
 
@@ -133,13 +136,14 @@ class Trainer:
     return self.env.evaluate(self.learner.actor, actor_host, self.config.schedule.eval_episodes, seed)
 
   def run(self, report: Callable[[dict], None], boundary: Optional[Callable] = None,
-          start_time: Optional[float] = None):
+          start_time: Optional[float] = None, dispatched: Optional[Callable] = None):
     """Algorithm 1, from the start or from a restored boundary. `report(record)` gets one record
     per evaluation (iteration 0 = after pre-training). `boundary(trainer, host_state, elapsed)`
-    runs at every iteration boundary (see the module doc), e.g. to checkpoint."""
+    runs at every iteration boundary (see the module doc), e.g. to checkpoint. `dispatched`:
+    see `train` (e.g. a progress bar)."""
     start = time.time() if start_time is None else start_time
     if self.pending is None:
-      self.pending = (self.train(self.config.schedule.t_initial), {})
+      self.pending = (self.train(self.config.schedule.t_initial, dispatched), {})
     while True:
       host_state = self._settle()
       if boundary is not None:
@@ -148,7 +152,7 @@ class Trainer:
       if self.iteration < self.num_iterations:
         info = self.collect(host_state.actor)
         self.iteration += 1
-        self.pending = (self.train(self.config.schedule.t_offline), info)
+        self.pending = (self.train(self.config.schedule.t_offline, dispatched), info)
       returns = self.evaluate(host_state.actor, done["iteration"])  # overlaps with the training
       report(self._record(done, returns, time.time() - start))
       if done["iteration"] == self.num_iterations:

@@ -1,6 +1,6 @@
 """What a run leaves in its workdir: config.json, metrics.jsonl (one line per evaluation),
-checkpoints/ (adaptive_q/checkpoint.py) and summary.json. Finished results are never overwritten
-unless asked to."""
+checkpoints/ (adaptive_q/checkpoint.py), summary.json, and tensorboard/ when tensorboardX is
+installed. Finished results are never overwritten unless asked to."""
 from __future__ import annotations
 
 import fcntl
@@ -30,14 +30,16 @@ def _atomic_write(path: str, text: str) -> None:
 
 
 class RunRecords:
-  def __init__(self, workdir: str, overwrite: bool = False):
+  def __init__(self, workdir: str):
     self.workdir = workdir
     _check_writable(workdir)
     self.metrics_path = os.path.join(workdir, "metrics.jsonl")
     self.summary_path = os.path.join(workdir, "summary.json")
-    if os.path.exists(self.summary_path) and not overwrite:
-      raise ResultsExist(f"{self.summary_path} holds a finished run; pass --overwrite to replace "
-                         "it or choose another --workdir")
+
+  @property
+  def finished(self) -> bool:
+    """Whether summary.json holds a finished run."""
+    return os.path.exists(self.summary_path)
 
   def lock(self):
     """Takes the workdir for this process (released when it exits or the handle is closed);
@@ -89,6 +91,39 @@ class RunRecords:
 
   def write_summary(self, summary: dict[str, Any]) -> None:
     _atomic_write(self.summary_path, json.dumps(summary, indent=2) + "\n")
+
+  def read_summary(self) -> dict[str, Any]:
+    with open(self.summary_path) as f:
+      return json.load(f)
+
+
+class TensorBoardEvents:
+  """Each record's per-seed fields, averaged over seeds, as TensorBoard scalars at step
+  env_steps in <workdir>/tensorboard: a live view of a run. Does nothing without tensorboardX
+  (the `tensorboard` extra). `next_step`: env_steps of the next record; events a killed run
+  wrote from there on are dropped (TensorBoard's purge_step), so a resume does not repeat them."""
+
+  def __init__(self, workdir: str, next_step: int):
+    try:
+      from tensorboardX import SummaryWriter
+    except ImportError:
+      self.writer = None
+      return
+    self.writer = SummaryWriter(os.path.join(workdir, "tensorboard"), purge_step=next_step)
+
+  def add(self, record: dict[str, Any]) -> None:
+    if self.writer is None:
+      return
+    number = lambda v: isinstance(v, (int, float))
+    for name, value in record.items():
+      per_seed = isinstance(value, list) and value and all(map(number, value))
+      if name not in ("iteration", "env_steps") and (number(value) or per_seed):
+        self.writer.add_scalar(name, float(np.mean(value)), record["env_steps"])
+    self.writer.flush()
+
+  def close(self) -> None:
+    if self.writer is not None:
+      self.writer.close()
 
 
 def _check_writable(workdir: str) -> None:

@@ -23,9 +23,12 @@ import numpy as np
 
 from adaptive_q import config as config_lib
 from adaptive_q import data, envs, sharding
-from adaptive_q.checkpoint import Checkpointer, CheckpointError, check_same_run
+from adaptive_q.checkpoint import (Checkpointer, CheckpointError, check_same_run,
+                                   config_differences)
 from adaptive_q.loop import Trainer, TrainingDiverged
-from adaptive_q.records import ResultsExist, RunRecords, WorkdirError, summarize
+from adaptive_q.progress import ProgressBar
+from adaptive_q.records import (ResultsExist, RunRecords, TensorBoardEvents, WorkdirError,
+                                summarize)
 
 PRECISIONS = ("default", "tensorfloat32", "highest")
 
@@ -59,7 +62,7 @@ def load_dataset(config: config_lib.Config, path: Optional[str], mode: str, prog
             "next_observations": empty(spec.obs_dim), "terminals": empty()}, None
   path = str(path or data.get_dataset(config.task, progress=progress))
   if os.path.isdir(path) or not path.endswith((".hdf5", ".h5")):
-    dataset = data.load_minari(path)
+    dataset = data.load_minari(path, obs_dim=spec.obs_dim, act_dim=spec.act_dim)
   else:
     dataset = data.load_d4rl(path, mode=mode, obs_dim=spec.obs_dim, act_dim=spec.act_dim)
   return dataset, path
@@ -121,13 +124,15 @@ def stop_on_signals():
       signal.signal(s, h)
 
 
-def _git_commit() -> str:
+def git_commit(directory: str = os.path.dirname(os.path.abspath(__file__))) -> str:
+  """The commit hash checked out at `directory`, or 'unknown' (no git, no commit yet)."""
   try:
-    here = os.path.dirname(os.path.abspath(__file__))
-    return subprocess.run(["git", "-C", here, "rev-parse", "HEAD"], capture_output=True,
-                          text=True, timeout=10).stdout.strip() or "unknown"
+    out = subprocess.run(["git", "-C", directory, "rev-parse", "--verify", "--quiet", "HEAD"],
+                         capture_output=True, text=True, timeout=10)
   except (OSError, subprocess.SubprocessError):
     return "unknown"
+  commit = out.stdout.strip()
+  return commit if out.returncode == 0 and len(commit) == 40 else "unknown"
 
 
 def run(config: config_lib.Config, workdir: str, profile: str = "paper", env_backend: str = "auto",
@@ -147,13 +152,13 @@ def run(config: config_lib.Config, workdir: str, profile: str = "paper", env_bac
   layout = sharding.make_layout(config.num_seeds, num_devices)
   if layout.process_count > 1:
     workdir = os.path.join(workdir, f"process_{layout.process_index}")
-  records = RunRecords(workdir, overwrite=overwrite)
+  records = RunRecords(workdir)
   with records.lock():
     checkpoints = Checkpointer(os.path.join(workdir, "checkpoints"))
     if overwrite:
       checkpoints.clear()
       records.discard_summary()
-    elif checkpoints.iterations() and not resume:
+    elif checkpoints.iterations() and not resume and not records.finished:
       raise CheckpointError(f"{checkpoints.directory} holds checkpoints of an unfinished run; drop "
                             "--noresume to continue it, or pass --overwrite to start over")
     if precision != "default":
@@ -163,10 +168,12 @@ def run(config: config_lib.Config, workdir: str, profile: str = "paper", env_bac
     info = {"config": config_lib.to_dict(config), "profile": profile, "env_backend": backend,
             "dataset": {"path": path and os.path.abspath(path), "mode": dataset_mode,
                         "rows": int(len(dataset["rewards"])), "sha256": path and _checksum(path)},
-            "precision": precision, "commit": _git_commit(),
+            "precision": precision, "commit": git_commit(),
             "devices": [str(d) for d in jax.devices()], "sharding": layout.describe(),
             "jax": jax.__version__,
             "host": platform.node(), "started": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+    if records.finished:
+      return _finished_summary(records, info)
     ckpt = None
     if checkpoints.iterations():
       saved = records.read_config()
@@ -176,7 +183,6 @@ def run(config: config_lib.Config, workdir: str, profile: str = "paper", env_bac
       resumed = {"iteration": ckpt.iteration, "commit": info["commit"], "at": info["started"],
                  "devices": layout.num_devices}
       info = {**saved, "resumes": saved.get("resumes", []) + [resumed]}
-    records.write_config(info)
     env = envs.make(config.env_name, backend=backend)
     trainer = Trainer(config, env, dataset, lambda r: data.normalized_score(config.env_name, r),
                       layout)
@@ -184,6 +190,7 @@ def run(config: config_lib.Config, workdir: str, profile: str = "paper", env_bac
     if ckpt is not None:
       trainer.restore(ckpt)
       written = list(ckpt.meta["records"])
+    records.write_config(info)  # only once the dataset, env and learner were built
     records.start_metrics(written)
     with stop_on_signals() as received:
       _drive(trainer, records, checkpoints, written, ckpt, checkpoint_every, received, progress)
@@ -192,22 +199,34 @@ def run(config: config_lib.Config, workdir: str, profile: str = "paper", env_bac
   return summary
 
 
+def _finished_summary(records: RunRecords, info: dict) -> dict:
+  """The summary of the finished run in the workdir when it is this run; ResultsExist when it
+  is another one (or cannot be identified)."""
+  saved = records.read_config()
+  differences = ["config.json is missing"] if saved is None else config_differences(saved, info)
+  if differences:
+    raise ResultsExist(f"{records.summary_path} holds a finished run of another configuration "
+                       f"({'; '.join(differences)}); pass --overwrite to replace it or choose "
+                       "another --workdir")
+  print(f"{records.workdir} already holds this finished run ({records.summary_path}); nothing "
+        "to do (pass --overwrite to run it again)", file=sys.stderr, flush=True)
+  return records.read_summary()
+
+
 def _drive(trainer: Trainer, records: RunRecords, checkpoints: Checkpointer, written: list,
            ckpt, checkpoint_every: int, received: list, progress: bool) -> None:
-  """trainer.run with its records, checkpoints, the stop signal and a progress bar."""
+  """trainer.run with its records, TensorBoard events, checkpoints, the stop signal and a
+  progress bar."""
   config = trainer.config
-  bar = None
-  if progress:
-    from tqdm import tqdm
-    bar = tqdm(total=trainer.num_iterations + 1, initial=len(written), unit="eval",
-               desc=f"{config.task} {config.algo}")
+  bar = ProgressBar(trainer, f"{config.task} {config.algo}") if progress else None
+  events = TensorBoardEvents(records.workdir, len(written) * config.schedule.t_online)
 
   def report(record):
     records.append(record)
     written.append(record)
+    events.add(record)
     if bar is not None:
-      bar.update(1)
-      bar.set_postfix(score=f"{np.mean(record['normalized_score']):.1f}", steps=record["env_steps"])
+      bar.record(record)
 
   def boundary(trainer, host_state, elapsed):
     i = trainer.iteration
@@ -222,13 +241,16 @@ def _drive(trainer: Trainer, records: RunRecords, checkpoints: Checkpointer, wri
                            "to resume", received[0])
 
   start = time.time() - (ckpt.meta["wall_time"] if ckpt is not None else 0.0)
+  finished = False
   try:
-    trainer.run(report, boundary, start_time=start)
+    trainer.run(report, boundary, start_time=start, dispatched=bar and bar.dispatched)
+    finished = True
   except TrainingDiverged as e:
     kept = checkpoints.iterations()
     last = (f"the last good checkpoint, {checkpoints.path(kept[-1])} (iteration {kept[-1]}), is "
             "kept" if kept else "no checkpoint was written")
     raise TrainingDiverged(f"{e}; {last}") from None
   finally:
+    events.close()
     if bar is not None:
-      bar.close()
+      bar.close(finished)

@@ -22,7 +22,8 @@ from adaptive_q import data
 _TASK = flags.DEFINE_string("task", None, f"One of: {', '.join(data.TASKS)}.")
 _ALL = flags.DEFINE_bool("all", False, "Build every task (those that cannot be built are listed).")
 _ENVS = flags.DEFINE_list("envs", None, "With --all: only these envs' tasks (e.g. walker2d,hopper).")
-_NUM = flags.DEFINE_integer("num_transitions", None, "Rows to generate (default 1,000,000).")
+_NUM = flags.DEFINE_integer("num_transitions", None, "Rows to generate (default 1,000,000); "
+                           "another size is cached under its own name, <task>-n<rows>-v0aq.hdf5.")
 _MINARI = flags.DEFINE_string("minari_export_dir", None,
                               "Also export each dataset as Minari 'adaptive_q/<env>/<kind>-v0' "
                               "under this root.")
@@ -59,6 +60,9 @@ def build(task: str) -> None:
   arrays = data.read_d4rl(path, keys=("observations", "actions", "rewards", "next_observations",
                                       "terminals", "timeouts"))
   print(summary(task, path, arrays), flush=True)
+  if path != data.dataset_path(task):
+    print(f"  not the default size, so experiments.run does not pick it up: train on it with "
+          f"`python -m experiments.run --config={task} --dataset_path={path}`", flush=True)
   if _MINARI.value:
     export_minari(task, arrays, _MINARI.value)
 

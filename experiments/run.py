@@ -8,9 +8,9 @@ from.
 from __future__ import annotations
 
 import dataclasses
+import logging
 import os
 import sys
-import time
 import typing
 
 from absl import app, flags
@@ -39,9 +39,22 @@ flags.DEFINE_enum("dataset_mode", "d4rl", ("d4rl", "exact"),
                   "d4rl: qlearning_dataset semantics; exact: stored next_observations.")
 flags.DEFINE_enum("precision", "default", ("default", "tensorfloat32", "highest"),
                   "jax_default_matmul_precision for float32 matmuls.")
-flags.DEFINE_bool("progress", True, "Progress bar on stderr.")
+flags.DEFINE_bool("progress", True, "Progress bar on stderr: updates done, env steps, phase.")
 
 _SECTION_FLAGS = {}
+
+
+def _show(value) -> str:
+  return ",".join(map(str, value)) if isinstance(value, tuple) else str(value)
+
+
+def preset_help(section: str, name: str, default) -> str:
+  """'agent.hidden_dims (paper profile: 256,256; quick: 64,64; set by --algo=...)'."""
+  by_profile = {p: o.get(section, {}).get(name, default) for p, o in config_lib.PROFILES.items()}
+  text = f"{section}.{name} (paper profile: {_show(by_profile['paper'])}"
+  text += "".join(f"; {p}: {_show(v)}" for p, v in by_profile.items() if v != by_profile["paper"])
+  algos = [a for a, o in config_lib.ALGOS.items() if name in o.get(section, {})]
+  return text + (f"; set by --algo={'|'.join(algos)}" if algos else "") + ")"
 
 
 def _define_config_flags():
@@ -49,7 +62,7 @@ def _define_config_flags():
   for section, cls in config_lib.SECTIONS.items():
     hints = typing.get_type_hints(cls)
     for field in dataclasses.fields(cls):
-      kind, helptext = hints[field.name], f"{section}.{field.name} (preset: {field.default})"
+      kind, helptext = hints[field.name], preset_help(section, field.name, field.default)
       if kind is bool:
         flags.DEFINE_bool(field.name, None, helptext)
       elif kind is int:
@@ -72,26 +85,44 @@ def overrides_from_flags() -> dict:
     value = FLAGS[name].value
     if value is not None:
       if isinstance(value, list):
-        value = tuple(int(v) for v in value)
+        try:
+          value = tuple(int(v) for v in value)
+        except ValueError:
+          raise ValueError(f"--{name}={','.join(value)}: expected comma-separated integers, e.g. "
+                           f"--{name}=256,256") from None
       out.setdefault(section, {})[name] = value
   return out
 
 
+def fail(message: str) -> typing.NoReturn:
+  """Exits with status 1 after one line on stderr (no usage text)."""
+  print(message, file=sys.stderr)
+  sys.exit(1)
+
+
 def build_config() -> config_lib.Config:
   if FLAGS.config is None:
-    raise app.UsageError(f"--config is required; one of: {', '.join(config_lib.TASKS)}")
+    raise ValueError(f"--config is required; one of: {', '.join(config_lib.TASKS)}")
   return config_lib.make_config(FLAGS.config, FLAGS.algo, FLAGS.profile, FLAGS.seed,
                                 FLAGS.num_seeds, overrides_from_flags())
 
 
+def quiet_backend_probe() -> None:
+  """Drops JAX's INFO lines about platforms it probes and cannot use (e.g. "Unable to initialize
+  backend 'tpu'"), which absl prints on every run; --verbosity keeps them."""
+  if not FLAGS["verbosity"].present:
+    logging.getLogger("jax._src.xla_bridge").setLevel(logging.WARNING)
+
+
 def main(argv):
   del argv
+  quiet_backend_probe()
   from adaptive_q import sharding
   sharding.initialize_distributed()  # before anything touches a JAX backend
   try:
     config = build_config()
   except ValueError as e:
-    raise app.UsageError(str(e))
+    fail(str(e))
   workdir = FLAGS.workdir or os.path.join(
       "runs", f"{config.task}_{config.algo}_{FLAGS.profile}_s{config.seed}")
   from adaptive_q import runner  # heavy imports after flag validation
@@ -100,7 +131,7 @@ def main(argv):
                           FLAGS.checkpoint_every)
     sharding.make_layout(config.num_seeds, FLAGS.num_devices)
   except ValueError as e:
-    raise app.UsageError(str(e))
+    fail(str(e))
   try:
     summary = runner.run(config, workdir, profile=FLAGS.profile, env_backend=FLAGS.env_backend,
                          dataset_path=FLAGS.dataset_path, dataset_mode=FLAGS.dataset_mode,

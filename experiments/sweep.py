@@ -80,6 +80,7 @@ def set_flags(point: dict[str, str], defaults: dict[str, object]) -> None:
 
 def main(argv):
   del argv
+  run_cli.quiet_backend_probe()
   from adaptive_q import sharding
   sharding.initialize_distributed()
   if FLAGS.seeds is not None:
@@ -100,7 +101,7 @@ def main(argv):
                             FLAGS.checkpoint_every)
       sharding.make_layout(config.num_seeds, FLAGS.num_devices)
     except (ValueError, flags.Error) as e:
-      raise app.UsageError(f"sweep point {point_name(point)}: {e}")
+      run_cli.fail(f"sweep point {point_name(point)}: {e}")
     plan.append((point, config))
   set_flags({}, defaults)
   root = FLAGS.workdir or os.path.join(

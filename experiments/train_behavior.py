@@ -198,7 +198,7 @@ def main(argv):
   from adaptive_q.data import behavior
   from adaptive_q.loop import Trainer
   from adaptive_q.records import RunRecords
-  from adaptive_q.runner import _git_commit
+  from adaptive_q.runner import git_commit
 
   env_name, seed = _ENV.value, _SEED.value
   if (_EVAL_EVERY.value % T_ONLINE or _EXPERT_EVAL_EVERY.value % T_ONLINE
@@ -222,9 +222,9 @@ def main(argv):
   resuming = _RESUME.value and os.path.exists(os.path.join(checkpoint_dir, "checkpoint.pkl"))
   if _RESUME.value and not resuming:
     raise app.UsageError(f"--resume: no checkpoint in {checkpoint_dir}.")
-  records = RunRecords(workdir, overwrite=True)
+  records = RunRecords(workdir)
   records.write_config({"config": __import__("adaptive_q.config", fromlist=["to_dict"]).to_dict(config),
-                        "targets": targets, "command": command, "commit": _git_commit(),
+                        "targets": targets, "command": command, "commit": git_commit(),
                         **_versions()})
 
   backend = RecordingBackend(envs.make(env_name, backend="gymnasium"))
@@ -259,7 +259,7 @@ def main(argv):
             "obs_dim": spec.obs_dim, "act_dim": spec.act_dim,
             "log_std_bounds": [behavior.LOG_STD_MIN, behavior.LOG_STD_MAX],
             "algorithm": "SAC (adaptive_q Learner: num_critics=2, num_target_critics=2, W=0, UTD 1)",
-            "config": records_config["config"], "command": command, "commit": _git_commit(),
+            "config": records_config["config"], "command": command, "commit": git_commit(),
             "versions": _versions()}
     npz, js = behavior.save_policy(env_name, level, params_one, meta, policy_dir)
     print(f"saved {level}: {npz} ({os.path.getsize(npz) / 1e3:.0f} KB), {js}; "

@@ -151,22 +151,24 @@ def test_cql_pushes_ood_q_down():
 
 
 def test_seed_blocks_give_the_same_update():
-  """Gathering the W>0 seeds into blocks of any capacity gives the same update for every seed
-  as computing the penalty for all seeds (capacities (0, S))."""
+  """Gathering the W>0 seeds into blocks (padded where the count falls between capacities)
+  gives the same update for every seed as computing the penalty for all seeds in one block
+  (capacities (S,), no branch). The W patterns below use every block of (0, 3, 4): 0, 3 padded
+  (1 or 2 seeds), 3 exact and 4."""
   s = 4
   batches = {k: np.stack([make_batch(i)[k] for i in range(s)]) for k in make_batch()}
   key = jax.random.PRNGKey(7)
+  start = jax.jit(Learner(CFG, OBS, ACT, num_seeds=s).init)(jax.random.PRNGKey(0))
   outs = []
-  for caps in [(0, 1, 2, 3, 4), (0, 4), (0, 2, 4)]:
-    learner = Learner(CFG, OBS, ACT, num_seeds=s, capacities=caps)
-    state = learner.init(jax.random.PRNGKey(0))
-    for w in ([1, 0, 1, 0], [0, 0, 0, 1], [1, 1, 1, 1], [0, 0, 0, 0]):
-      state, m = jax.jit(learner.step)(state, batches, jnp.asarray(w, jnp.float32), seed_keys(key, s))
+  for caps in [(s,), (0, 3, 4)]:
+    step = jax.jit(Learner(CFG, OBS, ACT, num_seeds=s, capacities=caps).step)
+    state = start
+    for w in ([1, 0, 1, 0], [0, 0, 0, 1], [1, 1, 1, 0], [1, 1, 1, 1], [0, 0, 0, 0]):
+      state, m = step(state, batches, jnp.asarray(w, jnp.float32), seed_keys(key, s))
       assert np.all((np.asarray(m["cql_penalty"]) > 0) == np.asarray(w, bool))
     outs.append(state)
-  for other in outs[1:]:
-    for a, b in zip(jax.tree.leaves(outs[0]), jax.tree.leaves(other)):
-      np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+  for a, b in zip(jax.tree.leaves(outs[0]), jax.tree.leaves(outs[1])):
+    np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
 
 
 def test_update_many_scans_k_updates():
@@ -180,8 +182,9 @@ def test_update_many_scans_k_updates():
 
 
 def test_bad_capacities_rejected():
-  with pytest.raises(ValueError, match="capacities"):
-    Learner(CFG, OBS, ACT, num_seeds=3, capacities=(1, 3))
+  for caps in [(0, 2), (0, 3, 1, 3), (-1, 3), ()]:
+    with pytest.raises(ValueError, match="capacities .* must rise strictly to num_seeds=3"):
+      Learner(CFG, OBS, ACT, num_seeds=3, capacities=caps)
 
 
 def test_public_api_covers_the_policy_penalty_form():

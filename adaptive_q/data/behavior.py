@@ -38,7 +38,7 @@ from typing import Mapping
 import h5py
 import numpy as np
 
-from adaptive_q.data.d4rl import DatasetError
+from adaptive_q.data.d4rl import DatasetError, open_hdf5
 
 POLICY_DIR = Path(__file__).resolve().parent / "policies"
 LEVELS = ("medium", "expert")
@@ -298,7 +298,7 @@ def read_replay_buffer(path) -> dict[str, np.ndarray]:
   path = Path(path)
   if not path.exists():
     raise DatasetError(f"{path} does not exist.")
-  with h5py.File(path, "r") as f:
+  with open_hdf5(path) as f:
     if f.attrs.get("format") != REPLAY_FORMAT:
       raise DatasetError(f"{path} is not an adaptive_q replay buffer ({REPLAY_FORMAT}).")
     env = str(f.attrs["env"])

@@ -8,6 +8,7 @@ Episodes are stored back to back; a file usually ends inside an episode.
 """
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
 from pathlib import Path
@@ -38,6 +39,18 @@ def _check_readable(path: Path) -> None:
     raise DatasetError(f"{path} is not an HDF5 file (truncated download or wrong file?); {_FIX}.")
 
 
+@contextlib.contextmanager
+def open_hdf5(path):
+  """h5py.File(path, 'r') for reading; an unreadable file or chunk (a truncated download, a
+  corrupt block) raises DatasetError instead of h5py's OSError."""
+  try:
+    with h5py.File(path, "r") as f:
+      yield f
+  except OSError as e:
+    raise DatasetError(f"{path} cannot be read ({e}) (truncated download or wrong file?); "
+                       f"{_FIX}.") from None
+
+
 def _dataset_names(f: h5py.File) -> list[str]:
   """Full path names of every dataset in the file, as D4RL's `get_keys` lists them."""
   names = []
@@ -54,7 +67,7 @@ def read_d4rl(path, keys=None) -> dict[str, np.ndarray]:
   """
   path = Path(path)
   _check_readable(path)
-  with h5py.File(path, "r") as f:
+  with open_hdf5(path) as f:
     names = _dataset_names(f)
     wanted = names if keys is None else [k for k in keys if k in names]
     arrays = {k: f[k][()] for k in wanted}
@@ -68,7 +81,7 @@ def num_rows(path) -> int:
   """Number of steps (rows of `rewards`) in a D4RL file, read without loading the data."""
   path = Path(path)
   _check_readable(path)
-  with h5py.File(path, "r") as f:
+  with open_hdf5(path) as f:
     if "rewards" not in f:
       raise DatasetError(f"{path} is missing key 'rewards'; {_FIX}.")
     return len(f["rewards"])
@@ -184,8 +197,8 @@ def load_d4rl(path, mode: str = "d4rl", obs_dim: int | None = None, act_dim: int
   """Loads a D4RL file as float32 `observations, actions, rewards, next_observations, terminals`.
 
   See qlearning_transitions for the two modes. `obs_dim`/`act_dim`, when given, are checked.
-  Raises DatasetError when the file is missing, not HDF5, lacks keys, has rows of different
-  lengths, wrong dims or NaN/Inf values.
+  Raises DatasetError when the file is missing, not HDF5, unreadable (truncated, corrupt), lacks
+  keys, has rows of different lengths, wrong dims, NaN/Inf values or no usable transition.
   """
   if mode not in MODES:
     raise DatasetError(f"Unknown mode {mode!r}; use one of {MODES}.")
@@ -195,7 +208,11 @@ def load_d4rl(path, mode: str = "d4rl", obs_dim: int | None = None, act_dim: int
     raise DatasetError(f"{path} has no 'next_observations' key, which mode='exact' needs (D4RL v0 "
                        f"files lack it); use mode='d4rl' or {_FIX}.")
   validate(arrays, str(path), obs_dim, act_dim, required)
-  return qlearning_transitions(arrays, mode)
+  transitions = qlearning_transitions(arrays, mode)
+  if len(transitions["rewards"]) == 0:
+    raise DatasetError(f"{path} has {len(arrays['rewards'])} rows but 0 usable transitions (in "
+                       f"mode='d4rl' the last row and time-limit rows are dropped); {_FIX}.")
+  return transitions
 
 
 def episode_ends(arrays: Mapping[str, np.ndarray]) -> np.ndarray:

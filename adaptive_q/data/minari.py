@@ -19,7 +19,7 @@ import gymnasium as gym
 import h5py
 import numpy as np
 
-from adaptive_q.data.d4rl import DatasetError, episode_ends, validate
+from adaptive_q.data.d4rl import DatasetError, episode_ends, open_hdf5, validate
 
 MAIN_FILE = "main_data.hdf5"
 METADATA_FILE = "metadata.json"
@@ -196,7 +196,7 @@ def load_minari(path_or_id, root=None, obs_dim: int | None = None, act_dim: int 
     raise DatasetError(f"{data_dir} uses data_format={metadata['data_format']!r}; only 'hdf5' "
                        f"is supported. Convert it with minari (data_format='hdf5').")
   parts = {k: [] for k in ("observations", "actions", "rewards", "next_observations", "terminals")}
-  with h5py.File(data_dir / MAIN_FILE, "r") as f:
+  with open_hdf5(data_dir / MAIN_FILE) as f:
     for i in range(int(metadata["total_episodes"])):
       g = f[f"episode_{i}"]
       if not isinstance(g["observations"], h5py.Dataset):

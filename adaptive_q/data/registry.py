@@ -2,6 +2,8 @@
 
 Files live in `data_dir()` as `<env>_<kind>-v0aq.hdf5`: D4RL's layout and naming style, but our
 own version tag, since they come from Gymnasium v5 envs rather than D4RL's mujoco-py v2 ones.
+A file of another size than the default 1M rows is `<env>_<kind>-n<rows>-v0aq.hdf5`, so the
+default name always holds the default dataset.
 
 How each kind is built on first use (D4RL's recipe, notes/formats_envs.md §1.5):
   random         1M steps of uniform actions.
@@ -50,10 +52,12 @@ def task_spec(task: str) -> tuple[str, str]:
   return TASKS[task]
 
 
-def dataset_path(task: str) -> Path:
-  """`<data_dir>/<env>_<kind>-v0aq.hdf5`."""
+def dataset_path(task: str, num_transitions: int | None = None) -> Path:
+  """`<data_dir>/<env>_<kind>-v0aq.hdf5`, or `...-n<num_transitions>-v0aq.hdf5` for another
+  size than the default."""
   env, kind = task_spec(task)
-  return data_dir() / f"{env}_{kind}-{VERSION_TAG}.hdf5"
+  size = "" if num_transitions in (None, DEFAULT_NUM_TRANSITIONS) else f"-n{num_transitions}"
+  return data_dir() / f"{env}_{kind}{size}-{VERSION_TAG}.hdf5"
 
 
 def _provenance(task: str, num_transitions: int, seed: int, **extra) -> dict:
@@ -65,11 +69,11 @@ def _provenance(task: str, num_transitions: int, seed: int, **extra) -> dict:
           "gymnasium_version": gym.__version__, "mujoco_version": mujoco.__version__, **extra}
 
 
-def _missing(task: str, what: str) -> DatasetError:
+def _missing(task: str, what: str, n: int | None = None) -> DatasetError:
   env, kind = task_spec(task)
   level = "expert" if kind == "expert" else "medium"
   return DatasetError(
-      f"{dataset_path(task)} is missing; {task} is built from the shipped behaviour policies "
+      f"{dataset_path(task, n)} is missing; {task} is built from the shipped behaviour policies "
       f"and {what}. Make them with `{behavior.train_command(env, level)}` (writes "
       f"{policy_dir()}/{env}_{level}*), then build the file with "
       f"`python -m experiments.make_datasets --task={task}`.")
@@ -89,13 +93,14 @@ def _build_policy(task: str, n: int, progress: bool) -> Path:
     policy = behavior.load_policy(env, kind, policy_dir())
   except DatasetError as e:
     msg = str(e).split("; train it")[0]
-    raise _missing(task, msg[0].lower() + msg[1:]) from None
+    raise _missing(task, msg[0].lower() + msg[1:], n) from None
   seed = GENERATION_SEED + KIND_SEED_OFFSET[kind]
   if progress:
     print(f"Generating {task}: {n} steps of the {kind} policy ({policy.path.name}) -> "
-          f"{dataset_path(task)}", flush=True)
+          f"{dataset_path(task, n)}", flush=True)
   arrays = generate.generate_policy_dataset(env, policy.act_fn(), n, seed, progress=progress)
-  return write_d4rl(dataset_path(task), arrays, _provenance(task, n, seed, **_policy_info(policy)))
+  return write_d4rl(dataset_path(task, n), arrays,
+                    _provenance(task, n, seed, **_policy_info(policy)))
 
 
 def _build_medium_expert(task: str, n: int | None, progress: bool) -> Path:
@@ -106,7 +111,7 @@ def _build_medium_expert(task: str, n: int | None, progress: bool) -> Path:
                      "stitch_medium_expert (D4RL stitch_dataset.py)",
                      medium_sha256=str(parts[0]["metadata/behaviour_policy_sha256"].decode()),
                      expert_sha256=str(parts[1]["metadata/behaviour_policy_sha256"].decode()))
-  return write_d4rl(dataset_path(task), arrays, meta)
+  return write_d4rl(dataset_path(task, n), arrays, meta)
 
 
 def _build_medium_replay(task: str) -> Path:
@@ -130,27 +135,28 @@ def get_dataset(task: str, num_transitions: int | None = None, progress: bool = 
   """Path of the task's cached file, building and writing it first when it is missing.
 
   `num_transitions` (default 1,000,000) is the size of a random/medium/expert file, and of each
-  of the two parts of medium_expert; a cached file of another size raises DatasetError rather
-  than being silently reused. medium_replay has the shipped buffer's size (pass None).
+  of the two parts of medium_expert; each size has its own file (dataset_path), and a cached
+  file of the wrong size raises DatasetError rather than being silently reused. medium_replay
+  has the shipped buffer's size (pass None).
   Policy kinds need the shipped artifacts (`policy_dir()`); DatasetError names the command that
   makes a missing one.
   """
   env, kind = task_spec(task)
-  path = dataset_path(task)
+  path = dataset_path(task, num_transitions)
   if kind == "medium_replay" and num_transitions is not None:
     raise DatasetError(f"{task} has the fixed size of the shipped replay buffer; call "
                        f"get_dataset({task!r}) without num_transitions.")
+  n = num_transitions or DEFAULT_NUM_TRANSITIONS
   if path.exists():
-    if num_transitions is not None and kind != "medium_expert" and num_rows(path) != num_transitions:
-      raise DatasetError(f"{path} has {num_rows(path)} rows but num_transitions={num_transitions} "
-                         f"was requested; delete the file to regenerate it, or omit "
-                         f"num_transitions.")
+    if kind not in ("medium_expert", "medium_replay") and num_rows(path) != n:
+      raise DatasetError(f"{path} has {num_rows(path)} rows but {n} were expected (older "
+                         f"adaptive_q wrote every size under the default name); delete it to "
+                         f"regenerate it, or train on it with --dataset_path={path}.")
     return path
   if kind == "medium_replay":
     return _build_medium_replay(task)
   if kind == "medium_expert":
     return _build_medium_expert(task, num_transitions, progress)
-  n = num_transitions or DEFAULT_NUM_TRANSITIONS
   if kind != "random":
     return _build_policy(task, n, progress)
   arrays = generate.generate_random(env, n, GENERATION_SEED, progress=progress)

@@ -19,17 +19,34 @@ until the first step.
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import io
 import os
+import sys
 
 import flax.struct
 import gymnasium
 import jax
 import jax.numpy as jnp
 import mujoco
-from mujoco import mjx
 
 from adaptive_q.envs.base import EnvSpec
+
+
+def _import_mjx():
+  """`mujoco.mjx` without the 'Failed to import warp' lines it prints on every import when the
+  optional NVIDIA Warp backend is absent (the JAX backend used here does not need it)."""
+  out = io.StringIO()
+  with contextlib.redirect_stdout(out):
+    from mujoco import mjx
+  sys.stdout.write("".join(line for line in out.getvalue().splitlines(True)
+                           if not line.startswith(("Failed to import warp",
+                                                   "Failed to import mujoco_warp"))))
+  return mjx
+
+
+mjx = _import_mjx()
 
 ASSET_DIR = os.path.join(os.path.dirname(gymnasium.__file__), "envs", "mujoco", "assets")
 
