@@ -4,15 +4,17 @@ r"""Turns run directories into learning curves and a table next to the paper's T
 
 Each DIR is an `experiments.run` workdir (config.json + metrics.jsonl, all seeds of one run).
 Writes NAME/report.md (max-over-training and final normalized score, mean +- std over seeds, with
-the paper's Table 1 value beside ours) and, when matplotlib is installed, NAME/curves.png (one
-panel per task: mean and a one-std band over seeds against online steps, like the paper's
-Figure 4).
+the paper's Table 1 value beside ours) and, when matplotlib is installed (the `plot` extra:
+pip install -e ".[plot]"), NAME/curves.png (one panel per task: mean and a one-std band over
+seeds against online steps, like the paper's Figure 4). Runs of the same task and method are told
+apart by their directory names.
 """
 from __future__ import annotations
 
 import collections
 import json
 import os
+import sys
 
 import numpy as np
 from absl import app, flags
@@ -53,32 +55,42 @@ def load_run(path: str) -> dict:
           "scores": np.array([r["normalized_score"] for r in records])}
 
 
+def labels(runs: list[dict]) -> list[str]:
+  """Each run's method, with its directory name where several runs share task and method."""
+  count = collections.Counter((r["task"], r["algo"]) for r in runs)
+  return [f"{r['algo']} ({os.path.basename(os.path.normpath(r['path']))})"
+          if count[r["task"], r["algo"]] > 1 else r["algo"] for r in runs]
+
+
 def table(runs: list[dict]) -> str:
   lines = ["| task | method | seeds | evaluations | max normalized (ours) | final normalized (ours) "
            "| paper Table 1 (max) |", "|---|---|---|---|---|---|---|"]
-  for r in runs:
+  for r, label in zip(runs, labels(runs)):
     best, final = r["scores"].max(0), r["scores"][-1]
     paper = PAPER_TABLE1.get(r["task"], {}).get(r["algo"], "")
-    lines.append(f"| {r['task']} | {r['algo']} | {best.size} | {len(r['steps'])} | "
+    lines.append(f"| {r['task']} | {label} | {best.size} | {len(r['steps'])} | "
                  f"{best.mean():.1f} ± {best.std():.1f} | {final.mean():.1f} ± {final.std():.1f} | {paper} |")
   return "\n".join(lines) + "\n"
 
 
 def plot(runs: list[dict], path: str) -> bool:
+  """Writes the curves to `path`; False (and a note on stderr) without matplotlib."""
   try:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
   except ImportError:
+    print(f"note: {path} not written: matplotlib is not installed (pip install -e \".[plot]\")",
+          file=sys.stderr)
     return False
   by_task = collections.defaultdict(list)
-  for r in runs:
-    by_task[r["task"]].append(r)
+  for r, label in zip(runs, labels(runs)):
+    by_task[r["task"]].append((r, label))
   fig, axes = plt.subplots(1, len(by_task), figsize=(5 * len(by_task), 3.6), squeeze=False)
   for ax, (task, group) in zip(axes[0], sorted(by_task.items())):
-    for r in group:
+    for r, label in group:
       mean, std = r["scores"].mean(1), r["scores"].std(1)
-      ax.plot(r["steps"] / 1000, mean, label=r["algo"])
+      ax.plot(r["steps"] / 1000, mean, label=label)
       ax.fill_between(r["steps"] / 1000, mean - std, mean + std, alpha=0.25)
     ax.set(title=task, xlabel="online steps (K)", ylabel="normalized score")
     ax.legend()
@@ -87,16 +99,20 @@ def plot(runs: list[dict], path: str) -> bool:
   return True
 
 
+def write_report(runs: list[dict], out: str) -> str:
+  """Writes out/report.md (and out/curves.png, see plot); returns report.md's text."""
+  os.makedirs(out, exist_ok=True)
+  text = "# Results\n\n" + table(runs) + "\nRuns: " + ", ".join(r["path"] for r in runs) + "\n"
+  if plot(runs, os.path.join(out, "curves.png")):
+    text += "\n![learning curves](curves.png)\n"
+  with open(os.path.join(out, "report.md"), "w") as f:
+    f.write(text)
+  return text
+
+
 def main(argv):
   del argv
-  runs = [load_run(p) for p in FLAGS.runs]
-  os.makedirs(FLAGS.out, exist_ok=True)
-  text = "# Results\n\n" + table(runs) + "\nRuns: " + ", ".join(r["path"] for r in runs) + "\n"
-  if plot(runs, os.path.join(FLAGS.out, "curves.png")):
-    text += "\n![learning curves](curves.png)\n"
-  with open(os.path.join(FLAGS.out, "report.md"), "w") as f:
-    f.write(text)
-  print(text)
+  print(write_report([load_run(p) for p in FLAGS.runs], FLAGS.out))
 
 
 if __name__ == "__main__":

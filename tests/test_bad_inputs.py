@@ -11,7 +11,7 @@ import pytest
 from adaptive_q import runner
 from adaptive_q.checkpoint import Checkpointer, CheckpointError
 from adaptive_q.config import make_config
-from adaptive_q.data import DatasetError, generate_random, write_d4rl
+from adaptive_q.data import DatasetError, d4rl_to_minari, generate_random, write_d4rl, write_minari
 from adaptive_q.records import RunRecords, WorkdirError
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -29,6 +29,14 @@ def run(tmp_path, dataset, **kwargs):
   config = make_config("hopper_random", "gcql", "quick", overrides=QUICK)
   return runner.run(config, str(tmp_path / "run"), env_backend="gymnasium", dataset_path=dataset,
                     progress=False, **kwargs)
+
+
+def refused(tmp_path, dataset, match):
+  """run() raises DatasetError matching `match` and leaves no results behind."""
+  with pytest.raises(DatasetError, match=match):
+    run(tmp_path, dataset)
+  left = sorted(p.name for p in (tmp_path / "run").iterdir())
+  assert left == [".lock"], left  # no config.json, metrics.jsonl, checkpoints/ ...
 
 
 def write_raw(path, arrays):
@@ -66,6 +74,43 @@ def test_nan_in_data(tmp_path, hopper_arrays):
   with pytest.raises(DatasetError, match=r"key 'rewards' contains 1 NaN/Inf values \(first at row "
                                          r"7\); the file is corrupt"):
     run(tmp_path, path)
+
+
+@pytest.mark.parametrize("case", ["one row", "only time-limit rows"])
+def test_dataset_without_usable_transitions(tmp_path, hopper_arrays, case):
+  if case == "one row":
+    arrays, rows = {k: v[:1] for k, v in hopper_arrays.items()}, 1
+  else:
+    arrays, rows = dict(hopper_arrays, timeouts=np.ones(300, bool)), 300
+  refused(tmp_path, write_raw(tmp_path / "x.hdf5", arrays),
+          rf"x.hdf5 has {rows} rows but 0 usable transitions \(in mode='d4rl' the last row and "
+          r"time-limit rows are dropped\); regenerate it with")
+
+
+def test_truncated_hdf5(tmp_path, hopper_arrays):
+  whole = write_d4rl(tmp_path / "whole.hdf5", hopper_arrays).read_bytes()
+  half = tmp_path / "half.hdf5"
+  half.write_bytes(whole[:len(whole) // 2])
+  refused(tmp_path, str(half), r"half.hdf5 cannot be read \(.*\) \(truncated download or wrong "
+                               r"file\?\); regenerate it with")
+
+
+def test_corrupt_chunk_in_a_key_that_is_read(tmp_path, hopper_arrays):
+  path = write_d4rl(tmp_path / "x.hdf5", hopper_arrays)
+  with h5py.File(path, "r") as f:
+    chunk = f["actions"].id.get_chunk_info(0)
+  with open(path, "r+b") as f:
+    f.seek(chunk.byte_offset)
+    f.write(b"\xff" * 16)  # the start of the gzip stream
+  refused(tmp_path, str(path), r"x.hdf5 cannot be read \(.*\) \(truncated download or wrong "
+                               r"file\?\)")
+
+
+def test_minari_dataset_of_another_env(tmp_path):
+  episodes = d4rl_to_minari(generate_random("walker2d", 300, seed=0))
+  folder = write_minari(tmp_path / "minari", "walker2d-random-v0", episodes, "Walker2d-v5").parent
+  refused(tmp_path, str(folder), "'observations' has obs_dim=17 but obs_dim=11 was expected "
+                                 r"\(the dataset of another env\?\)")
 
 
 def test_not_an_hdf5_file(tmp_path):
@@ -109,23 +154,49 @@ def test_unknown_config_or_algo():
     make_config("hopper_random", "nope")
 
 
-def cli(*args):
+def cli(*args, env=None):
   return subprocess.run([sys.executable, "-m", "experiments.run", "--config=hopper_random",
                          "--profile=quick", *args], cwd=REPO, capture_output=True, text=True,
-                        timeout=120)
+                        timeout=120, env=env)
 
 
-@pytest.mark.parametrize("flag, message", [
-    ("--algo=nope", "flag --algo=nope: value should be one of <gcql|cql"),
-    ("--eval_episodes=0", "eval_episodes=0 must be >= 1"),
-    ("--checkpoint_every=0", "flag --checkpoint_every=0: 0 is not a positive integer"),
-    ("--seed=-1", "seed=-1 must be >= 0"),
-    ("--t_initial=-100", "t_initial=-100 and t_offline=200 must be >= 0"),
-    ("--init_temperature=0", "init_temperature=0.0 must be > 0"),
+ABSL_HINT = ["Pass --helpshort or --helpfull to see help on flags."]
+
+
+@pytest.mark.parametrize("flag, line, rest", [
+    ("--algo=nope", "FATAL Flags parsing error: flag --algo=nope: value should be one of <gcql|cql",
+     ABSL_HINT),
+    ("--checkpoint_every=0", "FATAL Flags parsing error: flag --checkpoint_every=0: 0 is not a "
+                             "positive integer", ABSL_HINT),
+    ("--eval_episodes=0", "invalid config: eval_episodes=0 must be >= 1", []),
+    ("--seed=-1", "invalid config: seed=-1 must be >= 0", []),
+    ("--t_initial=-100", "invalid config: t_initial=-100 and t_offline=200 must be >= 0", []),
+    ("--init_temperature=0", "invalid config: init_temperature=0.0 must be > 0", []),
+    ("--init_temperature=inf", "invalid config: init_temperature=inf must be finite", []),
+    ("--cql_alpha=nan", "invalid config: cql_alpha=nan must be finite", []),
+    ("--cql_alpha=-1", "invalid config: cql_alpha=-1.0 must be >= 0 (0 turns the penalty off)", []),
+    ("--hidden_dims=abc", "--hidden_dims=abc: expected comma-separated integers, e.g. "
+                          "--hidden_dims=256,256", []),
 ])
-def test_out_of_range_flags(flag, message):
+def test_out_of_range_flags(flag, line, rest):
+  """One line naming the flag (absl's own errors add its hint), no usage text, exit status 1."""
   out = cli(flag)
-  assert out.returncode != 0 and message in out.stderr, out.stderr[-2000:]
+  lines = out.stderr.strip().splitlines()
+  assert out.returncode == 1 and lines[0].startswith(line) and lines[1:] == rest, out.stderr[-2000:]
+
+
+def test_cli_error_is_one_line_without_backend_noise(tmp_path, hopper_arrays):
+  """A real run's refusal, with JAX free to probe its platforms (no JAX_PLATFORMS): stderr is
+  the error alone (no "Unable to initialize backend 'tpu'"), stdout has no "Failed to import
+  warp"."""
+  path = write_raw(tmp_path / "x.hdf5", {k: v[:1] for k, v in hopper_arrays.items()})
+  env = {k: v for k, v in os.environ.items() if k != "JAX_PLATFORMS"}
+  out = cli(f"--dataset_path={path}", f"--workdir={tmp_path / 'run'}", "--noprogress", env=env)
+  assert out.returncode == 1 and out.stdout == "", out.stdout
+  assert out.stderr == (f"DatasetError: {path} has 1 rows but 0 usable transitions (in "
+                        "mode='d4rl' the last row and time-limit rows are dropped); regenerate it "
+                        "with `python -m experiments.make_datasets --task=<task>` (or re-download "
+                        "the D4RL file).\n")
 
 
 def test_run_arguments_are_checked_before_any_work(tmp_path):

@@ -1,6 +1,7 @@
 """Tests of adaptive_q.data: D4RL loading/writing, Minari round trip, generation, registry."""
 import hashlib
 import json
+import shutil
 
 import gymnasium as gym
 import h5py
@@ -388,14 +389,20 @@ def test_registry_names(monkeypatch, tmp_path):
 def test_get_dataset_generates_random_once(monkeypatch, tmp_path):
   monkeypatch.setenv("ADAPTIVE_Q_DATA", str(tmp_path))
   path = data.get_dataset("hopper_random", num_transitions=1200, progress=False)
-  assert path == registry.dataset_path("hopper_random") and data.num_rows(path) == 1200
+  assert path == tmp_path / "hopper_random-n1200-v0aq.hdf5" and data.num_rows(path) == 1200
   raw = data.read_d4rl(path)
   assert raw["metadata/env_id"] == b"Hopper-v5" and raw["metadata/seed"] == 0
   stamp = path.stat().st_mtime_ns
-  assert data.get_dataset("hopper_random") == path and path.stat().st_mtime_ns == stamp
-  assert data.load_task("hopper_random")["observations"].shape[1] == 11
-  with pytest.raises(data.DatasetError, match="has 1200 rows but num_transitions=5"):
-    data.get_dataset("hopper_random", num_transitions=5)
+  assert data.get_dataset("hopper_random", 1200) == path and path.stat().st_mtime_ns == stamp
+  assert data.get_dataset("hopper_random", 5, progress=False) == tmp_path / "hopper_random-n5-v0aq.hdf5"
+  # the default name (what experiments.run trains on) is never taken by another size ...
+  assert registry.dataset_path("hopper_random") == tmp_path / "hopper_random-v0aq.hdf5"
+  assert not registry.dataset_path("hopper_random").exists()
+  # ... and a file of another size there (older adaptive_q wrote one) is refused, not used
+  shutil.copy(path, registry.dataset_path("hopper_random"))
+  with pytest.raises(data.DatasetError, match="hopper_random-v0aq.hdf5 has 1200 rows but 1000000 "
+                                              "were expected .*--dataset_path="):
+    data.load_task("hopper_random")
 
 
 def test_make_datasets_summary(tmp_path, hopper):

@@ -1,7 +1,9 @@
 """experiments.report: the table is computed from the run's records, the paper's value beside it."""
 import json
+import sys
 
 import numpy as np
+import pytest
 
 from experiments import report
 
@@ -22,3 +24,28 @@ def test_table_max_and_final(tmp_path):
   best, final = np.array([10.0, 6.0]), np.array([4.0, 6.0])
   assert f"{best.mean():.1f} ± {best.std():.1f}" in row and f"{final.mean():.1f} ± {final.std():.1f}" in row
   assert row.endswith("| 84±40 |") and "| 2 | 3 |" in row
+
+
+def test_runs_of_one_method_are_told_apart(tmp_path):
+  for name, algo in (("gcql_a", "gcql"), ("gcql_b", "gcql"), ("cql", "cql")):
+    write_run(tmp_path / name, "hopper_random", algo, [[1.0], [2.0]])
+  runs = [report.load_run(str(tmp_path / n)) for n in ("gcql_a", "gcql_b", "cql")]
+  assert report.labels(runs) == ["gcql (gcql_a)", "gcql (gcql_b)", "cql"]
+  rows = report.table(runs).splitlines()[2:]
+  assert [r.split(" | ")[1] for r in rows] == ["gcql (gcql_a)", "gcql (gcql_b)", "cql"]
+  plt = pytest.importorskip("matplotlib.pyplot")
+  assert report.plot(runs, str(tmp_path / "curves.png"))
+  legend = plt.gcf().axes[0].get_legend()
+  assert [t.get_text() for t in legend.get_texts()] == ["gcql (gcql_a)", "gcql (gcql_b)", "cql"]
+  plt.close("all")
+
+
+def test_report_without_matplotlib_says_so(tmp_path, monkeypatch, capsys):
+  write_run(tmp_path / "a", "hopper_random", "gcql", [[1.0], [2.0]])
+  monkeypatch.setitem(sys.modules, "matplotlib", None)  # import matplotlib -> ImportError
+  out = tmp_path / "out"
+  text = report.write_report([report.load_run(str(tmp_path / "a"))], str(out))
+  assert capsys.readouterr().err == (f"note: {out}/curves.png not written: matplotlib is not "
+                                     "installed (pip install -e \".[plot]\")\n")
+  assert (out / "report.md").read_text() == text and "curves.png" not in text
+  assert not (out / "curves.png").exists()

@@ -1,5 +1,8 @@
 """End to end: the quick profile through experiments.run, and the files it writes."""
 import json
+import os
+import re
+import struct
 import subprocess
 import sys
 
@@ -10,6 +13,8 @@ from adaptive_q.config import ALGOS, make_config
 from adaptive_q.data import generate_random, normalized_score, write_d4rl
 from adaptive_q.records import ResultsExist
 from adaptive_q import runner
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 @pytest.fixture(scope="module")
@@ -24,7 +29,7 @@ QUICK = {"schedule": dict(t_initial=100, t_online=100, t_offline=100, online_ste
          "replay": dict(online_capacity=150, t_start=100)}
 
 
-def test_quick_profile_writes_consistent_metrics(tiny_dataset, tmp_path):
+def test_quick_profile_writes_consistent_metrics(tiny_dataset, tmp_path, capsys):
   config = make_config("hopper_random", "gcql", "quick", seed=3, num_seeds=2, overrides=QUICK)
   workdir = str(tmp_path / "run")
   summary = runner.run(config, workdir, profile="quick", env_backend="gymnasium",
@@ -47,8 +52,81 @@ def test_quick_profile_writes_consistent_metrics(tiny_dataset, tmp_path):
   saved = json.load(open(f"{workdir}/config.json"))
   assert saved["config"]["num_seeds"] == 2 and saved["dataset"]["rows"] > 0
   assert len(saved["dataset"]["sha256"]) == 64
-  with pytest.raises(ResultsExist, match="--overwrite"):
-    runner.run(config, workdir, env_backend="gymnasium", dataset_path=tiny_dataset, progress=False)
+  assert saved["commit"] == runner.git_commit() and len(saved["commit"]) == 40
+  documented = documented_fields()
+  assert set(records[1]) <= documented["metrics.jsonl"], set(records[1]) - documented["metrics.jsonl"]
+  assert set(summary) == documented["summary.json"]
+  # TensorBoard: each record's per-seed fields, averaged over seeds, at step env_steps
+  events = tensorboard_scalars(f"{workdir}/tensorboard")
+  assert sorted(events["normalized_score"]) == [0, 100, 200, 300]
+  for r in records:
+    assert events["normalized_score"][r["env_steps"]] == pytest.approx(np.mean(r["normalized_score"]))
+    assert events["critic_loss"][r["env_steps"]] == pytest.approx(np.mean(r["critic_loss"]))
+  # a rerun of the finished run (e.g. "retry until exit 0" after a kill) returns its summary
+  assert runner.run(config, workdir, profile="quick", env_backend="gymnasium",
+                    dataset_path=tiny_dataset, progress=False) == summary
+  assert "already holds this finished run" in capsys.readouterr().err
+  other = make_config("hopper_random", "gcql", "quick", seed=4, num_seeds=2, overrides=QUICK)
+  with pytest.raises(ResultsExist, match=r"holds a finished run of another configuration "
+                                         r"\(config.seed: 3 in config.json, 4 now\); pass "
+                                         "--overwrite"):
+    runner.run(other, workdir, profile="quick", env_backend="gymnasium",
+               dataset_path=tiny_dataset, progress=False)
+
+
+def documented_fields() -> dict[str, set]:
+  """Field names of BUILD.md's tables of metrics.jsonl and summary.json fields."""
+  build = open(os.path.join(REPO, "BUILD.md")).read()
+  out = {}
+  for name in ("metrics.jsonl", "summary.json"):
+    table = build.split(f"| {name} field |")[1].split("\n\n")[0]
+    out[name] = set(re.findall(r"^\| `(\w+)`", table, re.M))
+  return out
+
+
+def tensorboard_scalars(folder) -> dict[str, dict[int, float]]:
+  """{tag: {step: value}} read back from the TFRecord event files in `folder`."""
+  from tensorboardX.proto import event_pb2
+  out = {}
+  for name in sorted(os.listdir(folder)):
+    data = open(os.path.join(folder, name), "rb").read()
+    i = 0
+    while i < len(data):
+      (n,) = struct.unpack("<Q", data[i:i + 8])
+      event = event_pb2.Event.FromString(data[i + 12:i + 12 + n])
+      i += 12 + n + 4
+      for v in event.summary.value:
+        out.setdefault(v.tag, {})[event.step] = v.simple_value
+  return out
+
+
+def test_progress_bar_counts_updates_and_env_steps(tiny_dataset, tmp_path, capsys):
+  config = make_config("hopper_random", "gcql", "quick", overrides=QUICK)
+  runner.run(config, str(tmp_path / "run"), env_backend="gymnasium", dataset_path=tiny_dataset)
+  frames = capsys.readouterr().err.replace("\r", "\n").splitlines()
+  # 100 pre-training updates, then 3 iterations of 100, in chunks of 50
+  seen = [re.search(r"\| (\d+)/400 .*phase=([\w-]+)", f).groups() for f in frames
+          if "phase=" in f]
+  assert ("0", "compiling") in seen and ("50", "pre-training") in seen
+  assert ("150", "online") in seen and seen[-1] == ("400", "done"), seen
+  assert "env_steps=300" in frames[-1] and "score=" in frames[-1]
+
+
+def test_help_shows_each_profiles_presets():
+  from experiments import run as cli
+  assert cli.FLAGS["hidden_dims"].help == "agent.hidden_dims (paper profile: 256,256; quick: 64,64)"
+  assert cli.FLAGS["num_critics"].help == ("agent.num_critics (paper profile: 5; set by "
+                                           "--algo=cql|gcql_we|td3bc|td3bc_gc|awac|redq_online)")
+
+
+def test_git_commit(tmp_path):
+  git = lambda *a: subprocess.run(["git", "-C", str(tmp_path), *a], check=True,
+                                  capture_output=True, text=True).stdout.strip()
+  git("init", "-q")
+  assert runner.git_commit(str(tmp_path)) == "unknown"  # no commit yet (git would say "HEAD")
+  git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-q", "--allow-empty", "-m", "x")
+  assert runner.git_commit(str(tmp_path)) == git("rev-parse", "HEAD")
+  assert runner.git_commit(str(tmp_path / "nowhere")) == "unknown"
 
 
 def test_cli_rejects_unknown_config_and_bad_flags():
@@ -76,3 +154,12 @@ def test_every_algo_runs_end_to_end(algo, tiny_dataset, tmp_path):
                        dataset_path=tiny_dataset, progress=False)
   assert summary["evaluations"] == 2 and summary["env_steps"] == 100
   assert np.isfinite(summary["final_normalized_score"]["mean"])
+
+
+def test_no_tensorboard_events_without_tensorboardx(tmp_path, monkeypatch):
+  from adaptive_q.records import TensorBoardEvents
+  monkeypatch.setitem(sys.modules, "tensorboardX", None)  # import tensorboardX -> ImportError
+  events = TensorBoardEvents(str(tmp_path), next_step=0)
+  events.add({"iteration": 0, "env_steps": 0, "normalized_score": [1.0]})
+  events.close()
+  assert os.listdir(tmp_path) == []
