@@ -250,8 +250,9 @@ def make_update_fn(config, obs_dim: Optional[int] = None, act_dim: Optional[int]
   init_fn(key) -> TrainState
   update_fn(state, batch, conservative_weight, key) -> (state, metrics)
     batch: observations [B, obs], actions [B, act], rewards [B], next_observations [B, obs],
-    dones [B] (or terminals [B], as adaptive_q.data's loaders return); conservative_weight: W of eq. 6, a traced scalar (the CQL work is skipped, not
-    just zeroed, when it is 0). Pure and jittable. For many seeds prefer `make_update_many_fn`,
+    dones [B] (or terminals [B], as adaptive_q.data's loaders return); conservative_weight: W
+    of eq. 6, a traced scalar (the CQL work is skipped, not just zeroed, when it is 0). Pure
+    and jittable. For many seeds prefer `make_update_many_fn`,
     which keeps that skipping under a seed axis.
   """
   obs_dim, act_dim = _dims(config, obs_dim, act_dim)

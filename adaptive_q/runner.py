@@ -141,7 +141,8 @@ def run(config: config_lib.Config, workdir: str, profile: str = "paper", env_bac
         checkpoint_every: int = 1, num_devices: Optional[int] = None) -> dict:
   """Runs Algorithm 1 for `config` and writes config.json, metrics.jsonl, checkpoints/ and
   summary.json. A workdir with checkpoints of an unfinished run is resumed (`resume`, refused
-  when the configuration or dataset differ); `overwrite` starts over, replacing everything.
+  when the configuration or dataset differ); one with this run finished returns its summary
+  (another finished run raises ResultsExist); `overwrite` starts over, replacing everything.
 
   The seeds are sharded over `num_devices` devices (None: all of them, on every process; see
   adaptive_q/sharding.py). A seed's random draws do not depend on it (its floats only up to
@@ -203,11 +204,12 @@ def _finished_summary(records: RunRecords, info: dict) -> dict:
   """The summary of the finished run in the workdir when it is this run; ResultsExist when it
   is another one (or cannot be identified)."""
   saved = records.read_config()
-  differences = ["config.json is missing"] if saved is None else config_differences(saved, info)
-  if differences:
-    raise ResultsExist(f"{records.summary_path} holds a finished run of another configuration "
-                       f"({'; '.join(differences)}); pass --overwrite to replace it or choose "
-                       "another --workdir")
+  differences = config_differences(saved, info) if saved else []
+  if saved is None or differences:
+    what = (f"of another configuration ({'; '.join(differences)})" if differences else
+            "without config.json (so it cannot be compared with this one)")
+    raise ResultsExist(f"{records.summary_path} holds a finished run {what}; pass --overwrite to "
+                       "replace it or choose another --workdir")
   print(f"{records.workdir} already holds this finished run ({records.summary_path}); nothing "
         "to do (pass --overwrite to run it again)", file=sys.stderr, flush=True)
   return records.read_summary()

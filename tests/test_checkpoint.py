@@ -184,11 +184,11 @@ def test_divergence_names_the_iteration_and_keeps_the_last_good_checkpoint(
     tiny_dataset, tmp_path, monkeypatch, when):
   train = Trainer.train
 
-  def poisoned(self, num_updates):
+  def poisoned(self, num_updates, dispatched=None):
     poison = lambda: self.state.replace(actor=jax.tree.map(lambda x: x * jnp.nan, self.state.actor))
     if self.iteration == 2 and when == "losses":
       self.state = poison()
-    chunks = train(self, num_updates)
+    chunks = train(self, num_updates, dispatched)
     if self.iteration == 2 and when == "parameters":
       self.state = poison()
     return chunks

@@ -394,7 +394,8 @@ def test_get_dataset_generates_random_once(monkeypatch, tmp_path):
   assert raw["metadata/env_id"] == b"Hopper-v5" and raw["metadata/seed"] == 0
   stamp = path.stat().st_mtime_ns
   assert data.get_dataset("hopper_random", 1200) == path and path.stat().st_mtime_ns == stamp
-  assert data.get_dataset("hopper_random", 5, progress=False) == tmp_path / "hopper_random-n5-v0aq.hdf5"
+  small = data.get_dataset("hopper_random", 5, progress=False)
+  assert small == tmp_path / "hopper_random-n5-v0aq.hdf5"
   # the default name (what experiments.run trains on) is never taken by another size ...
   assert registry.dataset_path("hopper_random") == tmp_path / "hopper_random-v0aq.hdf5"
   assert not registry.dataset_path("hopper_random").exists()

@@ -54,14 +54,15 @@ def test_quick_profile_writes_consistent_metrics(tiny_dataset, tmp_path, capsys)
   assert len(saved["dataset"]["sha256"]) == 64
   assert saved["commit"] == runner.git_commit() and len(saved["commit"]) == 40
   documented = documented_fields()
-  assert set(records[1]) <= documented["metrics.jsonl"], set(records[1]) - documented["metrics.jsonl"]
+  fields = set(records[1])
+  assert fields <= documented["metrics.jsonl"], fields - documented["metrics.jsonl"]
   assert set(summary) == documented["summary.json"]
   # TensorBoard: each record's per-seed fields, averaged over seeds, at step env_steps
   events = tensorboard_scalars(f"{workdir}/tensorboard")
   assert sorted(events["normalized_score"]) == [0, 100, 200, 300]
   for r in records:
-    assert events["normalized_score"][r["env_steps"]] == pytest.approx(np.mean(r["normalized_score"]))
-    assert events["critic_loss"][r["env_steps"]] == pytest.approx(np.mean(r["critic_loss"]))
+    for name in ("normalized_score", "critic_loss"):
+      assert events[name][r["env_steps"]] == pytest.approx(np.mean(r[name])), name
   # a rerun of the finished run (e.g. "retry until exit 0" after a kill) returns its summary
   assert runner.run(config, workdir, profile="quick", env_backend="gymnasium",
                     dataset_path=tiny_dataset, progress=False) == summary
