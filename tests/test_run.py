@@ -114,10 +114,12 @@ def test_progress_bar_counts_updates_and_env_steps(tiny_dataset, tmp_path, capsy
 
 
 def test_help_shows_each_profiles_presets():
-  from experiments import run as cli
-  assert cli.FLAGS["hidden_dims"].help == "agent.hidden_dims (paper profile: 256,256; quick: 64,64)"
-  assert cli.FLAGS["num_critics"].help == ("agent.num_critics (paper profile: 5; set by "
-                                           "--algo=cql|gcql_we|td3bc|td3bc_gc|awac|redq_online)")
+  out = subprocess.run([sys.executable, "-m", "experiments.run", "--help"], cwd=REPO,
+                       capture_output=True, text=True, timeout=120).stdout
+  text = " ".join(out.split())  # absl wraps long help lines
+  assert "--hidden_dims: agent.hidden_dims (paper profile: 256,256; quick: 64,64)" in text
+  assert ("--num_critics: agent.num_critics (paper profile: 5; set by "
+          "--algo=cql|gcql_we|td3bc|td3bc_gc|awac|redq_online)") in text
 
 
 def test_git_commit(tmp_path):
