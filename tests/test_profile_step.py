@@ -1,0 +1,36 @@
+"""experiments.profile_step: the trace reduction's arithmetic, and one tiny case on the CPU."""
+import gzip
+import json
+import os
+import subprocess
+import sys
+
+from experiments.profile_step import _union_ns, kind_of
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def test_union_of_kernel_intervals():
+  # [0,10) and [5,12) overlap -> 12; [20,25) apart -> 5; [21,22) inside it -> 0; total 17
+  assert _union_ns([(20, 25), (0, 10), (5, 12), (21, 22)]) == 17
+  assert _union_ns([]) == 0
+
+
+def test_kernel_kinds():
+  assert kind_of("sm90_xmma_gemm_f32f32_tf32f32_f32_tn_n_tilesize128x128x32") == "matmul"
+  assert kind_of("loop_add_fusion_3") == "xla_fusion"
+  assert kind_of("Memcpy DtoH") == "copy"
+
+
+def test_one_case_on_the_cpu(tmp_path):
+  out = subprocess.run([sys.executable, "-m", "experiments.profile_step", "--cases=gcql:1",
+                        "--updates=2", "--repeats=1", "--dataset_size=500", "--profile=quick",
+                        f"--out_dir={tmp_path}"], cwd=REPO, capture_output=True, text=True,
+                       timeout=300)
+  assert out.returncode == 0, out.stderr[-2000:]
+  case = json.load(open(tmp_path / "profile.json"))["cases"][0]
+  assert case["case"] == "gcql:1" and case["updates_per_call"] == 2 and case["wall_us_per_update"] > 0
+  assert abs(case["updates_per_s_total"] - 1e6 / case["wall_us_per_update"]) < 1  # one learner
+  assert any(p["name"].startswith("/host") for p in case["planes"])  # the trace was read
+  with gzip.open(tmp_path / "hlo_gcql_1.txt.gz", "rt") as f:
+    assert "ENTRY" in f.read()
