@@ -40,6 +40,10 @@ _SEED = flags.DEFINE_integer("seed", 0, "Seed of the SAC run (network init, env 
 _MEDIUM_FRACTION = flags.DEFINE_float(
     "medium_fraction", 1 / 3, "Medium target = this fraction of D4RL's expert reference return "
     "(REF_MAX_SCORE: hopper 3234.3, walker2d 4592.3, halfcheetah 12135).")
+_MEDIUM_RULE = flags.DEFINE_enum(
+    "medium_rule", "stochastic", ["stochastic", "deterministic"], "Which evaluation must reach "
+    "the medium target: the stochastic policy the datasets are sampled from (D4RL's reading, "
+    "adaptive_q/data/policies/README.md) or its deterministic tanh(mean).")
 _EXPERT = flags.DEFINE_bool("expert", False, "After the medium snapshot, train on to "
                             "--expert_fraction of the expert reference or --max_steps.")
 _EXPERT_FRACTION = flags.DEFINE_float("expert_fraction", 1.0, "Expert target fraction.")
@@ -256,6 +260,7 @@ def main(argv):
             "stochastic_eval_return_mean": mean_s, "stochastic_eval_return_std": std_s,
             "normalized_eval_return": float(data.normalized_score(env_name, record["eval_return_mean"])),
             "target_return": targets[level], "hidden_dims": list(hidden),
+            **({"medium_rule": _MEDIUM_RULE.value} if level == "medium" else {}),
             "obs_dim": spec.obs_dim, "act_dim": spec.act_dim,
             "log_std_bounds": [behavior.LOG_STD_MIN, behavior.LOG_STD_MAX],
             "algorithm": "SAC (adaptive_q Learner: num_critics=2, num_target_critics=2, W=0, UTD 1)",
@@ -297,6 +302,9 @@ def main(argv):
     # Evaluate the actor that just collected (it has seen env_steps - 1000 steps); the buffer
     # dumped with it holds those steps plus its own 1000.
     mean, std, returns = eval_stats(actor_host, iteration)
+    medium_test = mean  # the return the medium rule compares with its target
+    if "medium" not in saved and _MEDIUM_RULE.value == "stochastic":
+      medium_test = eval_stats(actor_host, iteration, deterministic=False)[0]
     metrics = jax.device_get(chunks[-1])
     if not bool(np.all(metrics["finite"])):
       raise RuntimeError(f"non-finite losses at {trainer.env_steps} env steps")
@@ -306,6 +314,8 @@ def main(argv):
               "wall_time": round(now - start, 2),
               "sec_per_10k_steps": round((now - last_eval_time) / (trainer.env_steps - last_eval_steps) * 1e4, 1),
               "eval_return_mean": mean, "eval_return_std": std, "eval_returns": returns,
+              **({"stochastic_eval_return_mean": medium_test}
+                 if "medium" not in saved and _MEDIUM_RULE.value == "stochastic" else {}),
               "normalized_score": float(data.normalized_score(env_name, mean)),
               "train_episode_returns": info["episode_returns"][0],
               **{k: float(np.asarray(v).mean()) for k, v in metrics.items()
@@ -321,7 +331,7 @@ def main(argv):
                            {"env_steps": trainer.env_steps, "eval_return_mean": mean,
                             "eval_return_std": std, "command": command}, workdir)
     out_of_time = _MAX_MINUTES.value is not None and now - session_start > 60 * _MAX_MINUTES.value
-    if "medium" not in saved and mean >= targets["medium"]:
+    if "medium" not in saved and medium_test >= targets["medium"]:
       saved["medium"] = snapshot("medium", actor_host, record)
       buf = backend.buffer()
       path = behavior.write_replay_buffer(

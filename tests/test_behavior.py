@@ -187,3 +187,36 @@ def test_recording_backend_keeps_d4rl_buffer(tmp_path, actor_and_params):
       behavior.write_replay_buffer(tmp_path / "r.hdf5", "hopper", buf, {}))
   for k, v in buf.items():
     np.testing.assert_array_equal(back[k], v, err_msg=k)
+
+
+def _train_behavior(tmp_path, name, rule, fraction):
+  import os
+  import subprocess
+  import sys
+  d = tmp_path / name
+  out = subprocess.run(
+      [sys.executable, "-m", "experiments.train_behavior", "--env=hopper", "--max_steps=1000",
+       "--eval_every=1000", "--eval_episodes=2", "--hidden_dims=32,32", f"--medium_rule={rule}",
+       f"--medium_fraction={fraction}", f"--policy_dir={d}/pol", f"--workdir={d}/wd",
+       f"--checkpoint_dir={d}/ck"], cwd=os.path.dirname(os.path.dirname(__file__)),
+      capture_output=True, text=True, timeout=300)
+  path = d / "pol" / "hopper_medium.json"
+  return out.returncode, (json.load(open(path)) if path.exists() else None)
+
+
+def test_medium_rule_tests_the_return_it_names(tmp_path):
+  """The medium snapshot is taken when the named evaluation (stochastic: the data-collecting
+  policy) reaches the target, and not when only the other one does."""
+  rc, meta = _train_behavior(tmp_path, "any", "deterministic", 1e-6)  # any return passes
+  assert rc == 0 and meta["medium_rule"] == "deterministic"
+  det, sto = meta["eval_return_mean"], meta["stochastic_eval_return_mean"]
+  assert det != sto
+  ref = data.reference_scores("hopper")[1]
+  between = (det + sto) / 2 / ref  # a target only the higher of the two reaches
+  lower = "stochastic" if sto < det else "deterministic"
+  rc, meta = _train_behavior(tmp_path, "lower", lower, between)
+  assert rc == 2 and meta is None  # "medium target ... not reached", exit status 2
+  higher = "deterministic" if lower == "stochastic" else "stochastic"
+  rc, meta = _train_behavior(tmp_path, "higher", higher, between)
+  assert rc == 0 and meta["medium_rule"] == higher
+  assert max(det, sto) >= meta["target_return"] > min(det, sto)
