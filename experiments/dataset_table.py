@@ -31,7 +31,8 @@ D4RL_ROWS = {"random": "1,000,000", "medium": "1,000,000", "expert": "1,000,000"
              "medium_expert": "<= 2,000,000", "medium_replay": ""}
 D4RL_V0_EPISODES = {"hopper_expert": "1,029", "hopper_medium": "3,064",
                     "hopper_medium_expert": "2,277", "halfcheetah_expert": "1,002",
-                    "halfcheetah_medium": "1,002", "walker2d_expert": "1,628"}
+                    "halfcheetah_medium": "1,002", "walker2d_expert": "1,628",
+                    "walker2d_medium": "5,315"}
 
 
 def _behaviour(task: str, path) -> str:
