@@ -11,6 +11,7 @@ import dataclasses
 import logging
 import os
 import sys
+import time
 import typing
 
 from absl import app, flags
