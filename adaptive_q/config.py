@@ -32,7 +32,7 @@ TASKS = tuple(f"{e}_{k}" for e in ENVS for k in DATASET_KINDS)
 @dataclasses.dataclass(frozen=True)
 class AgentConfig:
   """The learner: networks, losses and optimisers."""
-  learner: str = "gcql"          # which update rule (adaptive_q.learner.make_learner)
+  learner: str = "gcql"          # which update rule (adaptive_q.agents.LEARNERS)
   hidden_dims: Sequence[int] = (256, 256)
   num_critics: int = 5           # N, the ensemble size
   num_target_critics: int = 2    # M, the random subset whose min forms the target (eq. 4)
@@ -117,7 +117,7 @@ class Config:
 # "Hyper-parameters" gives every value with its source.
 ALGOS = {
     "gcql": {},
-    # CQL as its authors' D4RL MuJoCo code runs it (adaptive_q.algos.cql), offline buffer only.
+    # CQL as its authors' D4RL MuJoCo code runs it (adaptive_q.agents.cql), offline buffer only.
     "cql": dict(agent=dict(learner="cql", num_critics=2, hidden_dims=(256, 256, 256),
                            backup_entropy=False, alpha_lr=1e-4, actor_after_critic_update=False,
                            cql_policy_eval_start=40_000),
@@ -127,7 +127,7 @@ ALGOS = {
     "gcql_wo": dict(replay=dict(online_prob=0.0)),
     "gcql_wg": dict(replay=dict(weight_online=1.0)),
     "gcql_wc": dict(replay=dict(weight_offline=0.0)),
-    # Baselines (adaptive_q.algos). TD3+BC with one buffer (W = 1), and TD3BCGC (Appendix D)
+    # Baselines (adaptive_q.agents). TD3+BC with one buffer (W = 1), and TD3BCGC (Appendix D)
     # with OORB; its p = 0.1 is the third-party APL re-implementation's (notes/anchors_o2o.md).
     "td3bc": dict(agent=dict(learner="td3bc", num_critics=2, actor_lr=3e-4),
                   replay=dict(online_prob=0.0)),

@@ -26,9 +26,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from adaptive_q.config import Config, ReplayConfig
-from adaptive_q.learner import make_learner, seed_keys
+from adaptive_q.agents import Learner, make_learner, seed_keys
 from adaptive_q.replay import (FIELDS, DeviceReplay, OnlineOfflineReplay, dataset_to_rows,
-                               sample_device, transitions_to_rows)
+                               transitions_to_rows)
 from adaptive_q.sharding import AXIS, SeedLayout
 
 
@@ -40,10 +40,8 @@ def make_train_chunk(learner: Learner, replay_config: ReplayConfig, num_updates:
                      layout: Optional[SeedLayout] = None):
   """jit(state, replay, key) -> (state, per-seed means of the metrics over `num_updates`).
 
-  The whole chunk is one compiled `lax.scan`: sample (on the device) then update, per step.
-  A learner with its own sampling rule (e.g. prioritised replay) defines
-  `sample(state, replay, keys, replay_config, batch_size)` (keys: one per seed); the default
-  is OORB's rule.
+  The whole chunk is one compiled `lax.scan`: `learner.sampler` draws the batches on the device
+  (OORB's rule, or e.g. Off2On's prioritised one), then `learner.step` updates, per step.
 
   With a sharded `layout` (adaptive_q/sharding.py), `learner` holds ONE device's seeds (S / D)
   and the chunk runs under shard_map: device d updates global seeds [d S/D, (d+1) S/D) with
@@ -51,8 +49,7 @@ def make_train_chunk(learner: Learner, replay_config: ReplayConfig, num_updates:
   agree up to rounding: tests/test_sharding.py).
   """
   batch_size = learner.config.batch_size
-  sample = getattr(learner, "sample", None) or (
-      lambda state, replay, keys, cfg, b: sample_device(replay, keys, cfg, b))
+  sample = learner.sampler
 
   sharded = layout is not None and layout.sharded
 
@@ -165,16 +162,17 @@ class Trainer:
       self.pending = (self.train(self.config.schedule.t_initial, dispatched), {})
     while True:
       host_state = self._settle()
+      actor_host = self.learner.policy_params(host_state)
       if boundary is not None:
         boundary(self, host_state, time.time() - start)
       done = self.pending
       if self.iteration < self.num_iterations:
-        info = self.collect(host_state.actor)
+        info = self.collect(actor_host)
         self.iteration += 1
         s = self.config.schedule
         self.pending = (self.train(s.t_offline if self.env_steps > s.random_steps else 0, dispatched),
                         info)
-      returns = self.evaluate(host_state.actor, done["iteration"])  # overlaps with the training
+      returns = self.evaluate(actor_host, done["iteration"])  # overlaps with the training
       report(self._record(done, returns, time.time() - start))
       if done["iteration"] == self.num_iterations:
         return self.state

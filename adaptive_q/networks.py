@@ -77,6 +77,17 @@ class Critic:
     return jax.vmap(one)(params)
 
 
+def numpy_mlp(params, x: np.ndarray) -> np.ndarray:
+  """`MLP` in NumPy for seed-stacked params: x [S, n, d] -> [S, n, out] (the host policies)."""
+  num_layers = len(params)
+  for i in range(num_layers):
+    layer = params[f"Dense_{i}"]
+    x = np.einsum("snd,sdh->snh", x, np.asarray(layer["kernel"])) + np.asarray(layer["bias"])[:, None]
+    if i < num_layers - 1:
+      x = np.maximum(x, 0.0)
+  return x
+
+
 def select_critics(params, indices):
   """The sub-ensemble `indices` of stacked critic params (indexes every leaf's leading axis)."""
   return jax.tree.map(lambda x: x[indices], params)
@@ -138,12 +149,7 @@ class TanhGaussianActor:
   def act_numpy(self, params, obs: np.ndarray, rng: np.random.Generator,
                 deterministic: bool) -> np.ndarray:
     """The same map in NumPy (no device round trip per env step on host backends)."""
-    x = np.asarray(obs, np.float32)
-    layers = [params[f"Dense_{i}"] for i in range(len(self.hidden_dims) + 1)]
-    for i, layer in enumerate(layers):
-      x = np.einsum("snd,sdh->snh", x, layer["kernel"]) + layer["bias"][:, None, :]
-      if i < len(layers) - 1:
-        x = np.maximum(x, 0.0)
+    x = numpy_mlp(params, np.asarray(obs, np.float32))
     mean, log_std = np.split(x, 2, axis=-1)
     if deterministic:
       return np.tanh(mean)

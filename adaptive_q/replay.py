@@ -16,7 +16,7 @@ compiled update loop. `tests/test_replay.py` checks row by row that the two agre
 """
 from __future__ import annotations
 
-from typing import Mapping
+from typing import Any, Mapping, Protocol
 
 import flax
 import jax
@@ -203,3 +203,16 @@ def sample_device(replay: DeviceReplay, keys, config: ReplayConfig, batch_size: 
     return batch, w, from_online
 
   return jax.vmap(one)(replay.online, replay.num_online, keys)
+
+
+class Sampler(Protocol):
+  """How a learner's batches are drawn inside the compiled loop (`Learner.sampler`)."""
+
+  def __call__(self, state: Any, replay: DeviceReplay, keys, config: ReplayConfig,
+               batch_size: int):
+    """(batch {field: [S, B, ...]}, W [S], from_online [S]) for the seeds' keys [S]; jittable."""
+
+
+def sample_oorb(state, replay: DeviceReplay, keys, config: ReplayConfig, batch_size: int):
+  """OORB's rule as a `Sampler` (it does not read the learner state)."""
+  return sample_device(replay, keys, config, batch_size)

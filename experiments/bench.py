@@ -20,8 +20,9 @@ import jax.numpy as jnp
 import numpy as np
 from absl import app, flags
 
+from adaptive_q.agents import make_learner, make_update_fn
+from adaptive_q.agents.gcql import GCQLLearner, default_capacities
 from adaptive_q.config import make_config
-from adaptive_q.learner import Learner, default_capacities, make_learner, make_update_fn
 from adaptive_q.loop import make_train_chunk
 from adaptive_q.replay import DeviceReplay, OnlineOfflineReplay
 
@@ -73,7 +74,7 @@ def _block(tree):
 
 def time_fused(config, num_seeds, rows, capacities=None):
   spec_obs, spec_act = rows["observations"].shape[1], rows["actions"].shape[1]
-  learner = (Learner(config.agent, spec_obs, spec_act, num_seeds, capacities)
+  learner = (GCQLLearner(config.agent, spec_obs, spec_act, num_seeds, capacities)
              if config.agent.learner == "gcql" else make_learner(config.agent, spec_obs, spec_act,
                                                                  num_seeds))
   replay = DeviceReplay.create(rows, num_seeds, 20_000)

@@ -29,7 +29,7 @@ import numpy as np
 from absl import app, flags
 
 from adaptive_q.config import make_config
-from adaptive_q.learner import Learner
+from adaptive_q.agents.gcql import GCQLLearner
 from adaptive_q.loop import make_train_chunk
 from adaptive_q.replay import DeviceReplay
 from experiments.bench import synthetic_rows  # also defines the shared flags
@@ -139,7 +139,7 @@ def profile_case(case: str, rows) -> dict:
   caps = {"default": None, "base": None, "always": (num,), "plain": (0, num)}[variant]
   if cfg.agent.learner != "gcql":
     raise ValueError(f"{algo}: profile_step covers the GCQL learner family (gcql, redq, gcql_*, redq_online)")
-  learner_cls, replay_cls, chunk_fn = Learner, DeviceReplay, make_train_chunk
+  learner_cls, replay_cls, chunk_fn = GCQLLearner, DeviceReplay, make_train_chunk
   if variant == "base":
     learner_cls, replay_cls, chunk_fn, cfg = _baseline(algo)
   learner = learner_cls(cfg.agent, 11, 3, num, caps)

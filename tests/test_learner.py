@@ -6,8 +6,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from adaptive_q.agents import make_update_fn, make_update_many_fn, seed_keys
+from adaptive_q.agents.gcql import GCQLLearner
 from adaptive_q.config import AgentConfig
-from adaptive_q.learner import Learner, make_update_fn, make_update_many_fn, seed_keys
 
 OBS, ACT, B = 4, 2, 8
 CFG = AgentConfig(hidden_dims=(16, 16), batch_size=B, cql_num_actions=3, num_critics=5,
@@ -50,7 +51,7 @@ def make_batch(seed=0, b=B):
 
 @pytest.fixture(scope="module")
 def one():
-  learner = Learner(CFG, OBS, ACT, num_seeds=1)
+  learner = GCQLLearner(CFG, OBS, ACT, num_seeds=1)
   state = jax.tree.map(lambda x: x[0], learner.init(jax.random.PRNGKey(0)))
   state = state.replace(log_alpha=jnp.log(jnp.float32(0.3)))
   return learner, state
@@ -113,7 +114,7 @@ def test_target_uses_min_over_m_random_critics():
   """Critic i outputs the constant c_i: the target's min must range over M-subsets only."""
   consts = np.array([5.0, 1.0, 4.0, 2.0, 3.0], np.float32)
   for m, expected in [(1, set(consts)), (2, {1.0, 2.0, 3.0, 4.0}), (5, {1.0})]:
-    learner = Learner(dataclasses.replace(CFG, num_target_critics=m), OBS, ACT, num_seeds=1)
+    learner = GCQLLearner(dataclasses.replace(CFG, num_target_critics=m), OBS, ACT, num_seeds=1)
     state = jax.tree.map(lambda x: x[0], learner.init(jax.random.PRNGKey(0)))
     last = f"Dense_{len(CFG.hidden_dims)}"
     target = jax.tree.map(lambda x: x, state.target_critic)
@@ -158,10 +159,10 @@ def test_seed_blocks_give_the_same_update():
   s = 4
   batches = {k: np.stack([make_batch(i)[k] for i in range(s)]) for k in make_batch()}
   key = jax.random.PRNGKey(7)
-  start = jax.jit(Learner(CFG, OBS, ACT, num_seeds=s).init)(jax.random.PRNGKey(0))
+  start = jax.jit(GCQLLearner(CFG, OBS, ACT, num_seeds=s).init)(jax.random.PRNGKey(0))
   outs = []
   for caps in [(s,), (0, 3, 4)]:
-    step = jax.jit(Learner(CFG, OBS, ACT, num_seeds=s, capacities=caps).step)
+    step = jax.jit(GCQLLearner(CFG, OBS, ACT, num_seeds=s, capacities=caps).step)
     state = start
     for w in ([1, 0, 1, 0], [0, 0, 0, 1], [1, 1, 1, 0], [1, 1, 1, 1], [0, 0, 0, 0]):
       state, m = step(state, batches, jnp.asarray(w, jnp.float32), seed_keys(key, s))
@@ -184,7 +185,7 @@ def test_update_many_scans_k_updates():
 def test_bad_capacities_rejected():
   for caps in [(0, 2), (0, 3, 1, 3), (-1, 3), ()]:
     with pytest.raises(ValueError, match="capacities .* must rise strictly to num_seeds=3"):
-      Learner(CFG, OBS, ACT, num_seeds=3, capacities=caps)
+      GCQLLearner(CFG, OBS, ACT, num_seeds=3, capacities=caps)
 
 
 def test_public_api_covers_the_policy_penalty_form():

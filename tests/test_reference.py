@@ -21,9 +21,9 @@ import optax
 import pytest
 from scipy.special import logsumexp
 
-from adaptive_q.algos.cql import CQLLearner
+from adaptive_q.agents.cql import CQLLearner
 from adaptive_q.config import make_config
-from adaptive_q.learner import Learner
+from adaptive_q.agents.gcql import GCQLLearner
 
 OBS, ACT, B, K = 4, 3, 8, 3  # ACT = hopper's, so the presets' per-env values apply
 LR = 0.05
@@ -192,7 +192,7 @@ def cql_reference(p, batch, d, step, new_alpha=True, actor_critics=None):
 
 
 # ---- the learners, their fixed weights and draws --------------------------------------------
-class SGDLearner(Learner):
+class SGDLearner(GCQLLearner):
   def _optimizers(self):
     return optax.sgd(LR), optax.sgd(LR), optax.sgd(LR)
 
@@ -239,7 +239,7 @@ def cql_sample_draws(key):
 
 
 def gcql_draws(key, num_critics):
-  """Learner.step's draws from a seed's key: (target, CQL, actor) keys; subset of M = 2."""
+  """GCQLLearner.step's draws from a seed's key: (target, CQL, actor) keys; subset of M = 2."""
   k_target, k_cql, k_actor = jax.random.split(key, 3)
   k_action, k_subset = jax.random.split(k_target)
   return as_numpy(dict(cql_sample_draws(k_cql), eps_next=jax.random.normal(k_action, (B, ACT)),

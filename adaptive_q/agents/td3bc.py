@@ -28,9 +28,8 @@ import numpy as np
 import optax
 
 from adaptive_q import losses
-from adaptive_q.algos.common import clipped_double_q_target, init_seeds, numpy_mlp
-from adaptive_q.config import AgentConfig
-from adaptive_q.networks import MLP, Critic, select_critics
+from adaptive_q.agents.base import AgentBase, clipped_double_q_target
+from adaptive_q.networks import MLP, numpy_mlp, select_critics
 
 
 @dataclasses.dataclass(frozen=True)
@@ -97,42 +96,21 @@ class TD3BCState:
 
 
 @dataclasses.dataclass(frozen=True)
-class TD3BCLearner:
+class TD3BCLearner(AgentBase):
   """TD3+BC for S seeds; `config.num_critics` critics (2 in the presets), target min over all."""
-  config: AgentConfig
-  obs_dim: int
-  act_dim: int
-  num_seeds: int = 1
 
   def __post_init__(self):
     if self.config.td3bc_policy_freq < 1:
       raise ValueError(f"td3bc_policy_freq={self.config.td3bc_policy_freq} must be >= 1")
 
   @property
-  def dtype(self):
-    return jnp.bfloat16 if self.config.compute_dtype == "bfloat16" else jnp.float32
-
-  @property
   def actor(self) -> DeterministicActor:
     return DeterministicActor(tuple(self.config.hidden_dims), self.act_dim,
                               self.config.td3bc_exploration_noise, self.dtype)
 
-  @property
-  def critic(self) -> Critic:
-    return Critic(tuple(self.config.hidden_dims), self.dtype)
-
-  def _optimizers(self):
-    return optax.adam(self.config.actor_lr), optax.adam(self.config.critic_lr)
-
-  def init(self, key) -> TD3BCState:
-    """S independent agents from `key` (seed s uses fold_in(key, s))."""
-    return init_seeds(self._init_one, key, self.num_seeds)
-
   def _init_one(self, key) -> TD3BCState:
-    k_actor, k_critic = jax.random.split(key)
-    actor = self.actor.init(k_actor, self.obs_dim)
-    critic = self.critic.init(k_critic, self.config.num_critics, self.obs_dim, self.act_dim)
-    actor_opt, critic_opt = self._optimizers()
+    actor, critic = self._networks(key)
+    actor_opt, critic_opt, _ = self._optimizers()
     return TD3BCState(actor=actor, target_actor=actor, critic=critic, target_critic=critic,
                       actor_opt=actor_opt.init(actor), critic_opt=critic_opt.init(critic),
                       steps=jnp.zeros((), jnp.int32))
@@ -173,7 +151,7 @@ class TD3BCLearner:
   # ---- one update of all seeds --------------------------------------------------------------
   def step(self, state: TD3BCState, batch, weights, keys):
     """One TD3+BC update of S seeds. batch: dict of [S, B, ...]; weights: W per seed [S]."""
-    _, critic_opt = self._optimizers()
+    _, critic_opt, _ = self._optimizers()
     targets = jax.vmap(self._target)(state, batch, keys)
 
     def critic_loss(critic_s):

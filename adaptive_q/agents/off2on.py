@@ -1,6 +1,6 @@
 """Off2On (Lee et al. 2021): a pessimistic Q-ensemble fine-tuned online with balanced replay.
 
-The critic and actor math is GCQL's `Learner` (held, not copied) with N = `num_critics` critics:
+The critic and actor math is GCQL's `GCQLLearner` (held, not copied) with N = `num_critics` critics:
   pre-training  (no online rows yet): batches uniform over the dataset with W = weight_offline
                 (1: the CQL(H) penalty of eq. 3 is on, as in Off2On's CQL pre-training);
   fine-tuning   (online rows present): W = weight_online (0: plain SAC/REDQ updates, no CQL, as in
@@ -41,11 +41,10 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from adaptive_q.algos.common import init_seeds, select_seeds
-from adaptive_q.config import AgentConfig
-from adaptive_q.learner import BATCH_KEYS, Learner, TrainState
+from adaptive_q.agents.base import AgentBase, init_seeds, select_seeds
+from adaptive_q.agents.gcql import GCQLLearner, TrainState
 from adaptive_q.networks import MLP
-from adaptive_q.replay import rows_at
+from adaptive_q.replay import FIELDS, Sampler, rows_at
 
 PRIORITY_MIN, PRIORITY_MAX = 1e-3, 1e3  # Off2On rlkit/torch/sac/ours.py: new_priority.clamp
 NO_POSITION = jnp.iinfo(jnp.int32).max  # a scatter index past the table: the write is dropped
@@ -127,18 +126,11 @@ class Off2OnState:
   max_priority: jnp.ndarray  # () priority of online rows entering the table
   num_rows: jnp.ndarray      # () int32: positions below max(D, num_rows) can be drawn
 
-  @property
-  def actor(self):
-    return self.agent.actor
-
 
 @dataclasses.dataclass(frozen=True)
-class Off2OnLearner:
-  config: AgentConfig
-  obs_dim: int
-  act_dim: int
-  num_seeds: int = 1
-  agent: Learner = dataclasses.field(init=False)
+class Off2OnLearner(AgentBase):
+  """Off2On for S seeds: GCQL's `agent` plus the density ratio and the priority table."""
+  agent: GCQLLearner = dataclasses.field(init=False)
 
   def __post_init__(self):
     f = self.config.off2on_init_online_fraction
@@ -146,16 +138,23 @@ class Off2OnLearner:
       raise ValueError(f"off2on_init_online_fraction={f} must be in (0, 1)")
     # Every seed is in the same phase (DeviceReplay appends T rows to each), so the CQL penalty
     # runs for none or all of them: only blocks of 0 and S seeds are compiled.
-    object.__setattr__(self, "agent", Learner(self.config, self.obs_dim, self.act_dim, self.num_seeds,
-                                              capacities=(0, self.num_seeds)))
+    object.__setattr__(self, "agent", GCQLLearner(self.config, self.obs_dim, self.act_dim,
+                                                  self.num_seeds, capacities=(0, self.num_seeds)))
 
   @property
   def actor(self):
     return self.agent.actor
 
   @property
+  def sampler(self) -> Sampler:
+    return self.sample
+
+  def policy_params(self, state: Off2OnState):
+    return state.agent.actor
+
+  @property
   def ratio_net(self) -> MLP:
-    return MLP(tuple(self.config.hidden_dims), 1, self.agent.dtype)
+    return MLP(tuple(self.config.hidden_dims), 1, self.dtype)
 
   def _ratio_optimizer(self):
     return optax.adam(self.config.off2on_ratio_lr)
@@ -185,7 +184,7 @@ class Off2OnLearner:
     w_offline = self._ratio(params, offline_obs, offline_actions)
     return density_ratio_loss(w_offline, w_online), (w_online, w_offline)
 
-  # ---- the sampling rule (replaces OORB's in loop.make_train_chunk) ---------------------------
+  # ---- the sampling rule (a `Sampler`, instead of OORB's) -------------------------------------
   def sample(self, state: Off2OnState, replay, keys, replay_config, batch_size: int):
     """Per seed: the RL batch (by priority over the drawable rows: uniform over the dataset until
     online rows enter), the density-ratio batches, W, and the fraction of online rows drawn."""
@@ -220,7 +219,7 @@ class Off2OnLearner:
   def step(self, state: Off2OnState, batch, weights, keys):
     """GCQL's update with the sampled W, then the balanced-replay part (`_replay_update`).
     batch: `sample`'s output."""
-    agent, metrics = self.agent.step(state.agent, {k: batch[k] for k in BATCH_KEYS}, weights, keys)
+    agent, metrics = self.agent.step(state.agent, {k: batch[k] for k in FIELDS}, weights, keys)
     state, replay_metrics = self._replay_update(state, batch)
     return state.replace(agent=agent), dict(metrics, **replay_metrics)
 

@@ -31,9 +31,8 @@ import numpy as np
 import optax
 
 from adaptive_q import losses
-from adaptive_q.algos.common import clipped_double_q_target, init_seeds, numpy_mlp
-from adaptive_q.config import AgentConfig
-from adaptive_q.networks import MLP, Critic
+from adaptive_q.agents.base import AgentBase, clipped_double_q_target
+from adaptive_q.networks import MLP, numpy_mlp
 
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0  # CORL finetune/awac.py Actor
 
@@ -114,41 +113,20 @@ class AWACState:
 
 
 @dataclasses.dataclass(frozen=True)
-class AWACLearner:
+class AWACLearner(AgentBase):
   """AWAC for S seeds; `config.num_critics` critics (2 in the preset), min over all of them."""
-  config: AgentConfig
-  obs_dim: int
-  act_dim: int
-  num_seeds: int = 1
 
   def __post_init__(self):
     if self.config.awac_lambda <= 0:
       raise ValueError(f"awac_lambda={self.config.awac_lambda} must be > 0")
 
   @property
-  def dtype(self):
-    return jnp.bfloat16 if self.config.compute_dtype == "bfloat16" else jnp.float32
-
-  @property
   def actor(self) -> GaussianActor:
     return GaussianActor(tuple(self.config.hidden_dims), self.act_dim, self.dtype)
 
-  @property
-  def critic(self) -> Critic:
-    return Critic(tuple(self.config.hidden_dims), self.dtype)
-
-  def _optimizers(self):
-    return optax.adam(self.config.actor_lr), optax.adam(self.config.critic_lr)
-
-  def init(self, key) -> AWACState:
-    """S independent agents from `key` (seed s uses fold_in(key, s))."""
-    return init_seeds(self._init_one, key, self.num_seeds)
-
   def _init_one(self, key) -> AWACState:
-    k_actor, k_critic = jax.random.split(key)
-    actor = self.actor.init(k_actor, self.obs_dim)
-    critic = self.critic.init(k_critic, self.config.num_critics, self.obs_dim, self.act_dim)
-    actor_opt, critic_opt = self._optimizers()
+    actor, critic = self._networks(key)
+    actor_opt, critic_opt, _ = self._optimizers()
     return AWACState(actor=actor, critic=critic, target_critic=critic,
                      actor_opt=actor_opt.init(actor), critic_opt=critic_opt.init(critic),
                      steps=jnp.zeros((), jnp.int32))
@@ -172,7 +150,7 @@ class AWACLearner:
   def step(self, state: AWACState, batch, weights, keys):
     """One AWAC update of S seeds. batch: dict of [S, B, ...]; `weights` (W) is unused."""
     del weights
-    actor_opt, critic_opt = self._optimizers()
+    actor_opt, critic_opt, _ = self._optimizers()
     keys = jax.vmap(lambda k: jax.random.split(k, 2), out_axes=1)(keys)  # [2, S]
     targets = jax.vmap(self._target)(state, batch, keys[0])
 

@@ -6,13 +6,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from adaptive_q import algos
-from adaptive_q.algos.awac import AWACLearner
-from adaptive_q.algos.off2on import Off2OnLearner, density_ratio_loss, ratio_priorities
-from adaptive_q.algos.td3bc import TD3BCLearner
+from adaptive_q import agents
+from adaptive_q.agents import make_learner
+from adaptive_q.agents.awac import AWACLearner
+from adaptive_q.agents.off2on import Off2OnLearner, density_ratio_loss, ratio_priorities
+from adaptive_q.agents.td3bc import TD3BCLearner
 from adaptive_q.config import AgentConfig, make_config
 from adaptive_q.envs.base import EnvSpec
-from adaptive_q.learner import make_learner
 from adaptive_q.loop import Trainer, UniformPolicy, make_train_chunk
 from adaptive_q.replay import DeviceReplay
 
@@ -315,7 +315,7 @@ def test_learners_run_train_chunks(algo):
   config = make_config("hopper_random", algo, "quick", num_seeds=2,
                        overrides=dict(agent=TINY, replay=dict(t_start=5)))
   learner = make_learner(config.agent, OBS, ACT, config.num_seeds)
-  assert isinstance(learner, algos.LEARNERS[config.agent.learner])
+  assert isinstance(learner, agents.LEARNERS[config.agent.learner])
   replay = DeviceReplay.create(rows(1000, 50), 2, 20)
   chunk = make_train_chunk(learner, config.replay, 3)
   state = learner.init(jax.random.PRNGKey(0))
@@ -323,7 +323,7 @@ def test_learners_run_train_chunks(algo):
     state, metrics = chunk(state, replay, jax.random.PRNGKey(i))
     assert np.all(metrics["finite"]), (i, metrics)
     replay = replay.add(stack_seeds(rows(110, 10), rows(210, 10)))
-  assert all(np.isfinite(x).all() for x in jax.tree.leaves(jax.device_get(state.actor)))
+  assert all(np.isfinite(x).all() for x in jax.tree.leaves(jax.device_get(learner.policy_params(state))))
 
 
 class RandomWalkEnv:

@@ -1,6 +1,6 @@
 """The GCQL learner: one update of S agents at once, fused K at a time under `lax.scan`.
 
-Every state carries a leading seed axis S. One update (`Learner.step`) does, per seed:
+Every state carries a leading seed axis S. One update (`GCQLLearner.step`) does, per seed:
   critics  <- grad of ensemble Bellman loss + W * cql_alpha * CQL(H)        (eq. 3, 4)
   actor    <- grad of alpha log pi - mean_i Q_i                             (eq. 5)
   alpha    <- SAC's temperature loss;  target critics <- Polyak average.
@@ -27,10 +27,9 @@ import jax.numpy as jnp
 import optax
 
 from adaptive_q import losses
-from adaptive_q.config import AgentConfig, Config
-from adaptive_q.networks import Critic, TanhGaussianActor, select_critics
+from adaptive_q.agents.base import AgentBase
+from adaptive_q.networks import TanhGaussianActor, select_critics
 
-BATCH_KEYS = ("observations", "actions", "rewards", "next_observations", "dones")
 METRIC_KEYS = ("critic_loss", "bellman_loss", "cql_penalty", "actor_loss", "alpha", "q_mean",
                "entropy", "conservative_weight")
 
@@ -52,22 +51,13 @@ def default_capacities(num_seeds: int) -> tuple[int, ...]:
   return tuple(sorted({0, (num_seeds + 1) // 2, (3 * num_seeds + 3) // 4, num_seeds}))
 
 
-def seed_keys(key, num_seeds: int, first_seed: int = 0):
-  """Per-seed keys [S]: seed s gets fold_in(key, first_seed + s), so a seed's random numbers do
-  not depend on how many seeds share the process or the device."""
-  return jax.vmap(lambda s: jax.random.fold_in(key, s))(first_seed + jnp.arange(num_seeds))
-
-
 def _take(tree, idx):
   return jax.tree.map(lambda x: x[idx], tree)
 
 
 @dataclasses.dataclass(frozen=True)
-class Learner:
-  config: AgentConfig
-  obs_dim: int
-  act_dim: int
-  num_seeds: int = 1
+class GCQLLearner(AgentBase):
+  """GCQL's update for S seeds (the `Learner` protocol); `capacities`: the CQL block sizes."""
   capacities: Optional[tuple[int, ...]] = None
 
   def __post_init__(self):
@@ -80,35 +70,17 @@ class Learner:
 
   # ---- construction -------------------------------------------------------------------------
   @property
-  def dtype(self):
-    return jnp.bfloat16 if self.config.compute_dtype == "bfloat16" else jnp.float32
-
-  @property
   def actor(self) -> TanhGaussianActor:
     return TanhGaussianActor(tuple(self.config.hidden_dims), self.act_dim, self.dtype,
                              self.config.log_std_min)
-
-  @property
-  def critic(self) -> Critic:
-    return Critic(tuple(self.config.hidden_dims), self.dtype)
 
   @property
   def target_entropy(self) -> float:
     te = self.config.target_entropy
     return -float(self.act_dim) if te is None else float(te)
 
-  def _optimizers(self):
-    c = self.config
-    return optax.adam(c.actor_lr), optax.adam(c.critic_lr), optax.adam(c.alpha_lr)
-
-  def init(self, key) -> TrainState:
-    """S independent agents from `key` (seed s uses fold_in(key, s))."""
-    return jax.jit(jax.vmap(self._init_one))(seed_keys(key, self.num_seeds))  # jit: distinct buffers, safe to donate
-
   def _init_one(self, key) -> TrainState:
-    k_actor, k_critic = jax.random.split(key)
-    actor = self.actor.init(k_actor, self.obs_dim)
-    critic = self.critic.init(k_critic, self.config.num_critics, self.obs_dim, self.act_dim)
+    actor, critic = self._networks(key)
     log_alpha = jnp.log(jnp.asarray(self.config.init_temperature, jnp.float32))
     actor_opt, critic_opt, alpha_opt = self._optimizers()
     return TrainState(actor=actor, critic=critic, target_critic=critic, log_alpha=log_alpha,
@@ -212,88 +184,3 @@ class Learner:
                    actor_loss=actor_loss, alpha=jnp.exp(state.log_alpha), q_mean=q_mean,
                    entropy=-log_prob.mean(-1), conservative_weight=weights)
     return new_state, metrics
-
-
-def make_learner(config: AgentConfig, obs_dim: int, act_dim: int, num_seeds: int = 1):
-  """The learner named by `config.learner` ('gcql', or one registered in adaptive_q.algos)."""
-  if config.learner == "gcql":
-    return Learner(config, obs_dim, act_dim, num_seeds)
-  from adaptive_q import algos
-  if config.learner not in algos.LEARNERS:
-    raise ValueError(f"unknown learner {config.learner!r}; choose one of: gcql, "
-                     f"{', '.join(algos.LEARNERS)}")
-  return algos.LEARNERS[config.learner](config, obs_dim, act_dim, num_seeds)
-
-
-def _agent_config(config) -> AgentConfig:
-  return config.agent if isinstance(config, Config) else config
-
-
-def _dims(config, obs_dim, act_dim):
-  if obs_dim is None or act_dim is None:
-    if not isinstance(config, Config):
-      raise ValueError("pass obs_dim and act_dim with an AgentConfig (or pass a full Config)")
-    from adaptive_q.envs import ENV_SPECS
-    spec = ENV_SPECS[config.env_name]
-    obs_dim, act_dim = spec.obs_dim, spec.act_dim
-  return obs_dim, act_dim
-
-
-def check_batch(batch) -> dict:
-  """`batch` with the keys an update needs; our dataset loaders' `terminals` is taken as
-  `dones`. ValueError naming the expected keys when one is missing."""
-  if "dones" not in batch and "terminals" in batch:
-    batch = {**batch, "dones": batch["terminals"]}
-  missing = [k for k in BATCH_KEYS if k not in batch]
-  if missing:
-    raise ValueError(f"the batch has no {', '.join(map(repr, missing))}; an update needs "
-                     f"{', '.join(BATCH_KEYS)} ('terminals', as adaptive_q.data's loaders name "
-                     f"it, is accepted for 'dones')")
-  return batch
-
-
-def make_update_fn(config, obs_dim: Optional[int] = None, act_dim: Optional[int] = None):
-  """The public single-agent API: `init_fn, update_fn = make_update_fn(config)`.
-
-  It builds the learner `config.learner` names: GCQL's (the Q-penalty form of eq. 2) or, e.g.,
-  TD3+BC's (the policy-penalty form), both taking W as `conservative_weight`.
-
-  init_fn(key) -> TrainState
-  update_fn(state, batch, conservative_weight, key) -> (state, metrics)
-    batch: observations [B, obs], actions [B, act], rewards [B], next_observations [B, obs],
-    dones [B] (or terminals [B], as adaptive_q.data's loaders return); conservative_weight: W
-    of eq. 6, a traced scalar (GCQL's learner skips the CQL work, not just zeroes it, when it
-    is 0). Pure and jittable. For many seeds prefer `make_update_many_fn`,
-    which keeps that skipping under a seed axis.
-  """
-  obs_dim, act_dim = _dims(config, obs_dim, act_dim)
-  learner = make_learner(_agent_config(config), obs_dim, act_dim, num_seeds=1)
-  add, drop = (lambda t: jax.tree.map(lambda x: x[None], t)), (lambda t: jax.tree.map(lambda x: x[0], t))
-
-  def init_fn(key):
-    return drop(learner.init(key))
-
-  def update_fn(state, batch, conservative_weight, key):
-    w = jnp.asarray(conservative_weight, jnp.float32).reshape(1)
-    new_state, metrics = learner.step(add(state), add(check_batch(batch)), w, key[None])
-    return drop(new_state), drop(metrics)
-
-  return init_fn, update_fn
-
-
-def make_update_many_fn(config, num_seeds: int = 1, obs_dim: Optional[int] = None,
-                        act_dim: Optional[int] = None):
-  """Fused form for S seeds: init_fn(key) -> TrainState [S]; update_many_fn(state,
-  batches [K, S, B, ...], weights [K, S], key) -> (state, metrics [K, S]). Jit it with
-  `donate_argnums=0` to update the state in place."""
-  obs_dim, act_dim = _dims(config, obs_dim, act_dim)
-  learner = make_learner(_agent_config(config), obs_dim, act_dim, num_seeds=num_seeds)
-
-  def update_many_fn(state, batches, weights, key):
-    def body(state, xs):
-      batch, w, k = xs
-      return learner.step(state, batch, w, seed_keys(k, num_seeds))
-    return jax.lax.scan(body, state, (check_batch(batches), weights,
-                                      jax.random.split(key, weights.shape[0])))
-
-  return learner.init, update_many_fn

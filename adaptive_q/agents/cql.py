@@ -11,7 +11,7 @@ One update of S seeds does, per seed, in the order of that code:
   critics <- grad of sum_i E[(Q_i(s, a) - y)^2] + W cql_alpha sum_i CQL(H)_i,
              y = r + gamma (1 - d) min_i Q'_i(s', a'), a' ~ pi(.|s') (no entropy term);
              CQL(H)_i = E_s[log sum exp Q_i(s, .)] - E[Q_i(s, a)] from 10 uniform, 10 pi(.|s) and
-             10 pi(.|s') actions with importance weights (GCQL's estimator, Learner._cql_soft_max)
+             10 pi(.|s') actions with importance weights (GCQL's estimator, GCQLLearner._cql_soft_max)
   targets <- Polyak average (tau 5e-3).
 All samples come from the actor before this update. W is eq. 6's weight (1 in the `cql` preset,
 as the offline algorithm). Every value and its source: BUILD.md "Hyper-parameters".
@@ -37,8 +37,8 @@ import jax.numpy as jnp
 import optax
 
 from adaptive_q import losses
-from adaptive_q.config import AgentConfig
-from adaptive_q.learner import Learner, TrainState
+from adaptive_q.agents.base import AgentBase
+from adaptive_q.agents.gcql import GCQLLearner, TrainState
 
 MEAN_MIN, MEAN_MAX = -9.0, 9.0  # rlkit/torch/sac/policies.py, used by TanhGaussianPolicy.log_prob
 ATANH_EPS = 1e-6                # policies.py atanh clamp and TanhNormal's epsilon
@@ -62,26 +62,18 @@ def policy_loss(value, log_prob, alpha):
 
 
 @dataclasses.dataclass(frozen=True)
-class CQLLearner:
+class CQLLearner(AgentBase):
   """CQL for S seeds; `config.num_critics` critics (2 in the preset), target min over all."""
-  config: AgentConfig
-  obs_dim: int
-  act_dim: int
-  num_seeds: int = 1
-  agent: Learner = dataclasses.field(init=False)
+  agent: GCQLLearner = dataclasses.field(init=False)
 
   def __post_init__(self):
     # GCQL's learner holds the networks, optimisers, state layout and the CQL(H) estimator.
-    object.__setattr__(self, "agent", Learner(self.config, self.obs_dim, self.act_dim,
-                                              self.num_seeds))
+    object.__setattr__(self, "agent", GCQLLearner(self.config, self.obs_dim, self.act_dim,
+                                                  self.num_seeds))
 
   @property
   def actor(self):
     return self.agent.actor
-
-  @property
-  def critic(self):
-    return self.agent.critic
 
   def init(self, key) -> TrainState:
     """S independent agents from `key` (seed s uses fold_in(key, s)); log alpha = 0 at 1.0."""
