@@ -24,9 +24,7 @@ import dataclasses
 import math
 from typing import Optional, Sequence
 
-ENVS = ("hopper", "walker2d", "halfcheetah")
-DATASET_KINDS = ("random", "medium", "medium_replay", "medium_expert", "expert")
-TASKS = tuple(f"{e}_{k}" for e in ENVS for k in DATASET_KINDS)
+from adaptive_q.envs.tasks import ENVS, TASKS
 
 
 @dataclasses.dataclass(frozen=True)
@@ -149,11 +147,9 @@ ALGOS = {
                         schedule=dict(t_initial=0, t_offline=20_000, random_steps=5_000)),
 }
 
-# REDQ's target_entropy='mbpo' (redq/algos/core.py mbpo_target_entropy_dict).
-MBPO_TARGET_ENTROPY = {"hopper": -1.0, "walker2d": -3.0, "halfcheetah": -3.0}
-# Per-environment values of a method's preset.
-ENV_PRESETS = {"redq_online": {env: dict(agent=dict(target_entropy=value))
-                               for env, value in MBPO_TARGET_ENTROPY.items()}}
+# Per-environment values of a method's preset: REDQ's target_entropy='mbpo' (adaptive_q.envs.tasks).
+ENV_PRESETS = {"redq_online": {env: dict(agent=dict(target_entropy=row.redq_target_entropy))
+                               for env, row in ENVS.items()}}
 
 PROFILES = {
     "paper": {},
@@ -185,7 +181,7 @@ def _apply(section, overrides: dict):
 def make_config(task: str, algo: str = "gcql", profile: str = "paper", seed: int = 0,
                 num_seeds: int = 1, overrides: Optional[dict] = None) -> Config:
   """The preset for (task, algo, profile) with `overrides` {section: {field: value}} on top."""
-  for name, value, valid in (("task", task, TASKS), ("algo", algo, tuple(ALGOS)),
+  for name, value, valid in (("task", task, tuple(TASKS)), ("algo", algo, tuple(ALGOS)),
                              ("profile", profile, tuple(PROFILES))):
     if value not in valid:
       raise ValueError(f"unknown {name} {value!r}; choose one of: {', '.join(valid)}")

@@ -18,6 +18,7 @@ import sys
 from absl import app, flags
 
 from adaptive_q import data
+from adaptive_q.envs.tasks import ENVS
 
 _TASK = flags.DEFINE_string("task", None, f"One of: {', '.join(data.TASKS)}.")
 _ALL = flags.DEFINE_bool("all", False, "Build every task (those that cannot be built are listed).")
@@ -47,7 +48,7 @@ def export_minari(task: str, arrays: dict, root: str) -> None:
   env, kind = data.TASKS[task]
   lo, hi = data.reference_scores(env)
   dataset_id = f"adaptive_q/{env}/{kind.replace('_', '-')}-v0"
-  out = data.write_minari(root, dataset_id, data.d4rl_to_minari(arrays), data.ENV_IDS[env],
+  out = data.write_minari(root, dataset_id, data.d4rl_to_minari(arrays), ENVS[env].gym_id,
                           ref_min_score=lo, ref_max_score=hi, algorithm_name="adaptive_q",
                           overwrite=True)
   print(f"  minari {dataset_id} -> {out}")

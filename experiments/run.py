@@ -20,7 +20,7 @@ from adaptive_q import config as config_lib
 
 _START = time.time()  # --max_minutes counts from here
 FLAGS = flags.FLAGS
-flags.DEFINE_enum("config", None, config_lib.TASKS, "Task: <env>_<dataset>.")
+flags.DEFINE_enum("config", None, tuple(config_lib.TASKS), "Task: <env>_<dataset>.")
 flags.DEFINE_enum("algo", "gcql", tuple(config_lib.ALGOS), "Method (a preset of the same learner).")
 flags.DEFINE_enum("profile", "paper", tuple(config_lib.PROFILES), "paper: section 5.1; quick: CPU smoke.")
 flags.DEFINE_integer("seed", 0, "Base seed; seed s of --num_seeds derives from it.")

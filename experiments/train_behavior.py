@@ -196,6 +196,7 @@ def main(argv):
   import numpy as np
   from adaptive_q import data, envs
   from adaptive_q.data import behavior
+  from adaptive_q.envs.tasks import ENVS
   from adaptive_q.loop import Trainer
   from adaptive_q.records import RunRecords
   from adaptive_q.runner import git_commit
@@ -248,7 +249,7 @@ def main(argv):
   def snapshot(level, params, record):
     params_one = jax.tree.map(lambda x: np.asarray(x[0]), params)
     mean_s, std_s, _ = eval_stats(params, record["iteration"], deterministic=False)
-    meta = {"env_id": data.ENV_IDS[env_name], "seed": seed, "env_steps": record["env_steps"],
+    meta = {"env_id": ENVS[env_name].gym_id, "seed": seed, "env_steps": record["env_steps"],
             "updates": record["updates"], "wall_time_s": record["wall_time"],
             "eval_return_mean": record["eval_return_mean"], "eval_return_std": record["eval_return_std"],
             "eval_returns": record["eval_returns"], "eval_episodes": config.schedule.eval_episodes,
@@ -326,7 +327,7 @@ def main(argv):
       buf = backend.buffer()
       path = behavior.write_replay_buffer(
           behavior.replay_path(env_name, policy_dir), env_name, buf,
-          {"env_id": data.ENV_IDS[env_name], "seed": seed, "env_steps": trainer.env_steps,
+          {"env_id": ENVS[env_name].gym_id, "seed": seed, "env_steps": trainer.env_steps,
            "policy_env_steps": record["env_steps"], "command": command,
            "note": "the SAC replay buffer at the medium snapshot (D4RL convert_buffer.py)"})
       print(f"saved medium_replay: {path} ({len(buf['rewards'])} rows, "

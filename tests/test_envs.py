@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from adaptive_q import envs
-from adaptive_q.envs import mjx_env
+from adaptive_q.envs import mjx_env, tasks
 from adaptive_q.envs.gymnasium_backend import GymnasiumBackend, env_seeds
 
 NAMES = ("hopper", "walker2d", "halfcheetah")
@@ -60,7 +60,7 @@ OPEN_LOOP_STEPS = 20  # open-loop agreement before chaos amplifies float32 round
 def gym_reference(name, actions, seed):
   """Steps gymnasium.make(v5) through `actions` (past termination) from reset(seed), with its
   TimeLimit counter set to START_T."""
-  env = gymnasium.make(mjx_env.TASKS[name].gym_id)
+  env = gymnasium.make(tasks.ENVS[name].gym_id)
   env.reset(seed=seed)
   env._elapsed_steps = START_T  # the TimeLimit wrapper is the outermost one
   data = env.unwrapped.data
@@ -132,7 +132,7 @@ def rel_err(x, ref):
 
 @pytest.mark.parametrize("name", NAMES)
 def test_parity_with_gymnasium(name):
-  cfg = mjx_env.TASKS[name]
+  cfg = tasks.ENVS[name]
   env = mjx_env.MJXEnv(name, *PARITY_SOLVER[name])
   act_dim = env.spec.act_dim
   rng = np.random.default_rng(1)
@@ -168,7 +168,7 @@ def test_parity_with_gymnasium(name):
 
 @pytest.mark.parametrize("name", NAMES)
 def test_reset_distribution(name):
-  cfg = mjx_env.TASKS[name]
+  cfg = tasks.ENVS[name]
   env = mjx_env.MJXEnv(name)
   n = 4000
   states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(3), n))
@@ -218,7 +218,7 @@ def test_d4rl_v2_flavour():
 
 def hand_rollout(name, seed, policy, params, num_steps, **kwargs):
   """One env, reset(seed), `num_steps` policy steps with auto-reset; params [1, ...]."""
-  env = gymnasium.make(mjx_env.TASKS[name].gym_id, **kwargs)
+  env = gymnasium.make(tasks.ENVS[name].gym_id, **kwargs)
   obs, _ = env.reset(seed=seed)
   out = {k: [] for k in ("observations", "next_observations", "rewards", "terminals",
                          "timeouts")}

@@ -25,6 +25,7 @@ from adaptive_q.agents.gcql import GCQLLearner, TrainState
 from adaptive_q.agents.off2on import Off2OnLearner
 from adaptive_q.agents.td3bc import TD3BCLearner
 from adaptive_q.config import AgentConfig, Config
+from adaptive_q.envs.tasks import ENVS
 from adaptive_q.replay import FIELDS
 
 LEARNERS = {"gcql": GCQLLearner, "cql": CQLLearner, "td3bc": TD3BCLearner, "awac": AWACLearner,
@@ -46,9 +47,8 @@ def _dims(config, obs_dim, act_dim):
   if obs_dim is None or act_dim is None:
     if not isinstance(config, Config):
       raise ValueError("pass obs_dim and act_dim with an AgentConfig (or pass a full Config)")
-    from adaptive_q.envs import ENV_SPECS
-    spec = ENV_SPECS[config.env_name]
-    obs_dim, act_dim = spec.obs_dim, spec.act_dim
+    row = ENVS[config.env_name]
+    obs_dim, act_dim = row.obs_dim, row.act_dim
   return obs_dim, act_dim
 
 

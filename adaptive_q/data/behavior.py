@@ -39,11 +39,11 @@ import h5py
 import numpy as np
 
 from adaptive_q.data.d4rl import DatasetError, open_hdf5
+from adaptive_q.envs.tasks import ENVS
 
 POLICY_DIR = Path(__file__).resolve().parent / "policies"
 LEVELS = ("medium", "expert")
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0  # adaptive_q.networks
-QVEL_CLIP = {"hopper": 10.0, "walker2d": 10.0, "halfcheetah": None}  # Gymnasium v5 _get_obs
 REPLAY_FORMAT = "adaptive_q.behavior.replay/1"
 _HALF_LOG_2PI = 0.5 * np.log(2.0 * np.pi)
 
@@ -237,7 +237,7 @@ def load_policy(env: str, level: str, policy_dir=None) -> BehaviourPolicy:
 def observation_from_state(env: str, qpos: np.ndarray, qvel: np.ndarray) -> np.ndarray:
   """Gymnasium v5 `_get_obs` (exclude x): qpos[1:] and qvel, clipped to +-10 for hopper and
   walker2d. On float32 qpos/qvel it equals float32(obs) exactly (rounding is monotone)."""
-  clip = QVEL_CLIP[env]
+  clip = ENVS[env].qvel_clip  # Gymnasium v5 _get_obs
   qvel = np.asarray(qvel, np.float32)
   if clip is not None:
     qvel = np.clip(qvel, np.float32(-clip), np.float32(clip))

@@ -16,8 +16,8 @@ import numpy as np
 from tqdm import tqdm
 
 from adaptive_q.data.d4rl import DatasetError, REQUIRED_KEYS, MAX_EPISODE_STEPS
+from adaptive_q.envs.tasks import ENVS
 
-ENV_IDS = {"hopper": "Hopper-v5", "walker2d": "Walker2d-v5", "halfcheetah": "HalfCheetah-v5"}
 STITCH_KEYS = ("observations", "next_observations", "actions", "rewards", "terminals", "timeouts",
                "infos/action_log_probs", "infos/qpos", "infos/qvel")
 
@@ -27,9 +27,9 @@ ActFn = Callable[[np.ndarray, np.random.Generator], tuple[np.ndarray, np.ndarray
 
 def make_env(env_name: str) -> gym.Env:
   """The bare Gymnasium v5 MuJoCo env (no wrappers; the caller enforces the time limit)."""
-  if env_name not in ENV_IDS:
-    raise ValueError(f"Unknown env {env_name!r}; valid envs are {sorted(ENV_IDS)}.")
-  return gym.make(ENV_IDS[env_name]).unwrapped
+  if env_name not in ENVS:
+    raise ValueError(f"Unknown env {env_name!r}; valid envs are {sorted(ENVS)}.")
+  return gym.make(ENVS[env_name].gym_id).unwrapped
 
 
 def uniform_policy(action_space: gym.spaces.Box) -> ActFn:

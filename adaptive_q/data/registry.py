@@ -1,4 +1,4 @@
-"""The 15 offline tasks and their cached dataset files.
+"""The 15 offline tasks (adaptive_q.envs.tasks.TASKS) and their cached dataset files.
 
 Files live in `data_dir()` as `<env>_<kind>-v0aq.hdf5`: D4RL's layout and naming style, but our
 own version tag, since they come from Gymnasium v5 envs rather than D4RL's mujoco-py v2 ones.
@@ -24,11 +24,8 @@ import numpy as np
 
 from adaptive_q.data import behavior, generate
 from adaptive_q.data.d4rl import DatasetError, load_d4rl, num_rows, read_d4rl, write_d4rl
+from adaptive_q.envs.tasks import ENVS, TASKS
 
-ENVS = ("hopper", "walker2d", "halfcheetah")
-KINDS = ("random", "medium", "medium_replay", "medium_expert", "expert")
-TASKS = {f"{env}_{kind}": (env, kind) for env in ENVS for kind in KINDS}
-ENV_DIMS = {"hopper": (11, 3), "walker2d": (17, 6), "halfcheetah": (17, 6)}  # (obs_dim, act_dim)
 VERSION_TAG = "v0aq"
 DEFAULT_NUM_TRANSITIONS = 1_000_000
 GENERATION_SEED = 0
@@ -63,7 +60,7 @@ def dataset_path(task: str, num_transitions: int | None = None) -> Path:
 def _provenance(task: str, num_transitions: int, seed: int, **extra) -> dict:
   """What a generated file records under `metadata/` to say how it was made."""
   env, kind = task_spec(task)
-  return {"task": task, "env_id": generate.ENV_IDS[env], "kind": kind, "seed": seed,
+  return {"task": task, "env_id": ENVS[env].gym_id, "kind": kind, "seed": seed,
           "num_transitions": num_transitions, "generator": "adaptive_q.data.generate",
           "policy": "uniform" if kind == "random" else "behaviour",
           "gymnasium_version": gym.__version__, "mujoco_version": mujoco.__version__, **extra}
@@ -166,5 +163,5 @@ def get_dataset(task: str, num_transitions: int | None = None, progress: bool = 
 def load_task(task: str, mode: str = "d4rl") -> dict[str, np.ndarray]:
   """get_dataset + load_d4rl with the task env's obs/act dims checked."""
   env, _ = task_spec(task)
-  obs_dim, act_dim = ENV_DIMS[env]
-  return load_d4rl(get_dataset(task), mode=mode, obs_dim=obs_dim, act_dim=act_dim)
+  return load_d4rl(get_dataset(task), mode=mode, obs_dim=ENVS[env].obs_dim,
+                   act_dim=ENVS[env].act_dim)

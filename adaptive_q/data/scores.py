@@ -1,7 +1,7 @@
 """D4RL reference scores and the normalized score.
 
-The constants are D4RL's REF_MIN_SCORE (random policy) and REF_MAX_SCORE (expert policy) from
-`d4rl/infos.py`; every dataset of an env (random ... expert, v0-v2) shares them. They were measured
+The constants (each env's row in adaptive_q.envs.tasks) are D4RL's REF_MIN_SCORE (random policy)
+and REF_MAX_SCORE (expert policy) from `d4rl/infos.py`; every dataset of an env (random ... expert, v0-v2) shares them. They were measured
 in the mujoco-py v2 envs, so normalizing Gymnasium v5 returns with them is approximate (the v5
 Hopper/Walker2d give no healthy bonus on the terminal step, and Walker2d-v5 has 1.9 friction on
 both feet).
@@ -10,24 +10,15 @@ from __future__ import annotations
 
 import numpy as np
 
-REF_MIN_SCORE = {
-  "hopper": -20.272305,
-  "walker2d": 1.629008,
-  "halfcheetah": -280.178953,
-}
-REF_MAX_SCORE = {
-  "hopper": 3234.3,
-  "walker2d": 4592.3,
-  "halfcheetah": 12135.0,
-}
+from adaptive_q.envs.tasks import ENVS
 
 
 def reference_scores(env: str) -> tuple[float, float]:
   """Returns (ref_min_score, ref_max_score) of `env` ('hopper' | 'walker2d' | 'halfcheetah')."""
-  if env not in REF_MIN_SCORE:
+  if env not in ENVS:
     raise ValueError(f"No D4RL reference scores for env {env!r}; valid envs are "
-                     f"{sorted(REF_MIN_SCORE)}.")
-  return REF_MIN_SCORE[env], REF_MAX_SCORE[env]
+                     f"{sorted(ENVS)}.")
+  return ENVS[env].ref_min_score, ENVS[env].ref_max_score
 
 
 def normalized_score(env: str, returns):

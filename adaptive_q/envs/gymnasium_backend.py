@@ -16,7 +16,8 @@ import jax
 import numpy as np
 
 from adaptive_q.envs.base import EnvSpec, Policy
-from adaptive_q.envs.mjx_env import ASSET_DIR, check_name
+from adaptive_q.envs.mjx_env import ASSET_DIR
+from adaptive_q.envs.tasks import env_task
 
 
 class D4RLv2(gymnasium.Wrapper):
@@ -38,7 +39,7 @@ class D4RLv2(gymnasium.Wrapper):
 def make_gym_env(name: str, d4rl_v2: bool = False,
                  reset_noise_scale: float | None = None) -> gymnasium.Env:
   """gymnasium.make of the v5 task (with its TimeLimit), optionally in D4RL v2 flavour."""
-  cfg = check_name(name)
+  cfg = env_task(name)
   kwargs = {} if reset_noise_scale is None else {"reset_noise_scale": reset_noise_scale}
   if d4rl_v2 and cfg.xml_v2 != cfg.xml:
     kwargs["xml_file"] = os.path.join(ASSET_DIR, cfg.xml_v2)

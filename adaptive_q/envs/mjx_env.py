@@ -20,7 +20,6 @@ until the first step.
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import io
 import os
 import sys
@@ -32,6 +31,7 @@ import jax.numpy as jnp
 import mujoco
 
 from adaptive_q.envs.base import EnvSpec
+from adaptive_q.envs.tasks import env_task
 
 
 def _import_mjx():
@@ -51,54 +51,10 @@ mjx = _import_mjx()
 ASSET_DIR = os.path.join(os.path.dirname(gymnasium.__file__), "envs", "mujoco", "assets")
 
 
-@dataclasses.dataclass(frozen=True)
-class TaskConfig:
-  """The constants of one Gymnasium v5 task (defaults of its constructor)."""
-  gym_id: str
-  xml: str
-  xml_v2: str  # the XML the gym v2 env used (only walker2d differs)
-  frame_skip: int
-  ctrl_cost_weight: float
-  reset_noise_scale: float
-  gaussian_qvel_noise: bool  # cheetah: qvel = scale * N(0, 1); others U(-scale, scale)
-  clip_qvel_obs: bool  # hopper / walker clip qvel to [-10, 10] in the observation
-  healthy_reward: float = 0.0
-  healthy_z_range: tuple[float, float] | None = None  # None: never terminates
-  healthy_angle_range: tuple[float, float] = (-float("inf"), float("inf"))
-  healthy_state_range: tuple[float, float] | None = None  # hopper checks state_vector()[2:]
-  forward_reward_weight: float = 1.0
-  max_episode_steps: int = 1000
-
-
-TASKS = {
-    "hopper": TaskConfig(
-        gym_id="Hopper-v5", xml="hopper.xml", xml_v2="hopper.xml", frame_skip=4,
-        ctrl_cost_weight=1e-3, reset_noise_scale=5e-3, gaussian_qvel_noise=False,
-        clip_qvel_obs=True, healthy_reward=1.0, healthy_z_range=(0.7, float("inf")),
-        healthy_angle_range=(-0.2, 0.2), healthy_state_range=(-100.0, 100.0)),
-    "walker2d": TaskConfig(
-        gym_id="Walker2d-v5", xml="walker2d_v5.xml", xml_v2="walker2d.xml", frame_skip=4,
-        ctrl_cost_weight=1e-3, reset_noise_scale=5e-3, gaussian_qvel_noise=False,
-        clip_qvel_obs=True, healthy_reward=1.0, healthy_z_range=(0.8, 2.0),
-        healthy_angle_range=(-1.0, 1.0)),
-    "halfcheetah": TaskConfig(
-        gym_id="HalfCheetah-v5", xml="half_cheetah.xml", xml_v2="half_cheetah.xml",
-        frame_skip=5, ctrl_cost_weight=0.1, reset_noise_scale=0.1, gaussian_qvel_noise=True,
-        clip_qvel_obs=False),
-}
-
-
-def check_name(name: str) -> TaskConfig:
-  """Returns the task config of `name`, or raises a ValueError naming the valid choices."""
-  if name not in TASKS:
-    raise ValueError(f"unknown env {name!r}; valid names: {sorted(TASKS)}")
-  return TASKS[name]
-
-
 def load_model(name: str, iterations: int = 4, ls_iterations: int = 8,
                d4rl_v2: bool = False) -> mujoco.MjModel:
   """Gymnasium's MjModel for `name` with only the solver iteration counts changed."""
-  cfg = check_name(name)
+  cfg = env_task(name)
   model = mujoco.MjModel.from_xml_path(os.path.join(ASSET_DIR, cfg.xml_v2 if d4rl_v2 else cfg.xml))
   model.opt.iterations = iterations
   model.opt.ls_iterations = ls_iterations
@@ -123,7 +79,7 @@ class MJXEnv:
 
   def __init__(self, name: str, iterations: int = 4, ls_iterations: int = 8,
                d4rl_v2: bool = False, reset_noise_scale: float | None = None):
-    self.cfg = check_name(name)
+    self.cfg = env_task(name)
     self.d4rl_v2 = d4rl_v2
     self.mj_model = load_model(name, iterations, ls_iterations, d4rl_v2)
     self.model = mjx.put_model(self.mj_model, impl="jax")
@@ -196,8 +152,8 @@ class MJXEnv:
 
   def _obs(self, qpos: jax.Array, qvel: jax.Array) -> jax.Array:
     """v5 `_get_obs`: qpos without rootx, then qvel (clipped to [-10, 10] for hopper/walker)."""
-    if self.cfg.clip_qvel_obs:
-      qvel = jnp.clip(qvel, -10.0, 10.0)
+    if self.cfg.qvel_clip is not None:
+      qvel = jnp.clip(qvel, -self.cfg.qvel_clip, self.cfg.qvel_clip)
     return jnp.concatenate([qpos[1:], qvel])
 
   def _is_healthy(self, qpos: jax.Array, qvel: jax.Array) -> jax.Array:
