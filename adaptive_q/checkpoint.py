@@ -15,9 +15,9 @@ A boundary is the moment iteration k's training has finished and its evaluation 
                  states and TimeLimit step counters, and arrays.npz's size and sha256. Last.
 
 The offline dataset is not copied: config.json records its sha256 and a resume with another
-dataset is refused. Both host OORB buffers and the device replay are rebuilt from the dataset
-plus `online/*`: each ring holds "the last `capacity` rows ever added", so re-adding the same
-rows in order gives the same logical content.
+dataset is refused. The device replay is rebuilt from the dataset plus `online/*`: each OORB
+buffer holds "the last `capacity` rows ever added", so re-adding the same rows in order gives the
+same logical content.
 
 Writes are atomic (a `.tmp-*` folder, fsynced, renamed to `iter_*`), so a folder named `iter_*`
 is complete unless damaged later; loading checks the format version, the size and the sha256,

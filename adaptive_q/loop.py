@@ -1,8 +1,8 @@
 """Algorithm 1 for S seeds at once: pre-train, then {collect T_on, update T_off} until the budget.
 
 The data path runs one way:
-  dataset --> OORB (host, NumPy; one per seed) --mirror--> DeviceReplay
-  per iteration: env.collect(actor) -> transitions -> OORB.add + DeviceReplay.add
+  dataset --> DeviceReplay (on the device once, shared by the seeds)
+  per iteration: env.collect(actor) -> transitions -> DeviceReplay.add
                  (uniform actions instead while env_steps < random_steps; an iteration trains
                  only once more than random_steps online steps are stored: REDQ's warm-up)
                  train_chunk(state, DeviceReplay) : T_off updates in compiled scans, batches
@@ -27,8 +27,7 @@ import numpy as np
 
 from adaptive_q.config import Config, ReplayConfig
 from adaptive_q.agents import Learner, make_learner, seed_keys
-from adaptive_q.replay import (FIELDS, DeviceReplay, OnlineOfflineReplay, dataset_to_rows,
-                               transitions_to_rows)
+from adaptive_q.replay import FIELDS, DeviceReplay, dataset_to_rows, transitions_to_rows
 from adaptive_q.sharding import AXIS, SeedLayout
 
 
@@ -97,16 +96,14 @@ class Trainer:
   def __init__(self, config: Config, env, dataset: dict, normalize: Callable[[np.ndarray], np.ndarray],
                layout: Optional[SeedLayout] = None):
     """`layout` (adaptive_q/sharding.py): how the seeds spread over devices and processes;
-    default one device. The host side (OORB, collectors, evaluation) holds this process's seeds."""
+    default one device. The host side (collectors, evaluation) holds this process's seeds."""
     self.config, self.env, self.normalize = config, env, normalize
     self.layout = layout = layout or SeedLayout(config.num_seeds)
     if layout.num_seeds != config.num_seeds:
       raise ValueError(f"layout of {layout.num_seeds} seeds for num_seeds={config.num_seeds}")
     spec, s = env.spec, config.schedule
     self.learner = make_learner(config.agent, spec.obs_dim, spec.act_dim, config.num_seeds)
-    rows = dataset_to_rows(dataset)
-    self.host_replay = [OnlineOfflineReplay(rows, config.replay) for _ in range(layout.local_seeds)]
-    self.device_replay = layout.device_replay(rows, s.online_steps)
+    self.device_replay = layout.device_replay(dataset_to_rows(dataset), s.online_steps)
     self.key = jax.random.PRNGKey(config.seed)
     self.key, init_key = jax.random.split(self.key)
     self.state = layout.init(self.learner, init_key)
@@ -140,10 +137,7 @@ class Trainer:
     policy = UniformPolicy(self.env.spec.act_dim) if warm_up else self.learner.actor
     transitions, self.collectors, info = self.env.collect(
         policy, actor_host, self.collectors, self.config.schedule.t_online)
-    rows = transitions_to_rows(transitions)
-    for s, replay in enumerate(self.host_replay):
-      replay.add({k: v[s] for k, v in rows.items()})
-    self.device_replay = self.layout.add_rows(self.device_replay, rows)
+    self.device_replay = self.layout.add_rows(self.device_replay, transitions_to_rows(transitions))
     self.env_steps += self.config.schedule.t_online
     return info
 
@@ -217,7 +211,7 @@ class Trainer:
     """(arrays, JSON-able meta) holding everything needed to continue from this boundary, except
     the offline dataset (config.json has its sha256)."""
     from adaptive_q import checkpoint  # needs the env packages, which training alone does not
-    n = self.host_replay[0].num_online  # rows appended per seed (DeviceReplay.num_online)
+    n = int(np.asarray(self.layout.fetch(self.device_replay.num_online))[0])  # rows per seed
     online = self.layout.fetch({k: v[:, :n] for k, v in self.device_replay.online.items()})
     arrays, collectors = checkpoint.collector_arrays(self.collectors)
     arrays.update(checkpoint.tree_to_arrays("state", host_state))
@@ -238,8 +232,6 @@ class Trainer:
     self.key = jnp.array(arrays["key"])
     online = {k: arrays[f"online/{k}"] for k in FIELDS}
     if online["rewards"].shape[1]:
-      for s, replay in enumerate(self.host_replay):
-        replay.add({k: v[s] for k, v in online.items()})
       self.device_replay = self.layout.add_rows(self.device_replay, online)
     self.collectors = checkpoint.restore_collectors(self.collectors, arrays, meta["collectors"],
                                                     ckpt.path)

@@ -31,6 +31,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from adaptive_q.replay import FIELDS, DeviceReplay
+from adaptive_q.replay.device import append_rows
 
 AXIS = "seeds"
 
@@ -180,15 +181,8 @@ class SeedLayout:
     """DeviceReplay.create for all S seeds: the dataset replicated, online rows seed-sharded."""
     if not self.sharded:
       return DeviceReplay.create(rows, self.num_seeds, max_online)
-    size = len(rows["rewards"])
-    data = {k: np.asarray(rows[k], np.float32) for k in FIELDS}
-    if size == 0:
-      data = {k: np.zeros((1,) + v.shape[1:], np.float32) for k, v in data.items()}
-    dataset = {k: jax.device_put(v, self.replicated) for k, v in data.items()}
-    online = {k: jnp.zeros((self.num_seeds, max(max_online, 1)) + v.shape[1:], jnp.float32,
-                           device=self.seed_sharding) for k, v in data.items()}
-    num_online = jnp.zeros((self.num_seeds,), jnp.int32, device=self.seed_sharding)
-    return DeviceReplay(dataset=dataset, online=online, num_online=num_online, dataset_size=size)
+    return DeviceReplay.create(rows, self.num_seeds, max_online, self.replicated,
+                               self.seed_sharding)
 
   def add_rows(self, replay: DeviceReplay, rows: Mapping[str, np.ndarray]) -> DeviceReplay:
     """DeviceReplay.add of this process's rows [S_local, T, ...] (in place when sharded)."""
@@ -216,14 +210,7 @@ class SeedLayout:
     return sharded
 
 
-def _append_impl(online, num_online, rows):
-  start = num_online[0]
-  t = rows["rewards"].shape[1]
-  online = {k: jax.lax.dynamic_update_slice_in_dim(online[k], rows[k], start, axis=1) for k in online}
-  return online, num_online + t
-
-
-_append = jax.jit(_append_impl, donate_argnums=(0, 1))
+_append = jax.jit(append_rows, donate_argnums=(0, 1))  # in place
 
 
 def same_on_every_process(value: int, what: str) -> None:

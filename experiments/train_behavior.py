@@ -172,7 +172,6 @@ def load_checkpoint(directory: str, trainer, backend) -> dict:
   rows = {"observations": buf["observations"], "actions": buf["actions"], "rewards": buf["rewards"],
           "next_observations": buf["next_observations"],
           "dones": buf["terminals"].astype("float32")}
-  trainer.host_replay[0].add(rows)
   rows = {k: v[None] for k, v in rows.items()}  # [S = 1, T, ...]
   layout = getattr(trainer, "layout", None)  # adaptive_q.sharding, where the Trainer has one
   trainer.device_replay = (layout.add_rows(trainer.device_replay, rows) if layout is not None
