@@ -7,12 +7,12 @@ A boundary is the moment iteration k's training has finished and its evaluation 
     arrays.npz   state*       learner state of every seed (params, targets, optimiser states)
                  key          the loop's JAX key
                  online/*     every online transition of every seed, in arrival order [S, n, ...]
-                 collectors*  gymnasium: each collector env's last obs, episode return and full
-                              MuJoCo integration state (mj_getState, mjSTATE_INTEGRATION: time,
-                              qpos, qvel, act, warm start, ctrl, ...); mjx: the collector pytree
+                 collectors*  the env backend's own (EnvBackend.save_collectors): gymnasium:
+                              each collector env's last obs, episode return and full MuJoCo
+                              integration state; mjx: the collector pytree
     meta.json    format version, iteration, counters, wall time, the records written so far,
                  iteration k's training record (its evaluation runs on resume), collector RNG
-                 states and TimeLimit step counters, and arrays.npz's size and sha256. Last.
+                 states and TimeLimit step counters (gymnasium), and arrays.npz's size and sha256. Last.
 
 The offline dataset is not copied: config.json records its sha256 and a resume with another
 dataset is refused. The device replay is rebuilt from the dataset plus `online/*`: each OORB
@@ -36,18 +36,11 @@ import tempfile
 from typing import Any, Callable, Mapping, Optional
 
 import jax
-import jax.numpy as jnp
-import mujoco
 import numpy as np
-from gymnasium.wrappers import TimeLimit
-
-from adaptive_q.envs.gymnasium_backend import HostCollectors
-from adaptive_q.envs.mjx_backend import DeviceCollectors
 
 FORMAT_VERSION = 1
 ARRAYS, META = "arrays.npz", "meta.json"
 _NAME = re.compile(r"^iter_(\d{6,})$")
-_PHYSICS = mujoco.mjtState.mjSTATE_INTEGRATION
 _START_OVER = "pass --overwrite to start the run over (this deletes its checkpoints)"
 
 
@@ -225,60 +218,24 @@ def tree_from_arrays(prefix: str, template, arrays: Mapping[str, np.ndarray], so
   return jax.tree_util.tree_unflatten(treedef, values)
 
 
-# ---- collector state ------------------------------------------------------------------------
-def _time_limit(env) -> TimeLimit:
-  while not isinstance(env, TimeLimit):
-    env = env.env
-  return env
+# ---- collector state (each backend saves and restores its own: EnvBackend.save_collectors) ----
+def collector_arrays(env, collectors) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+  """(arrays, JSON-able meta) of the collector state of backend `env`."""
+  arrays, meta = env.save_collectors(collectors)
+  return arrays, {"kind": env.kind, **meta}
 
 
-def _physics(env) -> np.ndarray:
-  u = env.unwrapped
-  state = np.empty(mujoco.mj_stateSize(u.model, _PHYSICS))
-  mujoco.mj_getState(u.model, u.data, state, _PHYSICS)
-  return state
-
-
-def collector_arrays(collectors) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-  """(arrays, JSON-able meta) of a backend's collector state."""
-  if isinstance(collectors, DeviceCollectors):
-    return tree_to_arrays("collectors", collectors), {"kind": "mjx"}
-  if not isinstance(collectors, HostCollectors):
-    raise TypeError(f"cannot checkpoint collectors of type {type(collectors).__name__}; "
-                    "checkpointing supports the gymnasium and mjx env backends")
-  c = collectors
-  arrays = {"collectors/obs": c.obs.copy(), "collectors/episode_return": c.episode_return.copy(),
-            "collectors/physics": np.stack([_physics(env) for env in c.envs])}
-  meta = {"kind": "gymnasium", "policy_rng": c.rng.bit_generator.state,
-          "env_rngs": [env.unwrapped.np_random.bit_generator.state for env in c.envs],
-          "elapsed_steps": [_time_limit(env)._elapsed_steps for env in c.envs]}
-  return arrays, meta
-
-
-def restore_collectors(template, arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any],
+def restore_collectors(env, template, arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any],
                        source: str):
-  """Freshly initialised collectors (`template`) set to the checkpointed state."""
-  kind = "mjx" if isinstance(template, DeviceCollectors) else "gymnasium"
-  if meta["kind"] != kind:
-    raise CheckpointError(f"{source} holds {meta['kind']} collectors but this run uses the {kind} "
-                          f"backend; resume with --env_backend={meta['kind']}")
-  if kind == "mjx":
-    return jax.tree.map(jnp.array, tree_from_arrays("collectors", template, arrays, source))
-  c, physics = template, arrays["collectors/physics"]
-  for env, state, rng, steps in zip(c.envs, physics, meta["env_rngs"], meta["elapsed_steps"]):
-    u = env.unwrapped
-    if state.shape != (mujoco.mj_stateSize(u.model, _PHYSICS),):
-      raise CheckpointError(f"{source}: collector physics state has {state.shape[0]} values, this "
-                            f"env's model has {mujoco.mj_stateSize(u.model, _PHYSICS)} (another "
-                            f"MuJoCo version or env XML?); resume with the original versions, or "
-                            f"{_START_OVER}")
-    mujoco.mj_setState(u.model, u.data, state, _PHYSICS)
-    u.np_random.bit_generator.state = rng
-    _time_limit(env)._elapsed_steps = steps
-  c.obs[:] = arrays["collectors/obs"]
-  c.episode_return[:] = arrays["collectors/episode_return"]
-  c.rng.bit_generator.state = meta["policy_rng"]
-  return c
+  """Freshly initialised collectors (`template`) of backend `env` set to the checkpointed state."""
+  if meta["kind"] != env.kind:
+    raise CheckpointError(f"{source} holds {meta['kind']} collectors but this run uses the "
+                          f"{env.kind} backend; resume with --env_backend={meta['kind']}")
+  try:
+    return env.restore_collectors(template, arrays, meta, source)
+  except ValueError as e:
+    raise CheckpointError(f"{source}: {e}; resume with the original versions, or "
+                          f"{_START_OVER}") from None
 
 
 # ---- the run's identity -----------------------------------------------------------------------

@@ -213,7 +213,7 @@ class Trainer:
     from adaptive_q import checkpoint  # needs the env packages, which training alone does not
     n = int(np.asarray(self.layout.fetch(self.device_replay.num_online))[0])  # rows per seed
     online = self.layout.fetch({k: v[:, :n] for k, v in self.device_replay.online.items()})
-    arrays, collectors = checkpoint.collector_arrays(self.collectors)
+    arrays, collectors = checkpoint.collector_arrays(self.env, self.collectors)
     arrays.update(checkpoint.tree_to_arrays("state", host_state))
     arrays.update({f"online/{k}": v for k, v in online.items()})
     arrays["key"] = np.asarray(self.key)
@@ -233,7 +233,8 @@ class Trainer:
     online = {k: arrays[f"online/{k}"] for k in FIELDS}
     if online["rewards"].shape[1]:
       self.device_replay = self.layout.add_rows(self.device_replay, online)
-    self.collectors = checkpoint.restore_collectors(self.collectors, arrays, meta["collectors"],
+    self.collectors = checkpoint.restore_collectors(self.env, self.collectors, arrays,
+                                                    meta["collectors"],
                                                     ckpt.path)
     self.iteration, self.updates = ckpt.iteration, meta["updates"]
     self.env_steps = meta["env_steps"]

@@ -147,7 +147,7 @@ def save_checkpoint(directory: str, trainer, backend, loop_state: dict) -> None:
   with open(tmp, "wb") as f:
     pickle.dump({"state": jax.device_get(trainer.state), "key": np.asarray(trainer.key),
                  "updates": trainer.updates, "env_steps": trainer.env_steps,
-                 "collectors": checkpoint.collector_arrays(trainer.collectors),
+                 "collectors": checkpoint.collector_arrays(backend.inner, trainer.collectors),
                  "buffer": backend.buffer(), "loop": loop_state}, f, protocol=4)
     f.flush()
     os.fsync(f.fileno())
@@ -166,7 +166,8 @@ def load_checkpoint(directory: str, trainer, backend) -> dict:
   trainer.key = jnp.asarray(ck["key"])
   trainer.updates, trainer.env_steps = ck["updates"], ck["env_steps"]
   arrays, meta = ck["collectors"]
-  trainer.collectors = checkpoint.restore_collectors(trainer.collectors, arrays, meta, directory)
+  trainer.collectors = checkpoint.restore_collectors(backend.inner, trainer.collectors, arrays,
+                                                       meta, directory)
   buf = ck["buffer"]
   backend.chunks = [buf]
   rows = {"observations": buf["observations"], "actions": buf["actions"], "rewards": buf["rewards"],

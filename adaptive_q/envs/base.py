@@ -41,6 +41,7 @@ class Policy(Protocol):
 
 class EnvBackend(Protocol):
   spec: EnvSpec
+  kind: str  # the backend's name in checkpoints: 'gymnasium' | 'mjx'
 
   def init_collectors(self, num_seeds: int, seed: int) -> Any:
     """Resets one persistent env per seed; returns the collector state."""
@@ -53,3 +54,11 @@ class EnvBackend(Protocol):
 
   def evaluate(self, policy: Policy, params: Any, num_episodes: int, seed: int) -> np.ndarray:
     """Runs `num_episodes` deterministic episodes per seed; returns undiscounted returns [S, E]."""
+
+  def save_collectors(self, collectors: Any) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """The collector state as (named arrays, JSON-able meta), for checkpoints."""
+
+  def restore_collectors(self, collectors: Any, arrays: dict[str, np.ndarray],
+                         meta: dict[str, Any], source: str) -> Any:
+    """Freshly initialised `collectors` set to `save_collectors`' state; ValueError (or
+    adaptive_q.checkpoint.CheckpointError) when it does not fit this env."""

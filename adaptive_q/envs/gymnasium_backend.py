@@ -13,7 +13,9 @@ from typing import Any
 
 import gymnasium
 import jax
+import mujoco
 import numpy as np
+from gymnasium.wrappers import TimeLimit
 
 from adaptive_q.envs.base import EnvSpec, Policy
 from adaptive_q.envs.mjx_env import ASSET_DIR
@@ -61,8 +63,25 @@ def env_seeds(seed: int, n: int) -> list[int]:
   return [int(s) for s in np.random.SeedSequence(seed).generate_state(n)]
 
 
+_PHYSICS = mujoco.mjtState.mjSTATE_INTEGRATION  # time, qpos, qvel, act, warm start, ctrl, ...
+
+
+def _time_limit(env) -> TimeLimit:
+  while not isinstance(env, TimeLimit):
+    env = env.env
+  return env
+
+
+def _physics(env) -> np.ndarray:
+  u = env.unwrapped
+  state = np.empty(mujoco.mj_stateSize(u.model, _PHYSICS))
+  mujoco.mj_getState(u.model, u.data, state, _PHYSICS)
+  return state
+
+
 class GymnasiumBackend:
   """EnvBackend over `gymnasium.make('<Task>-v5')` envs."""
+  kind = "gymnasium"
 
   def __init__(self, name: str, d4rl_v2: bool = False, reset_noise_scale: float | None = None):
     self._make = lambda: make_gym_env(name, d4rl_v2, reset_noise_scale)
@@ -78,6 +97,34 @@ class GymnasiumBackend:
     envs = [self._make() for _ in range(num_seeds)]
     obs = np.stack([env.reset(seed=s)[0] for env, s in zip(envs, seeds)])
     return HostCollectors(envs, obs, np.zeros(num_seeds), np.random.default_rng(seeds[-1]))
+
+  def save_collectors(self, c: HostCollectors) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """Each env's last obs, episode return and full MuJoCo integration state (mj_getState), and
+    the RNG states and TimeLimit counters (JSON-able meta)."""
+    arrays = {"collectors/obs": c.obs.copy(), "collectors/episode_return": c.episode_return.copy(),
+              "collectors/physics": np.stack([_physics(env) for env in c.envs])}
+    meta = {"policy_rng": c.rng.bit_generator.state,
+            "env_rngs": [env.unwrapped.np_random.bit_generator.state for env in c.envs],
+            "elapsed_steps": [_time_limit(env)._elapsed_steps for env in c.envs]}
+    return arrays, meta
+
+  def restore_collectors(self, c: HostCollectors, arrays, meta, source: str) -> HostCollectors:
+    """Fresh collectors `c` set to `save_collectors`' state; ValueError when the physics state
+    does not fit this env's model."""
+    for env, state, rng, steps in zip(c.envs, arrays["collectors/physics"], meta["env_rngs"],
+                                      meta["elapsed_steps"]):
+      u = env.unwrapped
+      size = mujoco.mj_stateSize(u.model, _PHYSICS)
+      if state.shape != (size,):
+        raise ValueError(f"collector physics state has {state.shape[0]} values, this env's model "
+                         f"has {size} (another MuJoCo version or env XML?)")
+      mujoco.mj_setState(u.model, u.data, state, _PHYSICS)
+      u.np_random.bit_generator.state = rng
+      _time_limit(env)._elapsed_steps = steps
+    c.obs[:] = arrays["collectors/obs"]
+    c.episode_return[:] = arrays["collectors/episode_return"]
+    c.rng.bit_generator.state = meta["policy_rng"]
+    return c
 
   def collect(self, policy: Policy, params: Any, collectors: HostCollectors, num_steps: int
               ) -> tuple[dict[str, np.ndarray], HostCollectors, dict[str, Any]]:

@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from adaptive_q import checkpoint
 from adaptive_q.envs.base import Policy
 from adaptive_q.envs.mjx_env import EnvState, MJXEnv
 
@@ -148,6 +149,7 @@ def _evaluate(env, policy, num_episodes, params, key):
 
 class MJXBackend:
   """EnvBackend over `MJXEnv` (any JAX device; float32 physics)."""
+  kind = "mjx"
 
   def __init__(self, name: str, iterations: int = 4, ls_iterations: int = 8,
                d4rl_v2: bool = False, reset_noise_scale: float | None = None):
@@ -159,6 +161,15 @@ class MJXBackend:
     k_env, k_policy = jax.random.split(seed_key(seed))
     return DeviceCollectors(reset_batch(self.env, num_seeds, k_env), jnp.zeros(num_seeds),
                             k_policy)
+
+  def save_collectors(self, collectors: DeviceCollectors):
+    """The collector pytree as named arrays (no meta)."""
+    return checkpoint.tree_to_arrays("collectors", collectors), {}
+
+  def restore_collectors(self, template: DeviceCollectors, arrays, meta, source: str):
+    """`template`'s pytree filled from `save_collectors`' arrays (fresh device buffers)."""
+    return jax.tree.map(jnp.array, checkpoint.tree_from_arrays("collectors", template, arrays,
+                                                               source))
 
   def collect(self, policy: Policy, params: Any, collectors: DeviceCollectors, num_steps: int
               ) -> tuple[dict[str, np.ndarray], DeviceCollectors, dict[str, Any]]:
