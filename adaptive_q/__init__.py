@@ -3,8 +3,9 @@
   from adaptive_q import make_update_fn
   init_fn, update_fn = make_update_fn(make_config("hopper_random"))
 
-Submodules: config, networks, losses, agents (the update rules), replay, loop, envs (Gymnasium and MJX
-backends), data (D4RL / Minari readers and writers, our generated datasets), runner.
+Submodules: config, networks, losses, agents (the update rules), replay, loop, envs (the task
+table, Gymnasium and MJX backends), data (D4RL / Minari readers and writers, our generated
+datasets), runner.
 """
 from adaptive_q.config import AgentConfig, Config, ReplayConfig, ScheduleConfig, make_config
 from adaptive_q.agents import TrainState, make_update_fn, make_update_many_fn

@@ -78,11 +78,15 @@ class Critic:
 
 
 def numpy_mlp(params, x: np.ndarray) -> np.ndarray:
-  """`MLP` in NumPy for seed-stacked params: x [S, n, d] -> [S, n, out] (the host policies)."""
+  """`MLP` in NumPy, the one host twin of every network here: seed-stacked params (kernels
+  [S, d, h]) map x [S, n, d] -> [S, n, out]; one agent's params map x [..., d] -> [..., out]."""
   num_layers = len(params)
   for i in range(num_layers):
-    layer = params[f"Dense_{i}"]
-    x = np.einsum("snd,sdh->snh", x, np.asarray(layer["kernel"])) + np.asarray(layer["bias"])[:, None]
+    kernel, bias = (np.asarray(params[f"Dense_{i}"][k]) for k in ("kernel", "bias"))
+    if kernel.ndim == 3:
+      x = np.einsum("snd,sdh->snh", x, kernel) + bias[:, None]
+    else:
+      x = np.einsum("...d,dh->...h", x, kernel) + bias
     if i < num_layers - 1:
       x = np.maximum(x, 0.0)
   return x
@@ -149,9 +153,12 @@ class TanhGaussianActor:
   def act_numpy(self, params, obs: np.ndarray, rng: np.random.Generator,
                 deterministic: bool) -> np.ndarray:
     """The same map in NumPy (no device round trip per env step on host backends)."""
-    x = numpy_mlp(params, np.asarray(obs, np.float32))
-    mean, log_std = np.split(x, 2, axis=-1)
+    mean, log_std = self.numpy_dist(params, obs)
     if deterministic:
       return np.tanh(mean)
-    std = np.exp(np.clip(log_std, self.log_std_min, LOG_STD_MAX))
-    return np.tanh(mean + std * rng.standard_normal(mean.shape).astype(np.float32))
+    return np.tanh(mean + np.exp(log_std) * rng.standard_normal(mean.shape).astype(np.float32))
+
+  def numpy_dist(self, params, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(mean, clipped log std) in NumPy float32, for seed-stacked or one agent's params."""
+    mean, log_std = np.split(numpy_mlp(params, np.asarray(obs, np.float32)), 2, axis=-1)
+    return mean, np.clip(log_std, self.log_std_min, LOG_STD_MAX)

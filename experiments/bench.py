@@ -21,7 +21,7 @@ import numpy as np
 from absl import app, flags
 
 from adaptive_q.agents import make_learner, make_update_fn
-from adaptive_q.agents.gcql import GCQLLearner, default_capacities
+from adaptive_q.agents.gcql import GCQLLearner
 from adaptive_q.config import make_config
 from adaptive_q.loop import make_train_chunk
 from adaptive_q.replay import DeviceReplay, OnlineOfflineReplay

@@ -43,7 +43,9 @@ from mujoco import rollout as mj_rollout  # noqa: E402
 
 from adaptive_q.envs import GymnasiumBackend, MJXBackend  # noqa: E402
 from adaptive_q.envs.mjx_backend import autoreset_step, reset_batch, uniform_act_fn  # noqa: E402
-from adaptive_q.envs.mjx_env import TASKS, MJXEnv, load_model  # noqa: E402
+from adaptive_q.envs.mjx_env import MJXEnv, load_model  # noqa: E402
+from adaptive_q.envs.tasks import ENVS  # noqa: E402
+from adaptive_q.networks import numpy_mlp  # noqa: E402
 
 SOLVERS = {"default": (100, 50), "4/8": (4, 8), "1/4": (1, 4)}
 
@@ -53,17 +55,15 @@ class MLPPolicy:
   """A 2x256 ReLU MLP with tanh-squashed Gaussian actions, per seed (Policy protocol)."""
 
   def act_numpy(self, params, obs, rng, deterministic):
-    x = obs
-    for i, (w, b) in enumerate(params):
-      x = np.einsum("snd,sdh->snh", x, w) + b[:, None]
-      x = np.maximum(x, 0) if i < len(params) - 1 else x
+    x = numpy_mlp(params, obs)
     if not deterministic:
       x = x + 0.3 * rng.standard_normal(x.shape).astype(np.float32)
     return np.tanh(x)
 
   def act_jax(self, params, obs, key, deterministic):
     x = obs
-    for i, (w, b) in enumerate(params):
+    for i in range(len(params)):
+      w, b = params[f"Dense_{i}"]["kernel"], params[f"Dense_{i}"]["bias"]
       x = jnp.einsum("snd,sdh->snh", x, w) + b[:, None]
       x = jax.nn.relu(x) if i < len(params) - 1 else x
     if not deterministic:
@@ -75,8 +75,9 @@ def mlp_params(obs_dim: int, act_dim: int, num_seeds: int, seed: int = 0):
   """Random float32 MLP weights with a leading seed axis."""
   rng = np.random.default_rng(seed)
   dims = [obs_dim, 256, 256, act_dim]
-  return [(rng.normal(0, 1 / np.sqrt(i), (num_seeds, i, o)).astype(np.float32),
-           np.zeros((num_seeds, o), np.float32)) for i, o in zip(dims[:-1], dims[1:])]
+  return {f"Dense_{n}": {"kernel": rng.normal(0, 1 / np.sqrt(i), (num_seeds, i, o)).astype(np.float32),
+                        "bias": np.zeros((num_seeds, o), np.float32)}
+          for n, (i, o) in enumerate(zip(dims[:-1], dims[1:]))}
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1))
@@ -109,7 +110,7 @@ def bench_mjx(name: str, solver: str, batch: int, num_steps: int) -> dict:
 def c_trajectory(name: str, num_steps: int, seed: int = 0):
   """States before each step and actions of a C MuJoCo (Gymnasium solver) random rollout,
   restarted from qpos0 whenever the hopper / walker leaves its healthy z range."""
-  cfg = TASKS[name]
+  cfg = ENVS[name]
   model = load_model(name, *SOLVERS["default"])
   data = mujoco.MjData(model)
   rng = np.random.default_rng(seed)
@@ -132,7 +133,7 @@ def bench_fidelity(name: str, solver: str, num_steps: int = 200) -> dict:
   for q, v, a in zip(qpos, qvel, actions):
     mujoco.mj_resetData(model, data)
     data.qpos[:], data.qvel[:], data.ctrl[:] = q, v, a
-    mujoco.mj_step(model, data, nstep=TASKS[name].frame_skip)
+    mujoco.mj_step(model, data, nstep=ENVS[name].frame_skip)
     ref.append(data.qvel.copy())
   env = MJXEnv(name, *SOLVERS[solver])
   step = jax.jit(jax.vmap(lambda q, v, a: env.step(env.reset_to(q, v), a).data.qvel))
@@ -176,7 +177,7 @@ def bench_backends(name: str, backends: list[str], eval_seeds: int = 5,
 
 def bench_native(name: str, num_steps: int) -> dict:
   """Single-thread C MuJoCo env steps/s: an mj_step loop and mujoco.rollout."""
-  frame_skip = TASKS[name].frame_skip
+  frame_skip = ENVS[name].frame_skip
   model = load_model(name, *SOLVERS["default"])
   data = mujoco.MjData(model)
   actions = np.random.default_rng(0).uniform(-1, 1, (num_steps, model.nu))

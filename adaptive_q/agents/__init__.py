@@ -28,6 +28,9 @@ from adaptive_q.config import AgentConfig, Config
 from adaptive_q.envs.tasks import ENVS
 from adaptive_q.replay import FIELDS
 
+__all__ = ["LEARNERS", "Learner", "TrainState", "check_batch", "make_learner", "make_update_fn",
+           "make_update_many_fn", "seed_keys"]
+
 LEARNERS = {"gcql": GCQLLearner, "cql": CQLLearner, "td3bc": TD3BCLearner, "awac": AWACLearner,
             "off2on": Off2OnLearner}
 

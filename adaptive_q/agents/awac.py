@@ -153,15 +153,7 @@ class AWACLearner(AgentBase):
     actor_opt, critic_opt, _ = self._optimizers()
     keys = jax.vmap(lambda k: jax.random.split(k, 2), out_axes=1)(keys)  # [2, S]
     targets = jax.vmap(self._target)(state, batch, keys[0])
-
-    def critic_loss(critic_s):
-      q = jax.vmap(self.critic.apply)(critic_s, batch["observations"], batch["actions"])
-      bellman = jax.vmap(losses.ensemble_bellman_loss)(q, targets)
-      return jnp.sum(bellman), (bellman, q.mean(axis=(1, 2)))
-
-    critic_grads, (bellman, q_mean) = jax.grad(critic_loss, has_aux=True)(state.critic)
-    updates, critic_opt_state = jax.vmap(critic_opt.update)(critic_grads, state.critic_opt)
-    critic = optax.apply_updates(state.critic, updates)
+    critic, critic_opt_state, bellman, q_mean = self._critic_step(state, batch, targets, critic_opt)
 
     actor_grad_fn = jax.vmap(jax.value_and_grad(self._actor_loss, has_aux=True))
     (actor_loss, (adv_weights, advantage)), actor_grads = actor_grad_fn(

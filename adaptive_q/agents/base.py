@@ -104,6 +104,18 @@ class AgentBase:
     return (self.actor.init(k_actor, self.obs_dim),
             self.critic.init(k_critic, self.config.num_critics, self.obs_dim, self.act_dim))
 
+  def _critic_step(self, state, batch, targets, critic_opt):
+    """The plain critic step of S seeds on sum_i E[(Q_i(s, a) - y)^2] (no penalty). Returns
+    (critics, optimiser state, Bellman loss [S], mean Q [S])."""
+    def critic_loss(critic_s):
+      q = jax.vmap(self.critic.apply)(critic_s, batch["observations"], batch["actions"])
+      bellman = jax.vmap(losses.ensemble_bellman_loss)(q, targets)
+      return jnp.sum(bellman), (bellman, q.mean(axis=(1, 2)))
+
+    critic_grads, (bellman, q_mean) = jax.grad(critic_loss, has_aux=True)(state.critic)
+    updates, critic_opt_state = jax.vmap(critic_opt.update)(critic_grads, state.critic_opt)
+    return optax.apply_updates(state.critic, updates), critic_opt_state, bellman, q_mean
+
   def init(self, key):
     """S independent agents from `key` (seed s uses fold_in(key, s))."""
     return init_seeds(self._init_one, key, self.num_seeds)

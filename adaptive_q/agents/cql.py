@@ -11,7 +11,7 @@ One update of S seeds does, per seed, in the order of that code:
   critics <- grad of sum_i E[(Q_i(s, a) - y)^2] + W cql_alpha sum_i CQL(H)_i,
              y = r + gamma (1 - d) min_i Q'_i(s', a'), a' ~ pi(.|s') (no entropy term);
              CQL(H)_i = E_s[log sum exp Q_i(s, .)] - E[Q_i(s, a)] from 10 uniform, 10 pi(.|s) and
-             10 pi(.|s') actions with importance weights (GCQL's estimator, GCQLLearner._cql_soft_max)
+             10 pi(.|s') actions with importance weights (GCQL's estimator, _cql_soft_max)
   targets <- Polyak average (tau 5e-3).
 All samples come from the actor before this update. W is eq. 6's weight (1 in the `cql` preset,
 as the offline algorithm). Every value and its source: BUILD.md "Hyper-parameters".

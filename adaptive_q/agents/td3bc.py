@@ -153,15 +153,7 @@ class TD3BCLearner(AgentBase):
     """One TD3+BC update of S seeds. batch: dict of [S, B, ...]; weights: W per seed [S]."""
     _, critic_opt, _ = self._optimizers()
     targets = jax.vmap(self._target)(state, batch, keys)
-
-    def critic_loss(critic_s):
-      q = jax.vmap(self.critic.apply)(critic_s, batch["observations"], batch["actions"])
-      bellman = jax.vmap(losses.ensemble_bellman_loss)(q, targets)
-      return jnp.sum(bellman), (bellman, q.mean(axis=(1, 2)))
-
-    critic_grads, (bellman, q_mean) = jax.grad(critic_loss, has_aux=True)(state.critic)
-    updates, critic_opt_state = jax.vmap(critic_opt.update)(critic_grads, state.critic_opt)
-    critic = optax.apply_updates(state.critic, updates)
+    critic, critic_opt_state, bellman, q_mean = self._critic_step(state, batch, targets, critic_opt)
 
     update_actor = (state.steps[0] + 1) % self.config.td3bc_policy_freq == 0
     (actor, actor_opt_state, target_actor, target_critic), (actor_loss, (lam, bc)) = jax.lax.cond(

@@ -39,11 +39,11 @@ import h5py
 import numpy as np
 
 from adaptive_q.data.d4rl import DatasetError, open_hdf5
+from adaptive_q.networks import TanhGaussianActor
 from adaptive_q.envs.tasks import ENVS
 
 POLICY_DIR = Path(__file__).resolve().parent / "policies"
 LEVELS = ("medium", "expert")
-LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0  # adaptive_q.networks
 REPLAY_FORMAT = "adaptive_q.behavior.replay/1"
 _HALF_LOG_2PI = 0.5 * np.log(2.0 * np.pi)
 
@@ -100,17 +100,6 @@ def unflatten_params(flat: Mapping) -> dict:
   return {f"Dense_{i}": {"kernel": k, "bias": b} for i, (k, b) in enumerate(_layers(flat))}
 
 
-def _mean_log_std(layers, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-  """The MLP in float32, with act_numpy's einsum and ReLU; obs [..., obs_dim]."""
-  x = np.asarray(obs, np.float32)
-  for i, (kernel, bias) in enumerate(layers):
-    x = np.einsum("...d,dh->...h", x, kernel) + bias
-    if i < len(layers) - 1:
-      x = np.maximum(x, 0.0)
-  mean, log_std = np.split(x, 2, axis=-1)
-  return mean, np.clip(log_std, LOG_STD_MIN, LOG_STD_MAX)
-
-
 def tanh_gaussian_log_prob(pre: np.ndarray, eps: np.ndarray, log_std: np.ndarray) -> np.ndarray:
   """log pi(tanh(pre)) summed over action dims; the formula of TanhGaussianActor.sample
   (log N(eps) - log_std - log(1 - tanh(pre)^2) in the stable 2(log2 - pre - softplus(-2pre)))."""
@@ -121,27 +110,32 @@ def tanh_gaussian_log_prob(pre: np.ndarray, eps: np.ndarray, log_std: np.ndarray
 
 @dataclasses.dataclass
 class NumpyActor:
-  """TanhGaussianActor in NumPy (one seed). Actions are float32 like act_numpy's."""
-  layers: list
+  """TanhGaussianActor (default log-std floor) of one seed's params, on the host: its
+  `numpy_dist`. Actions are float32 like act_numpy's."""
+  params: dict  # {'Dense_i': {'kernel', 'bias'}} float32
 
   @classmethod
   def from_params(cls, params: Mapping) -> "NumpyActor":
-    return cls(_layers(params))
+    return cls(unflatten_params(params))
 
   @property
   def obs_dim(self) -> int:
-    return self.layers[0][0].shape[0]
+    return self.params["Dense_0"]["kernel"].shape[0]
 
   @property
   def act_dim(self) -> int:
-    return self.layers[-1][0].shape[1] // 2
+    return self.params[f"Dense_{len(self.params) - 1}"]["kernel"].shape[1] // 2
+
+  def _dist(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    hidden = [self.params[f"Dense_{i}"]["kernel"].shape[1] for i in range(len(self.params) - 1)]
+    return TanhGaussianActor(tuple(hidden), self.act_dim).numpy_dist(self.params, obs)
 
   def mode(self, obs: np.ndarray) -> np.ndarray:
-    return np.tanh(_mean_log_std(self.layers, obs)[0])
+    return np.tanh(self._dist(obs)[0])
 
   def sample_with_noise(self, obs: np.ndarray, eps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(tanh(mean + std * eps) float32, log prob float32) for given standard-normal noise."""
-    mean, log_std = _mean_log_std(self.layers, obs)
+    mean, log_std = self._dist(obs)
     eps = np.asarray(eps, np.float32)
     pre = mean + np.exp(log_std) * eps
     return np.tanh(pre), tanh_gaussian_log_prob(pre, eps, log_std).astype(np.float32)
@@ -153,7 +147,7 @@ class NumpyActor:
 
   def log_prob(self, obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
     """log pi(a|s) of given actions (float64; actions are clipped just inside (-1, 1))."""
-    mean, log_std = _mean_log_std(self.layers, obs)
+    mean, log_std = self._dist(obs)
     a = np.clip(np.asarray(actions, np.float64), -1 + 1e-7, 1 - 1e-7)
     pre = np.arctanh(a)
     eps = (pre - mean) / np.exp(log_std.astype(np.float64))
@@ -175,15 +169,8 @@ class LogProbPolicy:
   def act_numpy(self, params, obs, rng, deterministic):
     if deterministic:
       return self.actor.act_numpy(params, obs, rng, True)
-    # TanhGaussianActor.act_numpy, line for line, keeping eps and log_std for the log prob.
-    x = np.asarray(obs, np.float32)
-    layers = [params[f"Dense_{i}"] for i in range(len(params))]
-    for i, layer in enumerate(layers):
-      x = np.einsum("snd,sdh->snh", x, layer["kernel"]) + layer["bias"][:, None, :]
-      if i < len(layers) - 1:
-        x = np.maximum(x, 0.0)
-    mean, log_std = np.split(x, 2, axis=-1)
-    log_std = np.clip(log_std, LOG_STD_MIN, LOG_STD_MAX)
+    # TanhGaussianActor.act_numpy, keeping eps and log_std for the log prob.
+    mean, log_std = self.actor.numpy_dist(params, obs)
     eps = rng.standard_normal(mean.shape).astype(np.float32)
     pre = mean + np.exp(log_std) * eps
     self.log_probs.append(tanh_gaussian_log_prob(pre, eps, log_std).astype(np.float32))
