@@ -82,6 +82,7 @@ class Campaign:
   seeds: tuple
   profile: str
   overrides: dict
+  datasets: dict = dataclasses.field(default_factory=dict)  # task -> D4RL HDF5 / Minari path
 
   def config(self, task: str, algo: str, seed: int = 0, num_seeds: int = 1):
     sections = {}
@@ -102,19 +103,23 @@ def load_campaign(spec: str) -> Campaign:
   module = importlib.util.module_from_spec(module_spec)
   module_spec.loader.exec_module(module)
   raw = dict(module.get_config())
-  unknown = set(raw) - {"tasks", "algos", "seeds", "profile", "overrides"}
+  unknown = set(raw) - {"tasks", "algos", "seeds", "profile", "overrides", "datasets"}
   if unknown:
     raise CampaignError(f"{path}: unknown keys {sorted(unknown)}; use tasks, algos, seeds, "
-                        "profile, overrides")
+                        "profile, overrides, datasets")
   seeds = raw.get("seeds", 1)
   seeds = tuple(range(seeds)) if isinstance(seeds, int) else tuple(seeds)
   c = Campaign(os.path.basename(path)[:-3], tuple(raw.get("tasks", ())), tuple(raw.get("algos", ())),
-               seeds, raw.get("profile", "paper"), dict(raw.get("overrides", {})))
+               seeds, raw.get("profile", "paper"), dict(raw.get("overrides", {})),
+               {t: os.path.abspath(p) for t, p in dict(raw.get("datasets", {})).items()})
   checks = [(c.tasks, f"tasks: give at least one of {', '.join(config_lib.TASKS)}"),
             (c.algos, f"algos: give at least one of {', '.join(config_lib.ALGOS)}"),
             (c.seeds and all(isinstance(s, int) and s >= 0 for s in c.seeds)
              and len(set(c.seeds)) == len(c.seeds), f"seeds={seeds!r} must be a count >= 1 or "
              "distinct integers >= 0")]
+  for task, file in c.datasets.items():
+    checks.append((task in c.tasks, f"datasets: {task!r} is not one of the campaign's tasks"))
+    checks.append((os.path.exists(file), f"datasets: {task}: {file} does not exist"))
   for name in c.overrides:
     checks.append((name in _FIELDS or name in RUN_FLAGS, f"overrides: {name!r} is not a config "
                    f"field nor one of {', '.join(RUN_FLAGS)}"))
@@ -296,6 +301,8 @@ class Job:
     args = [python, "-m", "experiments.run", f"--config={self.task}", f"--algo={self.algo}",
             f"--profile={campaign.profile}", f"--num_seeds={self.num_seeds}",
             f"--seed={self.seed}", f"--workdir={self.workdir}", "--noprogress"]
+    if self.task in campaign.datasets:
+      args.append(f"--dataset_path={campaign.datasets[self.task]}")
     for name, value in sorted(campaign.overrides.items()):
       args.append(f"--{'' if value else 'no'}{name}" if isinstance(value, bool)
                   else f"--{name}={_flag_text(value)}")

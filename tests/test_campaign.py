@@ -30,9 +30,11 @@ MODEL = cl.TimeModel({(a, "float32"): {1: 10.0, 2: 16.0} for a in ("gcql", "redq
 
 
 def write_campaign(path, tasks=("hopper_random", "hopper_medium"), algos=("gcql", "redq"), seeds=2,
-                   overrides=TINY):
+                   overrides=TINY, datasets=None):
+  datasets = {t: str(path.parent / "data" / f"{t}_tiny.hdf5") for t in tasks} if datasets is None else datasets
   path.write_text(f"def get_config():\n  return dict(tasks={list(tasks)!r}, algos={list(algos)!r}, "
-                  f"seeds={seeds!r}, profile='quick', overrides={overrides!r})\n")
+                  f"seeds={seeds!r}, profile='quick', overrides={overrides!r}, "
+                  f"datasets={datasets!r})\n")
   return str(path)
 
 
@@ -43,7 +45,7 @@ def setup(tmp_path_factory):
   (root / "data").mkdir()
   arrays = generate_random("hopper", 2000, seed=0)
   for task in ("hopper_random", "hopper_medium"):
-    write_d4rl(root / "data" / f"{task}-v0aq.hdf5", arrays, {"task": task})
+    write_d4rl(root / "data" / f"{task}_tiny.hdf5", arrays, {"task": task})
   env = dict(os.environ, ADAPTIVE_Q_DATA=str(root / "data"),
              PATH=os.path.dirname(sys.executable) + os.pathsep + os.environ["PATH"])
   return write_campaign(root / "tiny.py"), env
@@ -87,10 +89,13 @@ def test_plan_packs_seeds_within_the_budget(setup, tmp_path):
 
 def test_cli_rejects_bad_campaigns_in_one_line(setup, tmp_path):
   env = setup[1]
-  bad = write_campaign(tmp_path / "bad.py", algos=("gcql", "nope"))
-  badflag = write_campaign(tmp_path / "badflag.py", overrides=dict(TINY, env_backend="cuda"))
+  bad = write_campaign(tmp_path / "bad.py", algos=("gcql", "nope"), datasets={})
+  badflag = write_campaign(tmp_path / "badflag.py", overrides=dict(TINY, env_backend="cuda"),
+                           datasets={})
+  nofile = write_campaign(tmp_path / "nofile.py")  # tmp_path/data holds no datasets
   for args, message in (([f"--campaign={bad}"], "unknown algo 'nope'"),
                         ([f"--campaign={badflag}"], "env_backend='cuda' must be one of auto"),
+                        ([f"--campaign={nofile}"], "datasets: hopper_random: "),
                         (["--campaign=nope"], "no campaign 'nope'"),
                         ([f"--campaign={setup[0]}", "--budget_min=0.05"], "too small")):
     out = cli(env, "plan", *args, *RATES)
@@ -100,8 +105,9 @@ def test_cli_rejects_bad_campaigns_in_one_line(setup, tmp_path):
 
 def test_max_minutes_stops_at_a_boundary_with_exit_75(setup, tmp_path, monkeypatch):
   env, workdir = setup[1], str(tmp_path / "run")
+  dataset = os.path.join(env["ADAPTIVE_Q_DATA"], "hopper_random_tiny.hdf5")
   args = ["--config=hopper_random", "--profile=quick", "--num_seeds=2", f"--workdir={workdir}",
-          "--noprogress"] + [f"--{k}={','.join(map(str, v)) if isinstance(v, list) else v}"
+          "--noprogress", f"--dataset_path={dataset}"] + [f"--{k}={','.join(map(str, v)) if isinstance(v, list) else v}"
                              for k, v in TINY.items()]
   out = subprocess.run([sys.executable, "-m", "experiments.run", *args, "--max_minutes=0"],
                        cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
@@ -110,7 +116,8 @@ def test_max_minutes_stops_at_a_boundary_with_exit_75(setup, tmp_path, monkeypat
   assert not os.path.exists(f"{workdir}/summary.json")
   config = cl.Campaign("t", (), (), (0,), "quick", TINY).config("hopper_random", "gcql", 0, 2)
   monkeypatch.setenv("ADAPTIVE_Q_DATA", env["ADAPTIVE_Q_DATA"])
-  summary = runner.run(config, workdir, profile="quick", env_backend="gymnasium", progress=False)
+  summary = runner.run(config, workdir, profile="quick", env_backend="gymnasium", progress=False,
+                       dataset_path=dataset)
   assert summary["evaluations"] == 3
   assert [r["iteration"] for r in map(json.loads, open(f"{workdir}/metrics.jsonl"))] == [0, 1, 2]
   assert [r["iteration"] for r in json.load(open(f"{workdir}/config.json"))["resumes"]] == [0]
@@ -236,7 +243,9 @@ def test_campaign_run_kill_resume_pack_collect_report(setup, tmp_path, monkeypat
 def test_submitit_local_executor_runs_the_plan(setup, tmp_path):
   pytest.importorskip("submitit")
   env = setup[1]
-  spec = write_campaign(tmp_path / "one.py", tasks=("hopper_random",), algos=("gcql",))
+  spec = write_campaign(tmp_path / "one.py", tasks=("hopper_random",), algos=("gcql",),
+                        datasets={"hopper_random": os.path.join(env["ADAPTIVE_Q_DATA"],
+                                                                "hopper_random_tiny.hdf5")})
   out = cli(env, "submit", f"--campaign={spec}", f"--results_root={tmp_path}", "--budget_min=0.35",
             "--executor=local", *RATES)
   assert out.returncode == 0, out.stdout + out.stderr

@@ -117,7 +117,8 @@ def test_help_shows_each_profiles_presets():
   out = subprocess.run([sys.executable, "-m", "experiments.run", "--help"], cwd=REPO,
                        capture_output=True, text=True, timeout=120).stdout
   text = " ".join(out.split())  # absl wraps long help lines
-  assert "--hidden_dims: agent.hidden_dims (paper profile: 256,256; quick: 64,64)" in text
+  assert ("--hidden_dims: agent.hidden_dims (paper profile: 256,256; quick: 64,64; set by "
+          "--algo=cql|awac)") in text
   assert ("--num_critics: agent.num_critics (paper profile: 5; set by "
           "--algo=cql|gcql_we|td3bc|td3bc_gc|awac|redq_online)") in text
 
