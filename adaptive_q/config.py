@@ -24,15 +24,13 @@ import dataclasses
 import math
 from typing import Optional, Sequence
 
-ENVS = ("hopper", "walker2d", "halfcheetah")
-DATASET_KINDS = ("random", "medium", "medium_replay", "medium_expert", "expert")
-TASKS = tuple(f"{e}_{k}" for e in ENVS for k in DATASET_KINDS)
+from adaptive_q.envs.tasks import ENVS, TASKS
 
 
 @dataclasses.dataclass(frozen=True)
 class AgentConfig:
   """The learner: networks, losses and optimisers."""
-  learner: str = "gcql"          # which update rule (adaptive_q.learner.make_learner)
+  learner: str = "gcql"          # which update rule (adaptive_q.agents.LEARNERS)
   hidden_dims: Sequence[int] = (256, 256)
   num_critics: int = 5           # N, the ensemble size
   num_target_critics: int = 2    # M, the random subset whose min forms the target (eq. 4)
@@ -117,7 +115,7 @@ class Config:
 # "Hyper-parameters" gives every value with its source.
 ALGOS = {
     "gcql": {},
-    # CQL as its authors' D4RL MuJoCo code runs it (adaptive_q.algos.cql), offline buffer only.
+    # CQL as its authors' D4RL MuJoCo code runs it (adaptive_q.agents.cql), offline buffer only.
     "cql": dict(agent=dict(learner="cql", num_critics=2, hidden_dims=(256, 256, 256),
                            backup_entropy=False, alpha_lr=1e-4, actor_after_critic_update=False,
                            cql_policy_eval_start=40_000),
@@ -127,7 +125,7 @@ ALGOS = {
     "gcql_wo": dict(replay=dict(online_prob=0.0)),
     "gcql_wg": dict(replay=dict(weight_online=1.0)),
     "gcql_wc": dict(replay=dict(weight_offline=0.0)),
-    # Baselines (adaptive_q.algos). TD3+BC with one buffer (W = 1), and TD3BCGC (Appendix D)
+    # Baselines (adaptive_q.agents). TD3+BC with one buffer (W = 1), and TD3BCGC (Appendix D)
     # with OORB; its p = 0.1 is the third-party APL re-implementation's (notes/anchors_o2o.md).
     "td3bc": dict(agent=dict(learner="td3bc", num_critics=2, actor_lr=3e-4),
                   replay=dict(online_prob=0.0)),
@@ -149,11 +147,9 @@ ALGOS = {
                         schedule=dict(t_initial=0, t_offline=20_000, random_steps=5_000)),
 }
 
-# REDQ's target_entropy='mbpo' (redq/algos/core.py mbpo_target_entropy_dict).
-MBPO_TARGET_ENTROPY = {"hopper": -1.0, "walker2d": -3.0, "halfcheetah": -3.0}
-# Per-environment values of a method's preset.
-ENV_PRESETS = {"redq_online": {env: dict(agent=dict(target_entropy=value))
-                               for env, value in MBPO_TARGET_ENTROPY.items()}}
+# Per-environment values of a method's preset: REDQ's target_entropy='mbpo' (adaptive_q.envs.tasks).
+ENV_PRESETS = {"redq_online": {env: dict(agent=dict(target_entropy=row.redq_target_entropy))
+                               for env, row in ENVS.items()}}
 
 PROFILES = {
     "paper": {},
@@ -185,7 +181,7 @@ def _apply(section, overrides: dict):
 def make_config(task: str, algo: str = "gcql", profile: str = "paper", seed: int = 0,
                 num_seeds: int = 1, overrides: Optional[dict] = None) -> Config:
   """The preset for (task, algo, profile) with `overrides` {section: {field: value}} on top."""
-  for name, value, valid in (("task", task, TASKS), ("algo", algo, tuple(ALGOS)),
+  for name, value, valid in (("task", task, tuple(TASKS)), ("algo", algo, tuple(ALGOS)),
                              ("profile", profile, tuple(PROFILES))):
     if value not in valid:
       raise ValueError(f"unknown {name} {value!r}; choose one of: {', '.join(valid)}")

@@ -151,7 +151,7 @@ def save_checkpoint(directory: str, trainer, backend, loop_state: dict) -> None:
   with open(tmp, "wb") as f:
     pickle.dump({"state": jax.device_get(trainer.state), "key": np.asarray(trainer.key),
                  "updates": trainer.updates, "env_steps": trainer.env_steps,
-                 "collectors": checkpoint.collector_arrays(trainer.collectors),
+                 "collectors": checkpoint.collector_arrays(backend.inner, trainer.collectors),
                  "buffer": backend.buffer(), "loop": loop_state}, f, protocol=4)
     f.flush()
     os.fsync(f.fileno())
@@ -170,13 +170,13 @@ def load_checkpoint(directory: str, trainer, backend) -> dict:
   trainer.key = jnp.asarray(ck["key"])
   trainer.updates, trainer.env_steps = ck["updates"], ck["env_steps"]
   arrays, meta = ck["collectors"]
-  trainer.collectors = checkpoint.restore_collectors(trainer.collectors, arrays, meta, directory)
+  trainer.collectors = checkpoint.restore_collectors(backend.inner, trainer.collectors, arrays,
+                                                       meta, directory)
   buf = ck["buffer"]
   backend.chunks = [buf]
   rows = {"observations": buf["observations"], "actions": buf["actions"], "rewards": buf["rewards"],
           "next_observations": buf["next_observations"],
           "dones": buf["terminals"].astype("float32")}
-  trainer.host_replay[0].add(rows)
   rows = {k: v[None] for k, v in rows.items()}  # [S = 1, T, ...]
   layout = getattr(trainer, "layout", None)  # adaptive_q.sharding, where the Trainer has one
   trainer.device_replay = (layout.add_rows(trainer.device_replay, rows) if layout is not None
@@ -200,6 +200,7 @@ def main(argv):
   import numpy as np
   from adaptive_q import data, envs
   from adaptive_q.data import behavior
+  from adaptive_q.envs.tasks import ENVS
   from adaptive_q.loop import Trainer
   from adaptive_q.records import RunRecords
   from adaptive_q.runner import git_commit
@@ -252,7 +253,7 @@ def main(argv):
   def snapshot(level, params, record):
     params_one = jax.tree.map(lambda x: np.asarray(x[0]), params)
     mean_s, std_s, _ = eval_stats(params, record["iteration"], deterministic=False)
-    meta = {"env_id": data.ENV_IDS[env_name], "seed": seed, "env_steps": record["env_steps"],
+    meta = {"env_id": ENVS[env_name].gym_id, "seed": seed, "env_steps": record["env_steps"],
             "updates": record["updates"], "wall_time_s": record["wall_time"],
             "eval_return_mean": record["eval_return_mean"], "eval_return_std": record["eval_return_std"],
             "eval_returns": record["eval_returns"], "eval_episodes": config.schedule.eval_episodes,
@@ -336,7 +337,7 @@ def main(argv):
       buf = backend.buffer()
       path = behavior.write_replay_buffer(
           behavior.replay_path(env_name, policy_dir), env_name, buf,
-          {"env_id": data.ENV_IDS[env_name], "seed": seed, "env_steps": trainer.env_steps,
+          {"env_id": ENVS[env_name].gym_id, "seed": seed, "env_steps": trainer.env_steps,
            "policy_env_steps": record["env_steps"], "command": command,
            "note": "the SAC replay buffer at the medium snapshot (D4RL convert_buffer.py)"})
       print(f"saved medium_replay: {path} ({len(buf['rewards'])} rows, "
