@@ -200,6 +200,7 @@ def main(argv):
   import numpy as np
   from adaptive_q import data, envs
   from adaptive_q.data import behavior
+  from adaptive_q.networks import LOG_STD_MAX
   from adaptive_q.envs.tasks import ENVS
   from adaptive_q.loop import Trainer
   from adaptive_q.records import RunRecords
@@ -263,7 +264,7 @@ def main(argv):
             "target_return": targets[level], "hidden_dims": list(hidden),
             **({"medium_rule": _MEDIUM_RULE.value} if level == "medium" else {}),
             "obs_dim": spec.obs_dim, "act_dim": spec.act_dim,
-            "log_std_bounds": [behavior.LOG_STD_MIN, behavior.LOG_STD_MAX],
+            "log_std_bounds": [actor.log_std_min, LOG_STD_MAX],
             "algorithm": "SAC (adaptive_q Learner: num_critics=2, num_target_critics=2, W=0, UTD 1)",
             "config": records_config["config"], "command": command, "commit": git_commit(),
             "versions": _versions()}
