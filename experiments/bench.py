@@ -72,6 +72,15 @@ def _block(tree):
   return jax.block_until_ready(tree)
 
 
+def compile_chunk(chunk, state, replay):
+  """(the compiled train chunk, seconds to compile it, XLA's cost analysis as a dict)."""
+  t0 = time.perf_counter()
+  compiled = chunk.lower(state, replay, jax.random.PRNGKey(0)).compile()
+  compile_s = time.perf_counter() - t0
+  cost = compiled.cost_analysis()
+  return compiled, compile_s, (cost[0] if isinstance(cost, (list, tuple)) else cost) or {}
+
+
 def time_fused(config, num_seeds, rows, capacities=None):
   spec_obs, spec_act = rows["observations"].shape[1], rows["actions"].shape[1]
   learner = (GCQLLearner(config.agent, spec_obs, spec_act, num_seeds, capacities)
@@ -82,12 +91,8 @@ def time_fused(config, num_seeds, rows, capacities=None):
   replay = replay.add(online)  # 20K online rows per seed: p is live (> T_s)
   chunk = make_train_chunk(learner, config.replay, FLAGS.updates)
   state = learner.init(jax.random.PRNGKey(0))
-  t0 = time.perf_counter()
-  compiled = chunk.lower(state, replay, jax.random.PRNGKey(0)).compile()
-  compile_s = time.perf_counter() - t0
-  cost = compiled.cost_analysis()
-  cost = cost[0] if isinstance(cost, (list, tuple)) else cost
-  flops = float(cost.get("flops", float("nan"))) / FLAGS.updates if cost else float("nan")
+  compiled, compile_s, cost = compile_chunk(chunk, state, replay)
+  flops = float(cost.get("flops", float("nan"))) / FLAGS.updates
   state, m = compiled(state, replay, jax.random.PRNGKey(1))
   _block(state)
   times = []

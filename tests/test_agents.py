@@ -15,37 +15,13 @@ from adaptive_q.config import AgentConfig, make_config
 from adaptive_q.envs.base import EnvSpec
 from adaptive_q.loop import Trainer, UniformPolicy, make_train_chunk
 from adaptive_q.replay import DeviceReplay
+from tests.test_learner import make_batch, np_critics, np_mlp  # the same NumPy references and shapes
 
 OBS, ACT, B = 4, 2, 8
 CFG = AgentConfig(hidden_dims=(16, 16), batch_size=B, num_critics=2, cql_num_actions=2,
                   off2on_max_rows=40, off2on_ratio_batch_size=B)
 TINY = dict(hidden_dims=(16, 16), batch_size=B, cql_num_actions=2, off2on_max_rows=100,
             off2on_ratio_batch_size=B)
-
-
-def np_mlp(params, x):
-  n = len(params)
-  for i in range(n):
-    x = x @ np.asarray(params[f"Dense_{i}"]["kernel"]) + np.asarray(params[f"Dense_{i}"]["bias"])
-    if i < n - 1:
-      x = np.maximum(x, 0)
-  return x
-
-
-def np_critics(params, obs, act):
-  x = np.concatenate([obs, act], -1)
-  n = jax.tree.leaves(params)[0].shape[0]
-  one = lambda i: jax.tree.map(lambda p: np.asarray(p[i]), params)
-  return np.stack([np_mlp(one(i), x)[..., 0] for i in range(n)])
-
-
-def make_batch(seed=0, b=B):
-  r = np.random.default_rng(seed)
-  return dict(observations=r.normal(size=(b, OBS)).astype(np.float32),
-              actions=r.uniform(-0.9, 0.9, (b, ACT)).astype(np.float32),
-              rewards=r.normal(size=b).astype(np.float32),
-              next_observations=r.normal(size=(b, OBS)).astype(np.float32),
-              dones=(r.random(b) < 0.25).astype(np.float32))
 
 
 def rows(start, n):

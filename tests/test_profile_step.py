@@ -5,15 +5,15 @@ import os
 import subprocess
 import sys
 
-from experiments.profile_step import _union_ns, kind_of
+from experiments.trace_table import kind_of, union_ns
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def test_union_of_kernel_intervals():
   # [0,10) and [5,12) overlap -> 12; [20,25) apart -> 5; [21,22) inside it -> 0; total 17
-  assert _union_ns([(20, 25), (0, 10), (5, 12), (21, 22)]) == 17
-  assert _union_ns([]) == 0
+  assert union_ns([(20, 25), (0, 10), (5, 12), (21, 22)]) == 17
+  assert union_ns([]) == 0
 
 
 def test_kernel_kinds():
