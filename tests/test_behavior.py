@@ -220,3 +220,16 @@ def test_medium_rule_tests_the_return_it_names(tmp_path):
   rc, meta = _train_behavior(tmp_path, "higher", higher, between)
   assert rc == 0 and meta["medium_rule"] == higher
   assert max(det, sto) >= meta["target_return"] > min(det, sto)
+
+
+def test_rebuilding_from_the_shipped_policy_gives_the_same_file(monkeypatch, tmp_path):
+  """A dataset rebuilt from a shipped policy on a fresh machine is the same file, byte for byte
+  (what lets us ship policies instead of 1M-row datasets)."""
+  import hashlib
+  digests = []
+  for name in ("first", "second"):
+    monkeypatch.setenv("ADAPTIVE_Q_DATA", str(tmp_path / name))
+    path = registry.get_dataset("hopper_medium", num_transitions=1500, progress=False)
+    assert path.parent == tmp_path / name and path.stat().st_size > 0
+    digests.append(hashlib.sha256(path.read_bytes()).hexdigest())
+  assert digests[0] == digests[1]
