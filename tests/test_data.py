@@ -381,9 +381,10 @@ def test_registry_names(monkeypatch, tmp_path):
   assert data.dataset_path("hopper_medium_expert") == tmp_path / "hopper_medium_expert-v0aq.hdf5"
   with pytest.raises(data.DatasetError, match="Unknown task 'hopper'.*hopper_random"):
     data.get_dataset("hopper")
-  # no halfcheetah behaviour policy is shipped yet: the error names the command that trains it
-  with pytest.raises(data.DatasetError, match="halfcheetah medium behaviour policy is missing.*train_behavior"):
-    data.get_dataset("halfcheetah_medium")
+  # no expert behaviour policy is shipped yet: the error names the command that trains it
+  with pytest.raises(data.DatasetError,
+                     match="halfcheetah expert behaviour policy is missing.*train_behavior --env=halfcheetah --expert"):
+    data.get_dataset("halfcheetah_expert")
 
 
 def test_get_dataset_generates_random_once(monkeypatch, tmp_path):
