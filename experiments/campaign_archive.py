@@ -19,6 +19,8 @@ import tarfile
 import tempfile
 import time
 
+from adaptive_q.runner import git_commit
+
 RUN_FILES = ("config.json", "metrics.jsonl", "log.txt", "summary.json")  # summary.json last
 MAX_ARCHIVE_BYTES = 15 * 2 ** 20  # one $OUT file holds at most 16 MiB
 MAX_LOG_BYTES = 2 ** 20
@@ -54,16 +56,6 @@ def _card() -> str:
     return "unknown (no nvidia-smi)"
 
 
-def _commit() -> str:
-  here = os.path.dirname(os.path.abspath(__file__))
-  try:
-    out = subprocess.run(["git", "-C", here, "rev-parse", "HEAD"], capture_output=True, text=True,
-                         timeout=10).stdout.strip()
-    return out or "unknown"
-  except (OSError, subprocess.SubprocessError):
-    return "unknown"
-
-
 def pack(campaign_dir: str, out: str, logs: str | None = None, max_checkpoint_mib: float = 8.0,
          checkpoints: bool = True) -> list[str]:
   """Writes the archive `out`; returns its member names. Drops the checkpoints when the archive
@@ -88,7 +80,7 @@ def pack(campaign_dir: str, out: str, logs: str | None = None, max_checkpoint_mi
   for job_log in sorted(glob.glob(os.path.join(logs, "*", "log"))) if logs else ():
     members.append((job_log, f"logs/{os.path.basename(os.path.dirname(job_log))}.log"))
   manifest = {"campaign": name, "packed_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-              "host": os.uname().nodename, "card": _card(), "commit": _commit(), "runs": states,
+              "host": os.uname().nodename, "card": _card(), "commit": git_commit(), "runs": states,
               "campaign_log": campaign_log}
   tmp = f"{out}.tmp"
   with tarfile.open(tmp, "w:gz") as tar:
@@ -166,7 +158,7 @@ def collect(archive: str, results_root: str) -> dict[str, list[str]]:
   with open(archive, "rb") as f:
     digest = hashlib.sha256(f.read()).hexdigest()
   entry = {"archive": os.path.basename(archive), "sha256": digest,
-           "collected_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "collector_commit": _commit(),
+           "collected_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "collector_commit": git_commit(),
            "device": {k: manifest[k] for k in ("host", "card", "commit", "packed_at")},
            "commands": [e["command"] for e in manifest["campaign_log"] if "command" in e],
            **{k: v for k, v in out.items() if v}}
