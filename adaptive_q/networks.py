@@ -92,6 +92,13 @@ def numpy_mlp(params, x: np.ndarray) -> np.ndarray:
   return x
 
 
+def numpy_tanh_gaussian_dist(params, obs: np.ndarray, log_std_min: float = LOG_STD_MIN
+                             ) -> tuple[np.ndarray, np.ndarray]:
+  """`TanhGaussianActor`'s (mean, clipped log std) in NumPy float32 (`numpy_mlp` of `params`)."""
+  mean, log_std = np.split(numpy_mlp(params, np.asarray(obs, np.float32)), 2, axis=-1)
+  return mean, np.clip(log_std, log_std_min, LOG_STD_MAX)
+
+
 def select_critics(params, indices):
   """The sub-ensemble `indices` of stacked critic params (indexes every leaf's leading axis)."""
   return jax.tree.map(lambda x: x[indices], params)
@@ -160,5 +167,4 @@ class TanhGaussianActor:
 
   def numpy_dist(self, params, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(mean, clipped log std) in NumPy float32, for seed-stacked or one agent's params."""
-    mean, log_std = np.split(numpy_mlp(params, np.asarray(obs, np.float32)), 2, axis=-1)
-    return mean, np.clip(log_std, self.log_std_min, LOG_STD_MAX)
+    return numpy_tanh_gaussian_dist(params, obs, self.log_std_min)

@@ -39,7 +39,7 @@ import h5py
 import numpy as np
 
 from adaptive_q.data.d4rl import DatasetError, open_hdf5
-from adaptive_q.networks import TanhGaussianActor
+from adaptive_q.networks import numpy_tanh_gaussian_dist
 from adaptive_q.envs.tasks import ENVS
 
 POLICY_DIR = Path(__file__).resolve().parent / "policies"
@@ -111,7 +111,7 @@ def tanh_gaussian_log_prob(pre: np.ndarray, eps: np.ndarray, log_std: np.ndarray
 @dataclasses.dataclass
 class NumpyActor:
   """TanhGaussianActor (default log-std floor) of one seed's params, on the host: its
-  `numpy_dist`. Actions are float32 like act_numpy's."""
+  `numpy_tanh_gaussian_dist`. Actions are float32 like act_numpy's."""
   params: dict  # {'Dense_i': {'kernel', 'bias'}} float32
 
   @classmethod
@@ -127,8 +127,7 @@ class NumpyActor:
     return self.params[f"Dense_{len(self.params) - 1}"]["kernel"].shape[1] // 2
 
   def _dist(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    hidden = [self.params[f"Dense_{i}"]["kernel"].shape[1] for i in range(len(self.params) - 1)]
-    return TanhGaussianActor(tuple(hidden), self.act_dim).numpy_dist(self.params, obs)
+    return numpy_tanh_gaussian_dist(self.params, obs)
 
   def mode(self, obs: np.ndarray) -> np.ndarray:
     return np.tanh(self._dist(obs)[0])
