@@ -251,9 +251,10 @@ def main(argv):
                                  seed * 100_003 + iteration + 7_919)[0]
     return float(np.mean(r)), float(np.std(r)), [float(x) for x in r]
 
-  def snapshot(level, params, record):
+  def snapshot(level, params, record, stochastic=None):
+    """Saves `level`'s policy; `stochastic`: its stochastic evaluation if already run."""
     params_one = jax.tree.map(lambda x: np.asarray(x[0]), params)
-    mean_s, std_s, _ = eval_stats(params, record["iteration"], deterministic=False)
+    mean_s, std_s, _ = stochastic or eval_stats(params, record["iteration"], deterministic=False)
     meta = {"env_id": ENVS[env_name].gym_id, "seed": seed, "env_steps": record["env_steps"],
             "updates": record["updates"], "wall_time_s": record["wall_time"],
             "eval_return_mean": record["eval_return_mean"], "eval_return_std": record["eval_return_std"],
@@ -304,9 +305,10 @@ def main(argv):
     # Evaluate the actor that just collected (it has seen env_steps - 1000 steps); the buffer
     # dumped with it holds those steps plus its own 1000.
     mean, std, returns = eval_stats(actor_host, iteration)
-    medium_test = mean  # the return the medium rule compares with its target
+    stochastic = None  # the data-collecting policy's evaluation, where the medium rule needs it
     if "medium" not in saved and _MEDIUM_RULE.value == "stochastic":
-      medium_test = eval_stats(actor_host, iteration, deterministic=False)[0]
+      stochastic = eval_stats(actor_host, iteration, deterministic=False)
+    medium_test = mean if stochastic is None else stochastic[0]  # what the rule compares
     metrics = jax.device_get(chunks[-1])
     if not bool(np.all(metrics["finite"])):
       raise RuntimeError(f"non-finite losses at {trainer.env_steps} env steps")
@@ -316,8 +318,7 @@ def main(argv):
               "wall_time": round(now - start, 2),
               "sec_per_10k_steps": round((now - last_eval_time) / (trainer.env_steps - last_eval_steps) * 1e4, 1),
               "eval_return_mean": mean, "eval_return_std": std, "eval_returns": returns,
-              **({"stochastic_eval_return_mean": medium_test}
-                 if "medium" not in saved and _MEDIUM_RULE.value == "stochastic" else {}),
+              **({} if stochastic is None else {"stochastic_eval_return_mean": stochastic[0]}),
               "normalized_score": float(data.normalized_score(env_name, mean)),
               "train_episode_returns": info["episode_returns"][0],
               **{k: float(np.asarray(v).mean()) for k, v in metrics.items()
@@ -334,7 +335,7 @@ def main(argv):
                             "eval_return_std": std, "command": command}, workdir)
     out_of_time = _MAX_MINUTES.value is not None and now - session_start > 60 * _MAX_MINUTES.value
     if "medium" not in saved and medium_test >= targets["medium"]:
-      saved["medium"] = snapshot("medium", actor_host, record)
+      saved["medium"] = snapshot("medium", actor_host, record, stochastic)
       buf = backend.buffer()
       path = behavior.write_replay_buffer(
           behavior.replay_path(env_name, policy_dir), env_name, buf,
