@@ -112,6 +112,11 @@ def build_config() -> config_lib.Config:
                                 FLAGS.num_seeds, overrides_from_flags())
 
 
+def deadline() -> typing.Optional[float]:
+  """--max_minutes as a time.time() deadline counted from this module's import (None: none)."""
+  return None if FLAGS.max_minutes is None else _START + 60 * FLAGS.max_minutes
+
+
 def quiet_backend_probe() -> None:
   """Drops JAX's INFO lines about platforms it probes and cannot use (e.g. "Unable to initialize
   backend 'tpu'"), which absl prints on every run; --verbosity keeps them."""
@@ -121,7 +126,6 @@ def quiet_backend_probe() -> None:
 
 def main(argv):
   del argv
-  deadline = None if FLAGS.max_minutes is None else _START + 60 * FLAGS.max_minutes
   quiet_backend_probe()
   from adaptive_q import sharding
   sharding.initialize_distributed()  # before anything touches a JAX backend
@@ -144,7 +148,7 @@ def main(argv):
                          precision=FLAGS.precision, overwrite=FLAGS.overwrite,
                          progress=FLAGS.progress, resume=FLAGS.resume,
                          checkpoint_every=FLAGS.checkpoint_every, num_devices=FLAGS.num_devices,
-                         deadline=deadline)
+                         deadline=deadline())
   except runner.RUN_ERRORS as e:
     print(f"{type(e).__name__}: {e}", file=sys.stderr)
     sys.exit(getattr(e, "exit_code", 1))

@@ -125,8 +125,7 @@ def main(argv):
             dataset_path=FLAGS.dataset_path, dataset_mode=FLAGS.dataset_mode,
             precision=FLAGS.precision, overwrite=FLAGS.overwrite, progress=FLAGS.progress,
             resume=FLAGS.resume, checkpoint_every=FLAGS.checkpoint_every,
-            num_devices=FLAGS.num_devices, deadline=None if FLAGS.max_minutes is None
-            else run_cli._START + 60 * FLAGS.max_minutes)
+            num_devices=FLAGS.num_devices, deadline=run_cli.deadline())
         entry["status"] = "finished"
       except runner.RunInterrupted as e:
         print(f"{type(e).__name__}: {e}; rerun the same sweep to continue", file=sys.stderr)
