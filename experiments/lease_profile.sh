@@ -8,6 +8,6 @@ set -u
 out=/tmp/aq/prof
 mkdir -p "$out"
 run() { name=$1; shift; python3 -m experiments.profile_step --out_dir="$out/$name" "$@"; }
-run f32 --keep_trace --cases=gcql:1:base,gcql:1,gcql:20:base,gcql:20 --updates=200
-run more --keep_trace --cases=gcql:1:always,redq:1:base --updates=200
+run f32 --keep_trace --cases=gcql:1,gcql:20 --updates=200
+run f32_more --cases=gcql:1:base,gcql:20:base,gcql:20:always,redq:1 --updates=200
 run bf16 --dtype=bfloat16 --cases=gcql:20,gcql:1 --updates=200
