@@ -1,4 +1,11 @@
-"""Configuration: three small frozen dataclasses, one preset per method, two profiles.
+"""Configuration: a run's sections, one preset per method, two profiles.
+
+A `Config` holds three sections, each declared where it is consumed: `AgentConfig`
+(adaptive_q/agents/base.py: what the update rules share, plus `rule`, the learner's own section
+that its file declares, e.g. agents/td3bc.py's `TD3BCConfig`), `ReplayConfig`
+(adaptive_q/replay/device.py: OORB's buffers, W and the batch size the sampler draws) and
+`ScheduleConfig` (below: Algorithm 1's schedule). Flags name a rule's knob `<learner>_<field>`
+(`rule_flag`: --td3bc_alpha is agent.rule.alpha of learner td3bc).
 
 Names follow the paper (section 5.1, Algorithm 1). Where the paper leaves a value open, the
 default says where it comes from (BUILD.md "Hyper-parameters" has every method's full table):
@@ -22,60 +29,11 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Optional, Sequence
+from typing import Any, Mapping, Optional
 
+from adaptive_q.agents import LEARNERS, AgentConfig, learner_class, rule_errors
 from adaptive_q.envs.tasks import ENVS, TASKS
-
-
-@dataclasses.dataclass(frozen=True)
-class AgentConfig:
-  """The learner: networks, losses and optimisers."""
-  learner: str = "gcql"          # which update rule (adaptive_q.agents.LEARNERS)
-  hidden_dims: Sequence[int] = (256, 256)
-  num_critics: int = 5           # N, the ensemble size
-  num_target_critics: int = 2    # M, the random subset whose min forms the target (eq. 4)
-  discount: float = 0.99
-  tau: float = 0.005             # Polyak rate of the target critics
-  actor_lr: float = 1e-4
-  critic_lr: float = 3e-4
-  alpha_lr: float = 3e-4
-  init_temperature: float = 1.0
-  target_entropy: Optional[float] = None  # None: -act_dim
-  backup_entropy: bool = True
-  log_std_min: float = -5.0      # actor's log-std floor (CQL code's policy; REDQ, CORL: -20)
-  actor_after_critic_update: bool = True  # actor step on this update's new critics (Algorithm 1
-                                          # lines 23-24); False: on the ones before (REDQ, CQL)
-  policy_update_delay: int = 1   # actor and temperature move on every k-th update only (REDQ: 20)
-  cql_alpha: float = 10.0        # eq. 3's alpha in CQL-code units (min_q_weight; no 1/2)
-  cql_num_actions: int = 10      # per source: random, pi(s), pi(s')
-  cql_temperature: float = 1.0
-  batch_size: int = 256
-  compute_dtype: str = "float32"  # matmul dtype: float32 | bfloat16
-  cql_policy_eval_start: int = 0  # `cql`: the actor clones the data while update t (1-based) < this
-  td3bc_alpha: float = 2.5       # TD3+BC paper and code: lambda = alpha / mean|Q|
-  td3bc_policy_noise: float = 0.2  # TD3 / TD3+BC code: std of the target policy smoothing noise
-  td3bc_noise_clip: float = 0.5  # TD3 / TD3+BC code: clip of that noise
-  td3bc_policy_freq: int = 2     # TD3 / TD3+BC code: one actor and target update per 2 updates
-  td3bc_exploration_noise: float = 0.1  # TD3 / TD3+BC code (expl_noise): collection noise std
-  awac_lambda: float = 1.0       # CORL algorithms/finetune/awac.py (awac_lambda)
-  awac_exp_adv_max: float = 100.0  # CORL finetune/awac.py (exp_adv_max): clip of exp(A / lambda)
-  off2on_temperature: float = 5.0  # Off2On examples/ours.py --temperature: priority w^(1/T)
-  off2on_init_online_fraction: float = 0.5  # Off2On examples/ours.py --init_online_fraction
-  off2on_ratio_lr: float = 3e-4  # Off2On examples/ours.py --weight_net_lr
-  off2on_ratio_batch_size: int = 256  # Off2On examples/ours.py --weight_net_batch_size
-  off2on_max_rows: int = 3_000_000  # priority table rows (>= D + online steps): the paper's 3M buffer
-
-
-@dataclasses.dataclass(frozen=True)
-class ReplayConfig:
-  """OORB (section 4.3): the online FIFO and the offline buffer, and W of eq. 6."""
-  online_capacity: int = 20_000
-  offline_capacity: int = 3_000_000
-  online_prob: float = 0.5       # p: probability a batch comes from the online buffer
-  t_start: int = 5_000           # T_s: the online buffer is used once it holds more than this
-  weight_online: float = 0.0     # W for batches from the online buffer (greedy)
-  weight_offline: float = 1.0    # W for batches from the offline buffer (conservative)
-  use_dataset: bool = True       # False: learn online from scratch (the offline buffer starts empty)
+from adaptive_q.replay import ReplayConfig
 
 
 @dataclasses.dataclass(frozen=True)
@@ -118,7 +76,7 @@ ALGOS = {
     # CQL as its authors' D4RL MuJoCo code runs it (adaptive_q.agents.cql), offline buffer only.
     "cql": dict(agent=dict(learner="cql", num_critics=2, hidden_dims=(256, 256, 256),
                            backup_entropy=False, alpha_lr=1e-4, actor_after_critic_update=False,
-                           cql_policy_eval_start=40_000),
+                           rule=dict(policy_eval_start=40_000)),
                 replay=dict(online_prob=0.0)),
     "redq": dict(replay=dict(online_prob=0.0, weight_offline=0.0)),
     "gcql_we": dict(agent=dict(num_critics=2)),
@@ -155,8 +113,8 @@ PROFILES = {
     "paper": {},
     # Small enough for a 2-core CPU in a few minutes; same code path.
     "quick": dict(
-        agent=dict(hidden_dims=(64, 64), batch_size=64, cql_num_actions=4),
-        replay=dict(online_capacity=1_000, t_start=200),
+        agent=dict(hidden_dims=(64, 64), cql_num_actions=4),
+        replay=dict(batch_size=64, online_capacity=1_000, t_start=200),
         schedule=dict(t_initial=300, t_online=200, t_offline=200, online_steps=600,
                       eval_episodes=2, updates_per_call=100)),
 }
@@ -164,59 +122,143 @@ PROFILES = {
 # awac's depth, cql's BC warm start (40% of T_initial, as 40K of 100K), redq_online's UTD 20 over
 # its T_on = 200 and a warm-up of one iteration.
 PROFILE_PRESETS = {"quick": {
-    "cql": dict(agent=dict(hidden_dims=(64, 64, 64), cql_policy_eval_start=120)),
+    "cql": dict(agent=dict(hidden_dims=(64, 64, 64), rule=dict(policy_eval_start=120))),
     "awac": dict(agent=dict(hidden_dims=(64, 64, 64))),
     "redq_online": dict(schedule=dict(t_offline=4_000, random_steps=200))}}
 
 SECTIONS = {"agent": AgentConfig, "replay": ReplayConfig, "schedule": ScheduleConfig}
 
 
-def _apply(section, overrides: dict):
-  unknown = set(overrides) - {f.name for f in dataclasses.fields(section)}
+def rule_flag(learner: str, field: str) -> str:
+  """The flag (and pre-issue-17 AgentConfig field) of a rule's knob: td3bc, alpha -> td3bc_alpha;
+  a trailing underscore (a Python keyword's escape: awac's lambda_) is dropped."""
+  return f"{learner}_{field.rstrip('_')}"
+
+
+@dataclasses.dataclass(frozen=True)
+class ConfigFlag:
+  """A config field as experiments.run's flags and campaigns' overrides name it."""
+  path: tuple[str, ...]          # ("agent", "hidden_dims"), ("agent", "rule", "alpha"), ...
+  section: type                  # the dataclass that declares it
+  field: dataclasses.Field
+  learner: Optional[str] = None  # for a learner's own knob: that learner
+
+
+def _config_flags() -> dict[str, ConfigFlag]:
+  """Every section field by its name (but agent.rule), and every learner's own knob by
+  `rule_flag`."""
+  out = {f.name: ConfigFlag((name, f.name), cls, f) for name, cls in SECTIONS.items()
+         for f in dataclasses.fields(cls) if f.name != "rule"}
+  for learner, cls in LEARNERS.items():
+    for f in dataclasses.fields(cls.section) if cls.section else ():
+      out[rule_flag(learner, f.name)] = ConfigFlag(("agent", "rule", f.name), cls.section, f,
+                                                   learner)
+  return out
+
+
+CONFIG_FLAGS = _config_flags()
+
+
+def flag_overrides(values: Mapping[str, Any]) -> dict:
+  """make_config's overrides {section: {field: value}} for values by flag name."""
+  out = {}
+  for name, value in values.items():
+    *parents, field = CONFIG_FLAGS[name].path
+    node = out
+    for key in parents:
+      node = node.setdefault(key, {})
+    node[field] = value
+  return out
+
+
+def preset_learner(algo: str) -> str:
+  """The learner (update rule) the preset of method `algo` runs."""
+  return ALGOS[algo].get("agent", {}).get("learner", AgentConfig.learner)
+
+
+def _merge(layers) -> dict[str, dict]:
+  """{section: {field: value}} of the layers, later layers winning field by field (also inside
+  agent.rule, a dict of the rule's fields)."""
+  merged = {name: {} for name in SECTIONS}
+  for layer in layers:
+    for name, values in layer.items():
+      if name not in SECTIONS:
+        raise ValueError(f"unknown config section {name!r}; sections are {sorted(SECTIONS)}")
+      rule = {**merged[name].get("rule", {}), **values.get("rule", {})}
+      merged[name].update(values)
+      if rule:
+        merged[name]["rule"] = rule
+  return merged
+
+
+def _build(cls, values: dict):
+  unknown = set(values) - {f.name for f in dataclasses.fields(cls)}
   if unknown:
-    raise ValueError(f"unknown {type(section).__name__} field(s) {sorted(unknown)}")
-  return dataclasses.replace(section, **overrides)
+    raise ValueError(f"unknown {cls.__name__} field(s) {sorted(unknown)}")
+  return cls(**values)
+
+
+def _agent(values: dict) -> AgentConfig:
+  """The AgentConfig with its learner's section built from values['rule'] (None for a learner
+  without one)."""
+  rule = values.get("rule", {})
+  agent = _build(AgentConfig, {k: v for k, v in values.items() if k != "rule"})
+  section = learner_class(agent.learner).section
+  if section is None:
+    if rule:
+      raise ValueError(f"learner {agent.learner!r} has no knobs of its own (agent.rule); got "
+                       f"{sorted(rule)}")
+    return agent
+  return dataclasses.replace(agent, rule=_build(section, rule))
 
 
 def make_config(task: str, algo: str = "gcql", profile: str = "paper", seed: int = 0,
                 num_seeds: int = 1, overrides: Optional[dict] = None) -> Config:
-  """The preset for (task, algo, profile) with `overrides` {section: {field: value}} on top."""
+  """The preset for (task, algo, profile) with `overrides` {section: {field: value}} on top;
+  the learner's own knobs go in {"agent": {"rule": {field: value}}}."""
   for name, value, valid in (("task", task, tuple(TASKS)), ("algo", algo, tuple(ALGOS)),
                              ("profile", profile, tuple(PROFILES))):
     if value not in valid:
       raise ValueError(f"unknown {name} {value!r}; choose one of: {', '.join(valid)}")
-  sections = {k: cls() for k, cls in SECTIONS.items()}
   # A method's preset comes after the profile: its schedule (e.g. redq_online's UTD 20) wins.
   env = task.split("_", 1)[0]
-  for layer in (PROFILES[profile], ALGOS[algo], ENV_PRESETS.get(algo, {}).get(env, {}),
-                PROFILE_PRESETS.get(profile, {}).get(algo, {}), overrides or {}):
-    for key, values in layer.items():
-      if key not in sections:
-        raise ValueError(f"unknown config section {key!r}; sections are {sorted(SECTIONS)}")
-      sections[key] = _apply(sections[key], values)
-  config = Config(task=task, algo=algo, seed=seed, num_seeds=num_seeds, **sections)
+  merged = _merge((PROFILES[profile], ALGOS[algo], ENV_PRESETS.get(algo, {}).get(env, {}),
+                   PROFILE_PRESETS.get(profile, {}).get(algo, {}), overrides or {}))
+  config = Config(task=task, algo=algo, seed=seed, num_seeds=num_seeds,
+                  agent=_agent(merged["agent"]), replay=_build(ReplayConfig, merged["replay"]),
+                  schedule=_build(ScheduleConfig, merged["schedule"]))
   validate(config)
   return config
+
+
+def flag_values(config: Config) -> dict[str, object]:
+  """Every value of the agent, replay and schedule sections by its flag name (`rule_flag` for
+  the learner's own knobs)."""
+  a, rule = config.agent, config.agent.rule
+  out = {f.name: getattr(c, f.name) for c in (a, config.replay, config.schedule)
+         for f in dataclasses.fields(c) if f.name != "rule"}
+  if rule is not None:
+    out.update({rule_flag(a.learner, f.name): getattr(rule, f.name)
+                for f in dataclasses.fields(rule)})
+  return out
 
 
 def validate(config: Config) -> None:
   """Rejects inconsistent values before any heavy work, naming the flag and the fix."""
   a, r, s = config.agent, config.replay, config.schedule
-  not_finite = [f"{f.name}={getattr(c, f.name)}" for c in (a, r, s) for f in dataclasses.fields(c)
-                if isinstance(getattr(c, f.name), float) and not math.isfinite(getattr(c, f.name))]
+  not_finite = [f"{name}={value}" for name, value in flag_values(config).items()
+                if isinstance(value, float) and not math.isfinite(value)]
   if not_finite:
     raise ValueError(f"invalid config: {', '.join(not_finite)} must be finite")
   checks = [
       (a.cql_alpha >= 0, f"cql_alpha={a.cql_alpha} must be >= 0 (0 turns the penalty off)"),
-      (a.awac_lambda > 0 and a.off2on_temperature > 0,
-       f"awac_lambda={a.awac_lambda} and off2on_temperature={a.off2on_temperature} must be > 0"),
       (0.0 <= r.online_prob <= 1.0, f"online_prob={r.online_prob} must be in [0, 1]"),
       (a.num_critics >= 1, f"num_critics={a.num_critics} must be >= 1"),
       (1 <= a.num_target_critics <= a.num_critics,
        f"num_target_critics={a.num_target_critics} must be in [1, num_critics={a.num_critics}]"),
       (0.0 < a.discount < 1.0, f"discount={a.discount} must be in (0, 1)"),
       (0.0 < a.tau <= 1.0, f"tau={a.tau} must be in (0, 1]"),
-      (a.batch_size >= 1, f"batch_size={a.batch_size} must be >= 1"),
+      (r.batch_size >= 1, f"batch_size={r.batch_size} must be >= 1"),
       (a.compute_dtype in ("float32", "bfloat16"),
        f"compute_dtype={a.compute_dtype!r} must be float32 or bfloat16"),
       (s.t_online <= r.online_capacity,
@@ -250,15 +292,32 @@ def validate(config: Config) -> None:
       (all(h >= 1 for h in a.hidden_dims), f"hidden_dims={list(a.hidden_dims)} must all be >= 1"),
       (a.log_std_min < 2.0, f"log_std_min={a.log_std_min} must be below the log-std ceiling 2"),
       (a.policy_update_delay >= 1, f"policy_update_delay={a.policy_update_delay} must be >= 1"),
-      (a.cql_policy_eval_start >= 0,
-       f"cql_policy_eval_start={a.cql_policy_eval_start} must be >= 0"),
       (s.random_steps >= 0 and s.random_steps % s.t_online == 0,
        f"random_steps={s.random_steps} must be a non-negative multiple of t_online={s.t_online}"),
   ]
-  errors = [msg for ok, msg in checks if not ok]
+  errors = [msg for ok, msg in checks if not ok] + rule_errors(a)
   if errors:
     raise ValueError("invalid config: " + "; ".join(errors))
 
 
 def to_dict(config: Config) -> dict:
   return dataclasses.asdict(config)
+
+
+def upgrade_layout(config: dict) -> dict:
+  """config.json's `config` entry in today's layout. Before the per-rule sections (issue 17),
+  AgentConfig held `batch_size` and every rule's knobs flat (`td3bc_alpha`, `awac_lambda`, ...,
+  named as their flags are today, `rule_flag`); such an entry gets `replay.batch_size`, its
+  learner's knobs as `agent.rule` and the other rules' knobs dropped (they never acted on the
+  run), so an old run directory resumes. Today's layout is returned unchanged."""
+  agent = dict(config.get("agent", {}))
+  if "batch_size" not in agent:
+    return config
+  replay = {**config.get("replay", {}), "batch_size": agent.pop("batch_size")}
+  knobs = {name: flag for name, flag in CONFIG_FLAGS.items() if flag.learner is not None}
+  rule = {flag.path[-1]: agent.pop(name) for name, flag in knobs.items()
+          if name in agent and flag.learner == agent.get("learner")}
+  for name in set(knobs) & set(agent):
+    del agent[name]
+  has_section = agent.get("learner") in LEARNERS and LEARNERS[agent["learner"]].section
+  return {**config, "agent": {**agent, "rule": rule if has_section else None}, "replay": replay}

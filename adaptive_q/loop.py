@@ -39,15 +39,15 @@ def make_train_chunk(learner: Learner, replay_config: ReplayConfig, num_updates:
                      layout: Optional[SeedLayout] = None):
   """jit(state, replay, key) -> (state, per-seed means of the metrics over `num_updates`).
 
-  The whole chunk is one compiled `lax.scan`: `learner.sampler` draws the batches on the device
-  (OORB's rule, or e.g. Off2On's prioritised one), then `learner.step` updates, per step.
+  The whole chunk is one compiled `lax.scan`: `learner.sampler` draws the batches of
+  `replay_config.batch_size` rows on the device (OORB's rule, or e.g. Off2On's prioritised one),
+  then `learner.step` updates, per step.
 
   With a sharded `layout` (adaptive_q/sharding.py), `learner` holds ONE device's seeds (S / D)
   and the chunk runs under shard_map: device d updates global seeds [d S/D, (d+1) S/D) with
   their own keys (seed_keys from d S/D), so each seed draws what it draws unsharded (its floats
   agree up to rounding: tests/test_sharding.py).
   """
-  batch_size = learner.config.batch_size
   sample = learner.sampler
 
   sharded = layout is not None and layout.sharded
@@ -57,7 +57,7 @@ def make_train_chunk(learner: Learner, replay_config: ReplayConfig, num_updates:
 
     def body(state, key):
       k_sample, k_update = (seed_keys(k, learner.num_seeds, first) for k in jax.random.split(key))
-      batch, weights, from_online = sample(state, replay, k_sample, replay_config, batch_size)
+      batch, weights, from_online = sample(state, replay, k_sample, replay_config)
       state, metrics = learner.step(state, batch, weights, k_update)
       metrics["online_fraction"] = from_online.astype(jnp.float32)
       return state, metrics

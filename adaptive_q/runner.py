@@ -192,7 +192,7 @@ def run(config: config_lib.Config, workdir: str, profile: str = "paper", env_bac
       return _finished_summary(records, info)
     ckpt = None
     if checkpoints.iterations():
-      saved = records.read_config()
+      saved = _saved_config(records)
       check_same_run(saved, info, workdir)
       ckpt = checkpoints.load_latest(warn=lambda msg: print(msg, file=sys.stderr, flush=True))
       sharding.same_on_every_process(ckpt.iteration, "the checkpoint iteration to resume from")
@@ -216,10 +216,19 @@ def run(config: config_lib.Config, workdir: str, profile: str = "paper", env_bac
   return summary
 
 
+def _saved_config(records: RunRecords) -> Optional[dict]:
+  """The workdir's config.json (None: none) with its `config` in today's layout (an older run's
+  is mapped: config_lib.upgrade_layout), so that it compares with the current run's."""
+  saved = records.read_config()
+  if saved is None or not isinstance(saved.get("config"), dict):
+    return saved
+  return {**saved, "config": config_lib.upgrade_layout(saved["config"])}
+
+
 def _finished_summary(records: RunRecords, info: dict) -> dict:
   """The summary of the finished run in the workdir when it is this run; ResultsExist when it
   is another one (or cannot be identified)."""
-  saved = records.read_config()
+  saved = _saved_config(records)
   differences = config_differences(saved, info) if saved else []
   if saved is None or differences:
     what = (f"of another configuration ({'; '.join(differences)})" if differences else

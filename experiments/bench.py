@@ -52,7 +52,7 @@ def synthetic_rows(n, obs_dim, act_dim, seed=0):
           "dones": (r.random(n) < 0.01).astype(np.float32)}
 
 
-def model_flops(agent, obs_dim, act_dim, cql_fraction):
+def model_flops(agent, batch_size, obs_dim, act_dim, cql_fraction):
   """Matmul FLOPs of one update of one seed (forward = 2 in*out per layer, backward = 2x that).
 
   A fraction `cql_fraction` of updates run the CQL(H) term (3K actions per state)."""
@@ -60,7 +60,7 @@ def model_flops(agent, obs_dim, act_dim, cql_fraction):
     dims = [n_in, *agent.hidden_dims, n_out]
     return sum(2 * a * b for a, b in zip(dims[:-1], dims[1:]))
   q, pi = mlp(obs_dim + act_dim, 1), mlp(obs_dim, 2 * act_dim)
-  b, n, m, k = agent.batch_size, agent.num_critics, agent.num_target_critics, agent.cql_num_actions
+  b, n, m, k = batch_size, agent.num_critics, agent.num_target_critics, agent.cql_num_actions
   target = b * (pi + m * q)
   critic = 3 * n * b * q
   cql = 2 * k * b * pi + 3 * n * 3 * k * b * q
@@ -103,7 +103,7 @@ def time_fused(config, num_seeds, rows, capacities=None):
     times.append(time.perf_counter() - t0)
   sec = float(np.median(times))
   cql_fraction = float(np.mean(m["conservative_weight"]))  # W is 0 or 1 in every preset
-  model = model_flops(config.agent, spec_obs, spec_act, cql_fraction)
+  model = model_flops(config.agent, config.replay.batch_size, spec_obs, spec_act, cql_fraction)
   return {"num_seeds": num_seeds, "capacities": list(getattr(learner, "capacities", ())),
           "model_flops_per_update": model, "cql_fraction": cql_fraction,
           "model_flops_per_s": model * num_seeds * FLAGS.updates / sec,
@@ -127,7 +127,7 @@ def time_naive(config, rows):
   def steps(n):
     nonlocal state, key
     for _ in range(n):
-      batch, w, _ = oorb.sample(rng, config.agent.batch_size)
+      batch, w, _ = oorb.sample(rng, config.replay.batch_size)
       key, k = jax.random.split(key)
       state, metrics = update(state, batch, w, k)
     _block(state)
@@ -161,7 +161,8 @@ def main(argv):
   out = {"device": str(dev), "device_kind": dev.device_kind, "platform": dev.platform,
          "jax": jax.__version__, "host": platform.node(), "date": time.strftime("%Y-%m-%d"),
          "precision": FLAGS.precision, "updates_per_call": FLAGS.updates,
-         "agent": dataclasses.asdict(base.agent), "fused": [], "naive": None}
+         "agent": dataclasses.asdict(base.agent), "batch_size": base.replay.batch_size,
+         "fused": [], "naive": None}
   for algo in FLAGS.algos:
     for dtype in (FLAGS.dtypes if algo == "gcql" else ["float32"]):
       cfg = make_config("hopper_random", algo, FLAGS.profile,

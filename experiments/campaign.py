@@ -67,7 +67,7 @@ CAMPAIGN_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "campaig
 PAUSED = 75  # exit status: stopped with jobs left (experiments.run --max_minutes uses it too)
 FALLBACK_UPDATES_PER_S = 500.0  # all seeds together, when the table knows nothing at all
 RUN_FLAGS = ("env_backend", "dataset_mode", "precision", "checkpoint_every")  # besides config fields
-_FIELDS = {f.name: s for s, cls in config_lib.SECTIONS.items() for f in dataclasses.fields(cls)}
+_FIELDS = config_lib.CONFIG_FLAGS  # a campaign's config overrides, by experiments.run's flag names
 
 
 class CampaignError(ValueError):
@@ -85,12 +85,10 @@ class Campaign:
   datasets: dict = dataclasses.field(default_factory=dict)  # task -> D4RL HDF5 / Minari path
 
   def config(self, task: str, algo: str, seed: int = 0, num_seeds: int = 1):
-    sections = {}
-    for name, value in self.overrides.items():
-      if name in _FIELDS:
-        value = tuple(value) if isinstance(value, list) else value
-        sections.setdefault(_FIELDS[name], {})[name] = value
-    return config_lib.make_config(task, algo, self.profile, seed, num_seeds, sections)
+    values = {name: tuple(value) if isinstance(value, list) else value
+              for name, value in self.overrides.items() if name in _FIELDS}
+    return config_lib.make_config(task, algo, self.profile, seed, num_seeds,
+                                  config_lib.flag_overrides(values))
 
 
 def load_campaign(spec: str) -> Campaign:

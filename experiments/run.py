@@ -1,13 +1,13 @@
 r"""Runs one method on one task for --num_seeds seeds: `python -m experiments.run --config=hopper_random`.
 
 Every field of the agent, replay and schedule configs is also a flag (e.g. --online_prob=0.3,
---t_initial=200000, --cql_alpha=5), so absl sweeps work; unset flags keep the preset of
---algo and --profile. See adaptive_q/config.py for what each one means and where defaults come
-from.
+--t_initial=200000, --cql_alpha=5), and so is every knob of each learner's own section, named
+<learner>_<field> (--td3bc_alpha=3 sets agent.rule.alpha of learner td3bc; it needs an --algo
+that runs that learner); absl sweeps work; unset flags keep the preset of --algo and --profile.
+See adaptive_q/config.py for what each one means and where defaults come from.
 """
 from __future__ import annotations
 
-import dataclasses
 import logging
 import os
 import sys
@@ -46,57 +46,77 @@ flags.DEFINE_float("max_minutes", None, "Wall-clock limit of this process: stop 
                    "iteration boundary before it with a checkpoint, exit status 75 (RunPaused); "
                    "rerun the same command to resume.", lower_bound=0)
 
-_SECTION_FLAGS = {}
-
-
 def _show(value) -> str:
   return ",".join(map(str, value)) if isinstance(value, tuple) else str(value)
 
 
-def preset_help(section: str, name: str, default) -> str:
-  """'agent.hidden_dims (paper profile: 256,256; quick: 64,64; set by --algo=...)'."""
-  by_profile = {p: o.get(section, {}).get(name, default) for p, o in config_lib.PROFILES.items()}
-  text = f"{section}.{name} (paper profile: {_show(by_profile['paper'])}"
+def _preset(layer: dict, path: tuple, default):
+  """The value at `path` (e.g. ("agent", "rule", "alpha")) of a preset layer, or `default`."""
+  for key in path:
+    if not isinstance(layer, dict) or key not in layer:
+      return default
+    layer = layer[key]
+  return layer
+
+
+def preset_help(path: tuple, default, learner: typing.Optional[str] = None) -> str:
+  """'agent.hidden_dims (paper profile: 256,256; quick: 64,64; set by --algo=...)'; a learner's
+  own knob: 'agent.rule.alpha of learner td3bc (--algo=td3bc|td3bc_gc; paper profile: 2.5)'."""
+  by_profile = {p: _preset(o, path, default) for p, o in config_lib.PROFILES.items()}
+  text = ".".join(path)
+  if learner is not None:
+    users = [a for a in config_lib.ALGOS if config_lib.preset_learner(a) == learner]
+    text += f" of learner {learner} (--algo={'|'.join(users)}; "
+  else:
+    text += " ("
+  text += f"paper profile: {_show(by_profile['paper'])}"
   text += "".join(f"; {p}: {_show(v)}" for p, v in by_profile.items() if v != by_profile["paper"])
-  algos = [a for a, o in config_lib.ALGOS.items() if name in o.get(section, {})]
+  missing = object()
+  algos = [a for a, o in config_lib.ALGOS.items() if _preset(o, path, missing) is not missing]
   return text + (f"; set by --algo={'|'.join(algos)}" if algos else "") + ")"
 
 
 def _define_config_flags():
-  """One flag per config field, default None = keep the preset."""
-  for section, cls in config_lib.SECTIONS.items():
-    hints = typing.get_type_hints(cls)
-    for field in dataclasses.fields(cls):
-      kind, helptext = hints[field.name], preset_help(section, field.name, field.default)
-      if kind is bool:
-        flags.DEFINE_bool(field.name, None, helptext)
-      elif kind is int:
-        flags.DEFINE_integer(field.name, None, helptext)
-      elif kind in (float, typing.Optional[float]):
-        flags.DEFINE_float(field.name, None, helptext)
-      elif kind is str:
-        flags.DEFINE_string(field.name, None, helptext)
-      else:  # Sequence[int]
-        flags.DEFINE_list(field.name, None, helptext)
-      _SECTION_FLAGS[field.name] = section
+  """One flag per config_lib.CONFIG_FLAGS entry (every section field, every learner's own knob),
+  default None = keep the preset."""
+  for name, flag in config_lib.CONFIG_FLAGS.items():
+    kind = typing.get_type_hints(flag.section)[flag.field.name]
+    helptext = preset_help(flag.path, flag.field.default, flag.learner)
+    if kind is bool:
+      flags.DEFINE_bool(name, None, helptext)
+    elif kind is int:
+      flags.DEFINE_integer(name, None, helptext)
+    elif kind in (float, typing.Optional[float]):
+      flags.DEFINE_float(name, None, helptext)
+    elif kind is str:
+      flags.DEFINE_string(name, None, helptext)
+    else:  # Sequence[int]
+      flags.DEFINE_list(name, None, helptext)
 
 
 _define_config_flags()
 
 
 def overrides_from_flags() -> dict:
-  out = {}
-  for name, section in _SECTION_FLAGS.items():
+  """make_config's overrides from the config flags given; ValueError for a learner's own knob
+  when --algo (or --learner) runs another learner."""
+  values, learner = {}, FLAGS.learner or config_lib.preset_learner(FLAGS.algo)
+  for name, flag in config_lib.CONFIG_FLAGS.items():
     value = FLAGS[name].value
-    if value is not None:
-      if isinstance(value, list):
-        try:
-          value = tuple(int(v) for v in value)
-        except ValueError:
-          raise ValueError(f"--{name}={','.join(value)}: expected comma-separated integers, e.g. "
-                           f"--{name}=256,256") from None
-      out.setdefault(section, {})[name] = value
-  return out
+    if value is None:
+      continue
+    if flag.learner is not None and flag.learner != learner:
+      users = [a for a in config_lib.ALGOS if config_lib.preset_learner(a) == flag.learner]
+      raise ValueError(f"--{name} is a knob of learner {flag.learner} (--algo={'|'.join(users)}), "
+                       f"but --algo={FLAGS.algo} runs learner {learner}; drop it or change --algo")
+    if isinstance(value, list):
+      try:
+        value = tuple(int(v) for v in value)
+      except ValueError:
+        raise ValueError(f"--{name}={','.join(value)}: expected comma-separated integers, e.g. "
+                         f"--{name}=256,256") from None
+    values[name] = value
+  return config_lib.flag_overrides(values)
 
 
 def fail(message: str) -> typing.NoReturn:

@@ -8,9 +8,10 @@ import pytest
 
 from adaptive_q import agents
 from adaptive_q.agents import make_learner
-from adaptive_q.agents.awac import AWACLearner
-from adaptive_q.agents.off2on import Off2OnLearner, density_ratio_loss, ratio_priorities
-from adaptive_q.agents.td3bc import TD3BCLearner
+from adaptive_q.agents.awac import AWACConfig, AWACLearner
+from adaptive_q.agents.off2on import (Off2OnConfig, Off2OnLearner, density_ratio_loss,
+                                      ratio_priorities)
+from adaptive_q.agents.td3bc import TD3BCConfig, TD3BCLearner
 from adaptive_q.config import AgentConfig, make_config
 from adaptive_q.envs.base import EnvSpec
 from adaptive_q.loop import Trainer, UniformPolicy, make_train_chunk
@@ -18,10 +19,9 @@ from adaptive_q.replay import DeviceReplay
 from tests.test_learner import make_batch, np_critics, np_mlp  # the same NumPy references and shapes
 
 OBS, ACT, B = 4, 2, 8
-CFG = AgentConfig(hidden_dims=(16, 16), batch_size=B, num_critics=2, cql_num_actions=2,
-                  off2on_max_rows=40, off2on_ratio_batch_size=B)
-TINY = dict(hidden_dims=(16, 16), batch_size=B, cql_num_actions=2, off2on_max_rows=100,
-            off2on_ratio_batch_size=B)
+CFG = AgentConfig(hidden_dims=(16, 16), num_critics=2, cql_num_actions=2)
+TINY = dict(hidden_dims=(16, 16), cql_num_actions=2)
+TINY_RULES = {"off2on": dict(max_rows=100, ratio_batch_size=B)}  # a learner's own knobs
 
 
 def rows(start, n):
@@ -90,7 +90,7 @@ def test_w_zero_removes_the_bc_term_exactly(td3):
 def test_td3bc_target_policy_smoothing_against_numpy(td3, noise, clip):
   learner, state = td3
   learner = dataclasses.replace(learner, config=dataclasses.replace(
-      CFG, td3bc_policy_noise=noise, td3bc_noise_clip=clip))
+      CFG, rule=TD3BCConfig(policy_noise=noise, noise_clip=clip)))
   batch, key = make_batch(4), jax.random.PRNGKey(5)
   y = learner._target(state, batch, key)
   eps = np.asarray(jax.random.normal(key, (B, ACT)))
@@ -140,7 +140,7 @@ def awac():
 @pytest.mark.parametrize("lam", [1.0, 0.02])  # 0.02: some exp(A / lambda) hit the clip at 100
 def test_awac_weights_and_actor_loss_against_numpy(awac, lam):
   learner, state = awac
-  learner = dataclasses.replace(learner, config=dataclasses.replace(CFG, awac_lambda=lam))
+  learner = dataclasses.replace(learner, config=dataclasses.replace(CFG, rule=AWACConfig(lam)))
   state = first_seed(state)
   actor = dict(state.actor, log_std=jnp.asarray([-0.5, 0.3]))
   batch, key = make_batch(8), jax.random.PRNGKey(9)
@@ -172,10 +172,12 @@ def test_gaussian_actor_policy_numpy_matches_jax(awac):
 @pytest.fixture(scope="module")
 def off2on():
   """Learner, fresh state of 2 seeds, and a compiled sampler of 20 batches of 1000 per seed."""
-  learner = Off2OnLearner(CFG, OBS, ACT, num_seeds=2)
-  replay_config = make_config("hopper_random").replay
+  config = dataclasses.replace(CFG, learner="off2on", rule=Off2OnConfig(max_rows=40,
+                                                                        ratio_batch_size=B))
+  learner = Off2OnLearner(config, OBS, ACT, num_seeds=2)
+  replay_config = dataclasses.replace(make_config("hopper_random").replay, batch_size=1000)
   draw = jax.jit(lambda state, replay: jax.vmap(
-      lambda k: learner.sample(state, replay, jax.random.split(k, 2), replay_config, 1000))(
+      lambda k: learner.sample(state, replay, jax.random.split(k, 2), replay_config))(
           jax.random.split(jax.random.PRNGKey(0), 20)))
   return learner, learner.init(jax.random.PRNGKey(0)), lambda *a: jax.device_get(draw(*a))
 
@@ -289,7 +291,8 @@ def test_learners_run_train_chunks(algo):
   """A pre-training chunk (no online rows) then one with online rows, through
   loop.make_train_chunk; metrics finite. (redq_online: the Trainer test below.)"""
   config = make_config("hopper_random", algo, "quick", num_seeds=2,
-                       overrides=dict(agent=TINY, replay=dict(t_start=5)))
+                       overrides=dict(agent=dict(TINY, rule=TINY_RULES.get(algo, {})),
+                                      replay=dict(batch_size=B, t_start=5)))
   learner = make_learner(config.agent, OBS, ACT, config.num_seeds)
   assert isinstance(learner, agents.LEARNERS[config.agent.learner])
   replay = DeviceReplay.create(rows(1000, 50), 2, 20)
@@ -340,7 +343,8 @@ def test_trainer_runs_redq_online_from_an_empty_dataset_after_a_random_warm_up()
   """REDQ's start_steps: uniform actions while fewer than random_steps = 16 env steps were taken,
   and no training until more than 16 are stored (iterations 1 and 2 of T_on = 8)."""
   config = make_config("hopper_random", "redq_online", "quick", num_seeds=2, overrides=dict(
-      agent=TINY, schedule=dict(t_online=8, t_offline=4, online_steps=32, updates_per_call=2,
+      agent=TINY, replay=dict(batch_size=B),
+      schedule=dict(t_online=8, t_offline=4, online_steps=32, updates_per_call=2,
                                 eval_episodes=2, random_steps=16)))
   empty = {k: np.zeros((0,) + v.shape[1:], np.float32) for k, v in rows(0, 1).items()}
   empty = dict(empty, terminals=empty.pop("dones"))

@@ -166,6 +166,31 @@ def test_no_usable_checkpoint_is_refused(tiny_dataset, reference, tmp_path):
   assert "pass --overwrite to start the run over" in message
 
 
+def test_a_run_of_the_flat_config_layout_resumes(tiny_dataset, reference, tmp_path):
+  """config.json as adaptive_q wrote it before issue 17 (batch_size and every learner's knobs in
+  one flat agent section; tests.test_config.flat_layout writes it from today's): an unfinished
+  run resumes to the same records and parameters and its config.json is rewritten in today's
+  layout; a finished one is recognised and returns its summary."""
+  from tests.test_config import flat_layout
+
+  def flatten(workdir):
+    info = json.load(open(f"{workdir}/config.json"))
+    json.dump({**info, "config": flat_layout(info["config"])}, open(f"{workdir}/config.json", "w"))
+
+  workdir = unfinished_copy(reference, tmp_path)
+  shutil.rmtree(f"{workdir}/checkpoints/iter_{LAST:06d}")  # resume from LAST - 1: it trains
+  flatten(workdir)
+  run_inprocess(workdir, tiny_dataset)
+  assert_same_as_reference(workdir, reference)
+  saved = json.load(open(f"{workdir}/config.json"))
+  assert saved["config"] == json.load(open(f"{reference}/config.json"))["config"]
+  assert len(saved["resumes"]) == 1
+  finished = str(tmp_path / "finished")
+  shutil.copytree(reference, finished)
+  flatten(finished)
+  assert run_inprocess(finished, tiny_dataset) == json.load(open(f"{reference}/summary.json"))
+
+
 def test_resume_refuses_another_config_or_dataset(tiny_dataset, reference, tmp_path):
   workdir = unfinished_copy(reference, tmp_path)
   with pytest.raises(ConfigMismatch, match=r"config\.schedule\.t_offline: 100 in config\.json, "

@@ -11,8 +11,7 @@ from adaptive_q.agents.gcql import GCQLLearner
 from adaptive_q.config import AgentConfig
 
 OBS, ACT, B = 4, 2, 8
-CFG = AgentConfig(hidden_dims=(16, 16), batch_size=B, cql_num_actions=3, num_critics=5,
-                  num_target_critics=2)
+CFG = AgentConfig(hidden_dims=(16, 16), cql_num_actions=3, num_critics=5, num_target_critics=2)
 
 
 def np_mlp(params, x):
@@ -129,7 +128,7 @@ def test_target_uses_min_over_m_random_critics():
 
 def test_cql_pushes_ood_q_down():
   """Data actions sit at +0.5; after conservative updates Q(s, OOD) falls below Q(s, data)."""
-  cfg = dataclasses.replace(CFG, cql_alpha=10.0, batch_size=32, critic_lr=1e-3)
+  cfg = dataclasses.replace(CFG, cql_alpha=10.0, critic_lr=1e-3)
   r = np.random.default_rng(0)
   batch = dict(observations=r.normal(size=(32, OBS)).astype(np.float32),
                actions=np.full((32, ACT), 0.5, np.float32), rewards=np.zeros(32, np.float32),

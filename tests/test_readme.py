@@ -36,7 +36,7 @@ def test_readme_example_runs(monkeypatch, tmp_path, capsys):
 def test_batch_without_a_needed_key_names_them():
   config = make_config("hopper_random", profile="quick")
   init_fn, update_fn = make_update_fn(config)
-  b = config.agent.batch_size
+  b = config.replay.batch_size
   batch = {"observations": np.zeros((b, 11), np.float32), "actions": np.zeros((b, 3), np.float32),
            "next_observations": np.zeros((b, 11), np.float32), "timeouts": np.zeros(b)}
   with pytest.raises(ValueError, match=r"^the batch has no 'rewards', 'dones'; an update needs "

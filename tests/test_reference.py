@@ -199,7 +199,7 @@ class SGDLearner(GCQLLearner):
 
 def make_learner(algo, hidden=(8, 8)):
   config = make_config("hopper_random", algo, overrides={"agent": dict(
-      hidden_dims=hidden, batch_size=B, cql_num_actions=K)}).agent
+      hidden_dims=hidden, cql_num_actions=K)}).agent
   if algo != "cql":
     return SGDLearner(config, OBS, ACT)
   learner = CQLLearner(config, OBS, ACT)

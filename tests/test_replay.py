@@ -95,15 +95,15 @@ def test_device_mirror_equals_host_buffers(online_capacity, offline_capacity):
 
 
 def test_device_sampling_rule():
-  cfg = ReplayConfig(online_capacity=20, offline_capacity=1000, online_prob=0.5, t_start=5,
-                     weight_online=0.0, weight_offline=1.0)
+  cfg = ReplayConfig(batch_size=4, online_capacity=20, offline_capacity=1000, online_prob=0.5,
+                     t_start=5, weight_online=0.0, weight_offline=1.0)
   dev = DeviceReplay.create(rows(1000, 50), num_seeds=3, max_online=30)
   dev = dev.add({k: np.stack([v] * 3) for k, v in rows(0, 5).items()})  # 5 rows: not > T_s
-  sample = jax.jit(lambda key: sample_device(dev, jax.random.split(key, 3), cfg, 4))
+  sample = jax.jit(lambda key: sample_device(dev, jax.random.split(key, 3), cfg))
   _, w, src = jax.vmap(sample)(jax.random.split(jax.random.PRNGKey(0), 200))
   assert not np.asarray(src).any() and np.all(np.asarray(w) == 1.0)
   dev = dev.add({k: np.stack([v] * 3) for k, v in rows(5, 25).items()})  # 30 > T_s
-  sample = jax.jit(lambda key: sample_device(dev, jax.random.split(key, 3), cfg, 4))
+  sample = jax.jit(lambda key: sample_device(dev, jax.random.split(key, 3), cfg))
   batch, w, src = jax.vmap(sample)(jax.random.split(jax.random.PRNGKey(1), 2000))
   src = np.asarray(src)
   assert abs(src.mean() - 0.5) < 4 * np.sqrt(0.25 / src.size), src.mean()

@@ -121,6 +121,9 @@ def test_help_shows_each_profiles_presets():
           "--algo=cql|awac)") in text
   assert ("--num_critics: agent.num_critics (paper profile: 5; set by "
           "--algo=cql|gcql_we|td3bc|td3bc_gc|awac|redq_online)") in text
+  assert "--batch_size: replay.batch_size (paper profile: 256; quick: 64)" in text
+  assert ("--td3bc_alpha: agent.rule.alpha of learner td3bc (--algo=td3bc|td3bc_gc; paper "
+          "profile: 2.5)") in text
 
 
 def test_git_commit(tmp_path):
@@ -140,12 +143,16 @@ def test_cli_rejects_unknown_config_and_bad_flags():
   assert out.returncode != 0 and "hopper_random" in out.stderr
   out = run("--config=hopper_random", "--online_prob=1.5")
   assert out.returncode != 0 and "online_prob=1.5 must be in [0, 1]" in out.stderr
+  out = run("--config=hopper_random", "--awac_lambda=2")
+  assert out.returncode == 1 and out.stderr.strip() == (
+      "--awac_lambda is a knob of learner awac (--algo=awac), but --algo=gcql runs learner gcql; "
+      "drop it or change --algo")
 
 
-TINY = {"agent": dict(hidden_dims=(32, 32), batch_size=32),
+TINY = {"agent": dict(hidden_dims=(32, 32)),
         "schedule": dict(t_initial=50, t_online=100, t_offline=50, online_steps=100,
                          updates_per_call=50, eval_episodes=1),
-        "replay": dict(online_capacity=100, t_start=50)}
+        "replay": dict(batch_size=32, online_capacity=100, t_start=50)}
 
 
 @pytest.mark.parametrize("algo", sorted(ALGOS))

@@ -32,10 +32,10 @@ from adaptive_q.data import generate_random, write_d4rl
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SEEDS, DEVICES, LAST = 4, 4, 6  # online_steps / t_online = 6: records 0..6
-TINY = {"agent": dict(hidden_dims=(32, 32), batch_size=32, cql_num_actions=4),
+TINY = {"agent": dict(hidden_dims=(32, 32), cql_num_actions=4),
         "schedule": dict(t_initial=50, t_online=100, t_offline=50, online_steps=100 * LAST,
                          updates_per_call=50, eval_episodes=1),
-        "replay": dict(online_capacity=150, t_start=100)}
+        "replay": dict(batch_size=32, online_capacity=150, t_start=100)}
 ENV = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={DEVICES}",
        "JAX_PLATFORMS": "cpu", "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "1"}
 RTOL, ATOL = 1e-4, 1e-5  # metrics; observed differences are ~1e-6 relative (see the module doc)

@@ -6,7 +6,9 @@
   awac    AWAC, offline then online
   off2on  Off2On's balanced replay over GCQL
 The contract the loop relies on is `base.Learner`; `base.AgentBase` holds the shared
-construction. A new rule is one file here plus a line in `LEARNERS`.
+construction and `base.AgentConfig` the shared knobs; a rule's own knobs are the section its file
+declares (`AgentBase.section`, held in `AgentConfig.rule`). A new rule is one file here plus a
+line in `LEARNERS`.
 
 The public API: `init_fn, update_fn = make_update_fn(config)` (one agent) and
 `make_update_many_fn(config, num_seeds)` (S seeds, K updates fused under `lax.scan`).
@@ -19,36 +21,56 @@ import jax
 import jax.numpy as jnp
 
 from adaptive_q.agents.awac import AWACLearner
-from adaptive_q.agents.base import Learner, seed_keys
+from adaptive_q.agents.base import AgentConfig, Learner, seed_keys
 from adaptive_q.agents.cql import CQLLearner
 from adaptive_q.agents.gcql import GCQLLearner, TrainState
 from adaptive_q.agents.off2on import Off2OnLearner
 from adaptive_q.agents.td3bc import TD3BCLearner
-from adaptive_q.config import AgentConfig, Config
 from adaptive_q.envs.tasks import ENVS
 from adaptive_q.replay import FIELDS
 
-__all__ = ["LEARNERS", "Learner", "TrainState", "check_batch", "make_learner", "make_update_fn",
-           "make_update_many_fn", "seed_keys"]
+__all__ = ["LEARNERS", "AgentConfig", "Learner", "TrainState", "check_batch", "learner_class",
+           "make_learner", "make_update_fn", "make_update_many_fn", "rule_errors", "seed_keys"]
 
 LEARNERS = {"gcql": GCQLLearner, "cql": CQLLearner, "td3bc": TD3BCLearner, "awac": AWACLearner,
             "off2on": Off2OnLearner}
 
 
+def learner_class(name: str) -> type:
+  """The learner registered as `name`; ValueError naming the choices for another name."""
+  if name not in LEARNERS:
+    raise ValueError(f"unknown learner {name!r}; choose one of: {', '.join(LEARNERS)}")
+  return LEARNERS[name]
+
+
+def rule_errors(config: AgentConfig) -> list[str]:
+  """What is wrong with `config.rule` for `config.learner`: another rule's section, or the
+  section's own invalid values (`errors()`)."""
+  section, rule = learner_class(config.learner).section, config.rule
+  if rule is None:
+    return []
+  if section is None or not isinstance(rule, section):
+    wanted = f"its section {section.__name__}" if section else "no section (agent.rule = None)"
+    return [f"agent.rule is a {type(rule).__name__}, but learner {config.learner!r} takes {wanted}"]
+  return rule.errors()
+
+
 def make_learner(config: AgentConfig, obs_dim: int, act_dim: int, num_seeds: int = 1) -> Learner:
   """The learner `config.learner` names, for `num_seeds` seeds."""
-  if config.learner not in LEARNERS:
-    raise ValueError(f"unknown learner {config.learner!r}; choose one of: {', '.join(LEARNERS)}")
-  return LEARNERS[config.learner](config, obs_dim, act_dim, num_seeds)
+  cls, errors = learner_class(config.learner), rule_errors(config)
+  if errors:
+    raise ValueError("invalid config: " + "; ".join(errors))
+  return cls(config, obs_dim, act_dim, num_seeds)
 
 
 def _agent_config(config) -> AgentConfig:
-  return config.agent if isinstance(config, Config) else config
+  """The AgentConfig of a full Config (adaptive_q.config: it has `.agent`) or an AgentConfig."""
+  return config if isinstance(config, AgentConfig) else config.agent
 
 
 def _dims(config, obs_dim, act_dim):
   if obs_dim is None or act_dim is None:
-    if not isinstance(config, Config):
+    if isinstance(config, AgentConfig):
       raise ValueError("pass obs_dim and act_dim with an AgentConfig (or pass a full Config)")
     row = ENVS[config.env_name]
     obs_dim, act_dim = row.obs_dim, row.act_dim

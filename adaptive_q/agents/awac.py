@@ -6,7 +6,7 @@ One update of S seeds does, per seed (following CORL's algorithms/finetune/awac.
   critics <- grad of sum_i E[(Q_i(s, a) - y)^2]  (CORL: mse_loss(q1) + mse_loss(q2)),
              y = r + gamma (1 - d) min_i Q'_i(s', a'), a' ~ pi(.|s'): SAC's target without the
              entropy term
-  actor   <- grad of -E[w(s, a) log pi(a|s)],  w = min(exp(A / lambda), awac_exp_adv_max),
+  actor   <- grad of -E[w(s, a) log pi(a|s)],  w = min(exp(A / lambda), exp_adv_max),
              A = min_i Q_i(s, a) - min_i Q_i(s, a_pi), a_pi ~ pi(.|s), all of w detached
   targets <- Polyak average.
 The actor is CORL's Gaussian: N(mu(s), diag(exp(2 log_std))) with a learned state-independent
@@ -35,6 +35,17 @@ from adaptive_q.agents.base import AgentBase, clipped_double_q_target
 from adaptive_q.networks import MLP, numpy_mlp
 
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0  # CORL finetune/awac.py Actor
+
+
+@dataclasses.dataclass(frozen=True)
+class AWACConfig:
+  """AWAC's own knobs (`AgentConfig.rule`; flags --awac_lambda, --awac_exp_adv_max), CORL's
+  algorithms/finetune/awac.py values."""
+  lambda_: float = 1.0           # awac_lambda: the temperature of exp(A / lambda)
+  exp_adv_max: float = 100.0     # exp_adv_max: clip of exp(A / lambda)
+
+  def errors(self) -> list[str]:
+    return [] if self.lambda_ > 0 else [f"awac_lambda={self.lambda_} must be > 0"]
 
 
 def gaussian_log_prob(mean, log_std, x):
@@ -115,10 +126,7 @@ class AWACState:
 @dataclasses.dataclass(frozen=True)
 class AWACLearner(AgentBase):
   """AWAC for S seeds; `config.num_critics` critics (2 in the preset), min over all of them."""
-
-  def __post_init__(self):
-    if self.config.awac_lambda <= 0:
-      raise ValueError(f"awac_lambda={self.config.awac_lambda} must be > 0")
+  section = AWACConfig
 
   @property
   def actor(self) -> GaussianActor:
@@ -142,7 +150,7 @@ class AWACLearner(AgentBase):
     policy_action = self.actor.sample(actor_params, obs, key)
     weights, advantage = awac_weights(self.critic.apply(critic_params, obs, actions),
                                       self.critic.apply(critic_params, obs, policy_action),
-                                      self.config.awac_lambda, self.config.awac_exp_adv_max)
+                                      self.rule.lambda_, self.rule.exp_adv_max)
     loss = awac_actor_loss(self.actor.log_prob(actor_params, obs, actions), weights)
     return loss, (weights, advantage)
 

@@ -1,29 +1,61 @@
-"""The learner contract, and the pieces every learner here shares.
+"""The learner contract, its configuration, and the pieces every learner here shares.
 
 A learner is one update rule for S seeds at once. The loop (adaptive_q.loop) and the public API
 (`make_update_fn`) use nothing but the `Learner` protocol below; `AgentBase` gives a new rule the
 construction every rule here shares (compute dtype, critic ensemble, Adam optimisers, seed-batched
 init), so a new rule is one file with its state, `_init_one` and `step`, plus a line in
 `adaptive_q.agents.LEARNERS`.
+
+`AgentConfig` holds what the rules share; a rule's own knobs are its section, a small frozen
+dataclass its file declares (`AgentBase.section`, e.g. `td3bc.TD3BCConfig`), held in
+`AgentConfig.rule` (config.json: `config.agent.rule`). Each section lists its invalid values in
+`errors()`.
 """
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Protocol
+from typing import Any, ClassVar, Optional, Protocol, Sequence
 
 import jax
 import jax.numpy as jnp
 import optax
 
 from adaptive_q import losses
-from adaptive_q.config import AgentConfig
 from adaptive_q.networks import Critic
 from adaptive_q.replay import Sampler, sample_oorb
 
 
+@dataclasses.dataclass(frozen=True)
+class AgentConfig:
+  """The learner: networks, losses and optimisers (adaptive_q/config.py says where each default
+  comes from)."""
+  learner: str = "gcql"          # which update rule (adaptive_q.agents.LEARNERS)
+  hidden_dims: Sequence[int] = (256, 256)
+  num_critics: int = 5           # N, the ensemble size
+  num_target_critics: int = 2    # M, the random subset whose min forms the target (eq. 4)
+  discount: float = 0.99
+  tau: float = 0.005             # Polyak rate of the target critics
+  actor_lr: float = 1e-4
+  critic_lr: float = 3e-4
+  alpha_lr: float = 3e-4
+  init_temperature: float = 1.0
+  target_entropy: Optional[float] = None  # None: -act_dim
+  backup_entropy: bool = True
+  log_std_min: float = -5.0      # actor's log-std floor (CQL code's policy; REDQ, CORL: -20)
+  actor_after_critic_update: bool = True  # actor step on this update's new critics (Algorithm 1
+                                          # lines 23-24); False: on the ones before (REDQ, CQL)
+  policy_update_delay: int = 1   # actor and temperature move on every k-th update only (REDQ: 20)
+  cql_alpha: float = 10.0        # eq. 3's alpha in CQL-code units (min_q_weight; no 1/2)
+  cql_num_actions: int = 10      # per source: random, pi(s), pi(s')
+  cql_temperature: float = 1.0
+  compute_dtype: str = "float32"  # matmul dtype: float32 | bfloat16
+  rule: Any = None               # the learner's own section (LEARNERS[learner].section); None:
+                                 # its defaults, or a rule without one (gcql)
+
+
 class Learner(Protocol):
   """One update rule for `num_seeds` seeds; every state leaf carries a leading seed axis S."""
-  config: AgentConfig   # `batch_size` sets the rows per seed the loop's sampler draws
+  config: AgentConfig
   obs_dim: int
   act_dim: int
   num_seeds: int
@@ -75,11 +107,19 @@ def clipped_double_q_target(rewards, dones, next_q, discount: float):
 @dataclasses.dataclass(frozen=True)
 class AgentBase:
   """Construction shared by the learners: subclasses define `actor`, `_init_one(key)` (one
-  seed's state) and `step`."""
+  seed's state) and `step`, and `section` when they have knobs of their own."""
   config: AgentConfig
   obs_dim: int
   act_dim: int
   num_seeds: int = 1
+  section: ClassVar[Optional[type]] = None  # the rule's own config section, if it has one
+
+  @property
+  def rule(self):
+    """This rule's own knobs: `config.rule`, or its section's defaults when that is None."""
+    if self.config.rule is not None or self.section is None:
+      return self.config.rule
+    return self.section()
 
   @property
   def dtype(self):

@@ -6,7 +6,7 @@ One update of S seeds does, per seed, in the order of that code:
   a_pi, log pi(a_pi|s)  one reparameterised draw from the actor before this update
   alpha   <- one Adam step on -log alpha E[log pi(a_pi|s) + target_entropy]; alpha' is its new value
   actor   <- grad of E[alpha' log pi(a_pi|s) - min_i Q_i(s, a_pi)]    (critics before this update)
-             or, while the update's 1-based count t < cql_policy_eval_start, of
+             or, while the update's 1-based count t < policy_eval_start (`CQLConfig`), of
              E[alpha' log pi(a_pi|s) - log pi(a|s)]: behaviour cloning of the data action a
   critics <- grad of sum_i E[(Q_i(s, a) - y)^2] + W cql_alpha sum_i CQL(H)_i,
              y = r + gamma (1 - d) min_i Q'_i(s', a'), a' ~ pi(.|s') (no entropy term);
@@ -62,9 +62,22 @@ def policy_loss(value, log_prob, alpha):
 
 
 @dataclasses.dataclass(frozen=True)
+class CQLConfig:
+  """CQL's own knob (`AgentConfig.rule`; flag --cql_policy_eval_start). Its CQL(H) penalty's
+  weight, actions and temperature are GCQL's (`AgentConfig.cql_*`)."""
+  policy_eval_start: int = 0     # the actor clones the data while update t (1-based) < this
+                                 # (the CQL code's MuJoCo setting, the `cql` preset: 40K)
+
+  def errors(self) -> list[str]:
+    return ([] if self.policy_eval_start >= 0 else
+            [f"cql_policy_eval_start={self.policy_eval_start} must be >= 0"])
+
+
+@dataclasses.dataclass(frozen=True)
 class CQLLearner(AgentBase):
   """CQL for S seeds; `config.num_critics` critics (2 in the preset), target min over all."""
   agent: GCQLLearner = dataclasses.field(init=False)
+  section = CQLConfig
 
   def __post_init__(self):
     # GCQL's learner holds the networks, optimisers, state layout and the CQL(H) estimator.
@@ -127,7 +140,7 @@ class CQLLearner(AgentBase):
     critic = optax.apply_updates(state.critic, updates)
 
     policy_critic = critic if cfg.actor_after_critic_update else state.critic
-    cloning = state.steps[0] + 1 < cfg.cql_policy_eval_start  # CQL code: _current_epoch < start
+    cloning = state.steps[0] + 1 < self.rule.policy_eval_start  # CQL code: _current_epoch < start
 
     def actor_branch(clone: bool):
       loss = jax.value_and_grad(lambda *a: self._actor_loss(*a, clone=clone), has_aux=True)

@@ -12,9 +12,10 @@ Per update, while fine-tuning (examples/ours.py, rlkit/torch/sac/ours.py of shle
   priority  of each sampled row <- clip(w^(1/T) / E_dataset[w^(1/T)], 1e-3, 1e3), from the
               network before its update; dataset rows start at 1, online rows enter at the running
               maximum, which the first online rows set to D f / ((1 - f) N) (N: their number) so
-              that they first make up a fraction f = off2on_init_online_fraction of the draws.
+              that they first make up a fraction f = init_online_fraction of the draws.
 
-The priorities live in the learner state: a table of `off2on_max_rows` positions per seed, indexed
+The knobs are the rule's section `Off2OnConfig` (flags --off2on_<name>). The priorities live in
+the learner state: a table of `max_rows` positions per seed, indexed
 like DeviceReplay rows (dataset ++ online rows in arrival order, none evicted), held as blocks of
 about sqrt(C) rows with their sums, so a draw costs O(sqrt C): a block by inverse CDF over block
 sums, then a row inside it (`sample_proportional`). The table starts at 1 everywhere, which enters
@@ -116,6 +117,22 @@ def uniform_positions(key, n: int, size):
                      jnp.maximum(size - 1, 0))
 
 
+@dataclasses.dataclass(frozen=True)
+class Off2OnConfig:
+  """Off2On's own knobs (`AgentConfig.rule`), its examples/ours.py values."""
+  temperature: float = 5.0       # --temperature: priority w^(1/T)
+  init_online_fraction: float = 0.5  # --init_online_fraction
+  ratio_lr: float = 3e-4         # --weight_net_lr
+  ratio_batch_size: int = 256    # --weight_net_batch_size
+  max_rows: int = 3_000_000      # priority table rows (>= D + online steps): the paper's 3M buffer
+
+  def errors(self) -> list[str]:
+    checks = [(self.temperature > 0, f"off2on_temperature={self.temperature} must be > 0"),
+              (0.0 < self.init_online_fraction < 1.0,
+               f"off2on_init_online_fraction={self.init_online_fraction} must be in (0, 1)")]
+    return [msg for ok, msg in checks if not ok]
+
+
 @flax.struct.dataclass
 class Off2OnState:
   agent: TrainState          # GCQL's: actor, N critics, temperature
@@ -131,11 +148,9 @@ class Off2OnState:
 class Off2OnLearner(AgentBase):
   """Off2On for S seeds: GCQL's `agent` plus the density ratio and the priority table."""
   agent: GCQLLearner = dataclasses.field(init=False)
+  section = Off2OnConfig
 
   def __post_init__(self):
-    f = self.config.off2on_init_online_fraction
-    if not 0.0 < f < 1.0:
-      raise ValueError(f"off2on_init_online_fraction={f} must be in (0, 1)")
     # Every seed is in the same phase (DeviceReplay appends T rows to each), so the CQL penalty
     # runs for none or all of them: only blocks of 0 and S seeds are compiled.
     object.__setattr__(self, "agent", GCQLLearner(self.config, self.obs_dim, self.act_dim,
@@ -157,7 +172,7 @@ class Off2OnLearner(AgentBase):
     return MLP(tuple(self.config.hidden_dims), 1, self.dtype)
 
   def _ratio_optimizer(self):
-    return optax.adam(self.config.off2on_ratio_lr)
+    return optax.adam(self.rule.ratio_lr)
 
   def init(self, key) -> Off2OnState:
     """S independent agents from `key` (seed s uses fold_in(key, s) of each part's key)."""
@@ -169,7 +184,7 @@ class Off2OnLearner(AgentBase):
     params = self.ratio_net.init(key, jnp.zeros((1, self.obs_dim + self.act_dim)))["params"]
     last = f"Dense_{len(self.config.hidden_dims)}"
     params = {**params, last: {**params[last], "bias": jnp.ones_like(params[last]["bias"])}}
-    num_blocks, block = table_shape(self.config.off2on_max_rows)
+    num_blocks, block = table_shape(self.rule.max_rows)
     return dict(ratio=params, ratio_opt=self._ratio_optimizer().init(params),
                 priorities=jnp.ones((num_blocks, block), jnp.float32),
                 block_sums=jnp.full((num_blocks,), float(block), jnp.float32),
@@ -185,7 +200,7 @@ class Off2OnLearner(AgentBase):
     return density_ratio_loss(w_offline, w_online), (w_online, w_offline)
 
   # ---- the sampling rule (a `Sampler`, instead of OORB's) -------------------------------------
-  def sample(self, state: Off2OnState, replay, keys, replay_config, batch_size: int):
+  def sample(self, state: Off2OnState, replay, keys, replay_config):
     """Per seed: the RL batch (by priority over the drawable rows: uniform over the dataset until
     online rows enter), the density-ratio batches, W, and the fraction of online rows drawn."""
     d, max_online = replay.dataset_size, replay.online["rewards"].shape[1]
@@ -193,8 +208,8 @@ class Off2OnLearner(AgentBase):
       raise ValueError("off2on needs an offline dataset (its density ratio is online vs offline)")
     if d + max_online > math.prod(state.priorities.shape[1:]):
       raise ValueError(f"dataset ({d}) plus online rows ({max_online}) exceed off2on_max_rows="
-                       f"{self.config.off2on_max_rows}; raise it")
-    ratio_batch = self.config.off2on_ratio_batch_size
+                       f"{self.rule.max_rows}; raise it")
+    batch_size, ratio_batch = replay_config.batch_size, self.rule.ratio_batch_size
 
     def one(online_s, n, priorities, block_sums, num_rows, key):
       k_rl, k_online, k_offline = jax.random.split(key, 3)
@@ -236,10 +251,10 @@ class Off2OnLearner(AgentBase):
     ratio_opt = select_seeds(fine_tuning, ratio_opt, state.ratio_opt)
 
     w = jax.vmap(self._ratio)(state.ratio, batch["observations"], batch["actions"])
-    new = jax.vmap(ratio_priorities, in_axes=(0, 0, None))(w, w_offline, self.config.off2on_temperature)
+    new = jax.vmap(ratio_priorities, in_axes=(0, 0, None))(w, w_offline, self.rule.temperature)
     count = batch["positions"].shape[-1]
     entering, max_priority, num_rows = jax.vmap(
-        lambda *a: entering_rows(*a, count, self.config.off2on_init_online_fraction))(
+        lambda *a: entering_rows(*a, count, self.rule.init_online_fraction))(
             state.max_priority, state.num_rows, batch["num_rows"], batch["dataset_size"])
     sampled = jnp.where(fine_tuning[:, None], batch["positions"], NO_POSITION)
     values = jnp.concatenate([new, jnp.broadcast_to(max_priority[:, None], entering.shape)], -1)

@@ -3,7 +3,7 @@
 One update of S seeds does, per seed:
   critics  <- grad of sum_i E[(Q_i(s, a) - y)^2],
               y = r + gamma (1 - d) min_i Q'_i(s', clip(pi'(s') + clip(sigma eps, -c, c), -1, 1))
-  and on every `td3bc_policy_freq`-th update only:
+  and on every `policy_freq`-th update only (`TD3BCConfig`, the rule's section):
   actor    <- grad of -E[lambda Q_1(s, pi(s)) - W (pi(s) - a)^2],  lambda = alpha / E|Q_1| (detached)
   targets  <- Polyak average of the actor and the critics.
 W is eq. 6's weight of the seed's batch, the policy-penalty form of eq. 2 (Appendix D): with W = 1
@@ -30,6 +30,19 @@ import optax
 from adaptive_q import losses
 from adaptive_q.agents.base import AgentBase, clipped_double_q_target
 from adaptive_q.networks import MLP, numpy_mlp, select_critics
+
+
+@dataclasses.dataclass(frozen=True)
+class TD3BCConfig:
+  """TD3+BC's own knobs (`AgentConfig.rule`; flags --td3bc_<name>), from the TD3 / TD3+BC code."""
+  alpha: float = 2.5             # TD3+BC paper and code: lambda = alpha / mean|Q|
+  policy_noise: float = 0.2      # std of the target policy smoothing noise
+  noise_clip: float = 0.5        # clip of that noise
+  policy_freq: int = 2           # one actor and target update per 2 updates
+  exploration_noise: float = 0.1  # expl_noise: collection noise std
+
+  def errors(self) -> list[str]:
+    return [] if self.policy_freq >= 1 else [f"td3bc_policy_freq={self.policy_freq} must be >= 1"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -98,15 +111,12 @@ class TD3BCState:
 @dataclasses.dataclass(frozen=True)
 class TD3BCLearner(AgentBase):
   """TD3+BC for S seeds; `config.num_critics` critics (2 in the presets), target min over all."""
-
-  def __post_init__(self):
-    if self.config.td3bc_policy_freq < 1:
-      raise ValueError(f"td3bc_policy_freq={self.config.td3bc_policy_freq} must be >= 1")
+  section = TD3BCConfig
 
   @property
   def actor(self) -> DeterministicActor:
     return DeterministicActor(tuple(self.config.hidden_dims), self.act_dim,
-                              self.config.td3bc_exploration_noise, self.dtype)
+                              self.rule.exploration_noise, self.dtype)
 
   def _init_one(self, key) -> TD3BCState:
     actor, critic = self._networks(key)
@@ -117,18 +127,17 @@ class TD3BCLearner(AgentBase):
 
   # ---- the pieces of one update (single seed) -------------------------------------------------
   def _target(self, state: TD3BCState, batch, key):
-    cfg = self.config
     next_obs = batch["next_observations"]
     next_action = target_policy_smoothing(self.actor.apply(state.target_actor, next_obs),
                                           jax.random.normal(key, batch["actions"].shape),
-                                          cfg.td3bc_policy_noise, cfg.td3bc_noise_clip)
+                                          self.rule.policy_noise, self.rule.noise_clip)
     next_q = self.critic.apply(state.target_critic, next_obs, next_action)
-    return clipped_double_q_target(batch["rewards"], batch["dones"], next_q, cfg.discount)
+    return clipped_double_q_target(batch["rewards"], batch["dones"], next_q, self.config.discount)
 
   def _actor_loss(self, actor_params, critic_params, obs, actions, weight):
     policy_action = self.actor.apply(actor_params, obs)
     q1 = self.critic.apply(select_critics(critic_params, jnp.arange(1)), obs, policy_action)[0]
-    return td3bc_actor_loss(q1, policy_action, actions, weight, self.config.td3bc_alpha)
+    return td3bc_actor_loss(q1, policy_action, actions, weight, self.rule.alpha)
 
   def _delayed(self, update: bool):
     """The actor and target part of one update for all seeds; with `update` False it only
@@ -155,7 +164,7 @@ class TD3BCLearner(AgentBase):
     targets = jax.vmap(self._target)(state, batch, keys)
     critic, critic_opt_state, bellman, q_mean = self._critic_step(state, batch, targets, critic_opt)
 
-    update_actor = (state.steps[0] + 1) % self.config.td3bc_policy_freq == 0
+    update_actor = (state.steps[0] + 1) % self.rule.policy_freq == 0
     (actor, actor_opt_state, target_actor, target_critic), (actor_loss, (lam, bc)) = jax.lax.cond(
         update_actor, self._delayed(True), self._delayed(False), state, critic, batch, weights)
 

@@ -8,14 +8,13 @@ rows): no row is copied per seed. A learner draws its batches through a `Sampler
 """
 from __future__ import annotations
 
+import dataclasses
 from typing import Any, Mapping, Optional, Protocol
 
 import flax
 import jax
 import jax.numpy as jnp
 import numpy as np
-
-from adaptive_q.config import ReplayConfig
 
 FIELDS = ("observations", "actions", "rewards", "next_observations", "dones")
 
@@ -30,6 +29,20 @@ def transitions_to_rows(transitions: Mapping[str, np.ndarray]) -> dict[str, np.n
 def dataset_to_rows(dataset: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
   """A loaded dataset (adaptive_q.data: ..., terminals) -> float32 replay rows."""
   return {k: np.asarray(dataset["terminals" if k == "dones" else k], np.float32) for k in FIELDS}
+
+
+@dataclasses.dataclass(frozen=True)
+class ReplayConfig:
+  """OORB (section 4.3): the online FIFO and the offline buffer, W of eq. 6, and the batches a
+  `Sampler` draws from them."""
+  batch_size: int = 256          # rows per seed in each update's batch
+  online_capacity: int = 20_000
+  offline_capacity: int = 3_000_000
+  online_prob: float = 0.5       # p: probability a batch comes from the online buffer
+  t_start: int = 5_000           # T_s: the online buffer is used once it holds more than this
+  weight_online: float = 0.0     # W for batches from the online buffer (greedy)
+  weight_offline: float = 1.0    # W for batches from the offline buffer (conservative)
+  use_dataset: bool = True       # False: learn online from scratch (no dataset in the buffer)
 
 
 @flax.struct.dataclass
@@ -91,9 +104,10 @@ def online_positions(num_online, online_capacity, u):
   return num_online - held + jnp.minimum((u * held).astype(jnp.int32), held - 1)
 
 
-def sample_device(replay: DeviceReplay, keys, config: ReplayConfig, batch_size: int):
-  """One batch per seed [S, B, ...] with W [S] and from_online [S]; keys [S]; jittable."""
-  dataset_size = replay.dataset_size
+def sample_device(replay: DeviceReplay, keys, config: ReplayConfig):
+  """One batch per seed [S, B, ...] (B = config.batch_size) with W [S] and from_online [S];
+  keys [S]; jittable."""
+  dataset_size, batch_size = replay.dataset_size, config.batch_size
 
   def one(online_s, n, key):
     k_src, k_on, k_off = jax.random.split(key, 3)
@@ -115,11 +129,11 @@ def sample_device(replay: DeviceReplay, keys, config: ReplayConfig, batch_size: 
 class Sampler(Protocol):
   """How a learner's batches are drawn inside the compiled loop (`Learner.sampler`)."""
 
-  def __call__(self, state: Any, replay: DeviceReplay, keys, config: ReplayConfig,
-               batch_size: int):
-    """(batch {field: [S, B, ...]}, W [S], from_online [S]) for the seeds' keys [S]; jittable."""
+  def __call__(self, state: Any, replay: DeviceReplay, keys, config: ReplayConfig):
+    """(batch {field: [S, B, ...]}, W [S], from_online [S]) for the seeds' keys [S], B =
+    config.batch_size; jittable."""
 
 
-def sample_oorb(state, replay: DeviceReplay, keys, config: ReplayConfig, batch_size: int):
+def sample_oorb(state, replay: DeviceReplay, keys, config: ReplayConfig):
   """OORB's rule as a `Sampler` (it does not read the learner state)."""
-  return sample_device(replay, keys, config, batch_size)
+  return sample_device(replay, keys, config)

@@ -15,8 +15,7 @@ from typing import Mapping
 
 import numpy as np
 
-from adaptive_q.config import ReplayConfig
-from adaptive_q.replay.device import FIELDS
+from adaptive_q.replay.device import FIELDS, ReplayConfig
 
 
 class RingBuffer:
