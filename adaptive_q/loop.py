@@ -119,6 +119,15 @@ class Trainer:
   def num_iterations(self) -> int:
     return self.config.schedule.online_steps // self.config.schedule.t_online
 
+  @property
+  def training_record(self) -> dict[str, Any]:
+    """At an iteration boundary: the iteration trained last, its counters, mean training
+    metrics ([S] each) and training episodes (`train_episode_returns`, per seed)."""
+    if not isinstance(self.pending, dict):
+      raise RuntimeError("training_record is read at an iteration boundary (Trainer.run's "
+                         "`boundary` hook), once the iteration's training has settled")
+    return self.pending
+
   def train(self, num_updates: int, dispatched: Optional[Callable] = None):
     """Dispatches `num_updates` updates (asynchronously); returns device metrics.
     `dispatched(metrics, updates)` follows each chunk (updates: the count once it is done)."""
@@ -145,12 +154,14 @@ class Trainer:
     seed = self.layout.host_seed(self.config.seed * 100_003 + iteration)
     return self.env.evaluate(self.learner.actor, actor_host, self.config.schedule.eval_episodes, seed)
 
-  def run(self, report: Callable[[dict], None], boundary: Optional[Callable] = None,
+  def run(self, report: Optional[Callable[[dict], None]], boundary: Optional[Callable] = None,
           start_time: Optional[float] = None, dispatched: Optional[Callable] = None):
     """Algorithm 1, from the start or from a restored boundary. `report(record)` gets one record
-    per evaluation (iteration 0 = after pre-training). `boundary(trainer, host_state, elapsed)`
-    runs at every iteration boundary (see the module doc), e.g. to checkpoint. `dispatched`:
-    see `train` (e.g. a progress bar)."""
+    per evaluation (iteration 0 = after pre-training); None: no evaluation per iteration (the
+    `boundary` hook evaluates when it wants, as experiments/train_behavior's snapshot rule).
+    `boundary(trainer, host_state, elapsed)` runs at every iteration boundary (see the module
+    doc), e.g. to checkpoint; it may stop the run by raising. `dispatched`: see `train` (e.g. a
+    progress bar)."""
     start = time.time() if start_time is None else start_time
     if self.pending is None:
       self.pending = (self.train(self.config.schedule.t_initial, dispatched), {})
@@ -166,8 +177,9 @@ class Trainer:
         s = self.config.schedule
         self.pending = (self.train(s.t_offline if self.env_steps > s.random_steps else 0, dispatched),
                         info)
-      returns = self.evaluate(actor_host, done["iteration"])  # overlaps with the training
-      report(self._record(done, returns, time.time() - start))
+      if report is not None:
+        returns = self.evaluate(actor_host, done["iteration"])  # overlaps with the training
+        report(self._record(done, returns, time.time() - start))
       if done["iteration"] == self.num_iterations:
         return self.state
 

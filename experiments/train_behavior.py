@@ -14,15 +14,21 @@ Artifacts (adaptive_q/data/policies/ by default, see adaptive_q.data.behavior):
 Run log (experiments/results/behavior/<env>_s<seed>/): config.json, metrics.jsonl (one record
 per evaluation), summary.json.
 
-Resumable: every --checkpoint_every env steps and when it stops (budget, --max_wall_minutes, or
-the medium snapshot without --expert) the run writes runs/behavior/<env>_s<seed>/checkpoint.pkl
-(git-ignored; trainer state, exact collector MuJoCo state and RNGs, the whole buffer);
-re-running the same command with --resume continues it, e.g. with more --max_wall_minutes, or
-with --expert to go on from the medium snapshot to expert level.
+The run is `Trainer.run` with the snapshot rule (`SnapshotRule`) as its boundary hook and no
+per-iteration evaluation of its own. Resumable: every --checkpoint_every env steps and when it
+stops (budget, --max_wall_minutes, or the medium snapshot without --expert) the rule writes the
+Trainer's checkpoint (adaptive_q/checkpoint.py: learner state, key, online rows, exact collector
+MuJoCo state and RNGs) to runs/behavior/<env>_s<seed>/iter_* (git-ignored), with the recorded
+buffer (the backend's collector state) and the rule's own state (snapshots taken, best so far,
+records written); re-running the same command with --resume continues it, e.g. with more
+--max_wall_minutes, or with --expert to go on from the medium snapshot to expert level. A fresh
+start on a folder with checkpoints needs --overwrite.
 
 Schedule per iteration: collect 1K env steps with the current stochastic policy (the first with
 the untrained one, as rlkit's SAC: no uniform warm-up), then 1K updates; every --eval_every
-steps, 10 deterministic episodes. The target test uses that evaluation's mean return.
+steps, --eval_episodes deterministic episodes of the actor that collected the last 1K steps.
+The target test uses that evaluation's mean return, or with --medium_rule=stochastic (the
+default) the stochastic policy's.
 """
 from __future__ import annotations
 
@@ -33,6 +39,7 @@ import shlex
 import sys
 import time
 
+import numpy as np
 from absl import app, flags
 
 _ENV = flags.DEFINE_enum("env", None, ["hopper", "walker2d", "halfcheetah"], "Environment.")
@@ -62,13 +69,15 @@ _MAX_MINUTES = flags.DEFINE_float("max_wall_minutes", None, "Stop (as at the ste
                                   "this many minutes of this session; the best actor so far is "
                                   "in the workdir and the checkpoint allows --resume.")
 _CHECKPOINT_DIR = flags.DEFINE_string(
-    "checkpoint_dir", None, "Where the resumable checkpoint goes (default runs/behavior/"
-    "<env>_s<seed>, git-ignored: it holds the whole replay buffer uncompressed).")
+    "checkpoint_dir", None, "Where the resumable checkpoints go (default runs/behavior/"
+    "<env>_s<seed>, git-ignored: the last two, each holding the whole replay buffer "
+    "uncompressed twice, as the Trainer's online rows and as the recorded D4RL buffer).")
 _CHECKPOINT_EVERY = flags.DEFINE_integer("checkpoint_every", 20_000, "Env steps between "
                                          "checkpoints (one is also written when the run stops).")
 _RESUME = flags.DEFINE_bool("resume", False, "Continue the run from its checkpoint (same flags; "
                             "--max_steps / --max_wall_minutes may be raised).")
-_OVERWRITE = flags.DEFINE_bool("overwrite", False, "Replace existing artifacts of this env.")
+_OVERWRITE = flags.DEFINE_bool("overwrite", False, "Replace existing artifacts of this env (and "
+                               "start over, deleting the checkpoints, unless --resume).")
 
 T_ONLINE = 1_000
 
@@ -89,12 +98,12 @@ def behaviour_config(env: str, seed: int, max_steps: int, hidden_dims=(256, 256)
 
 class RecordingBackend:
   """An EnvBackend wrapper that keeps every collected transition in D4RL form, with the MuJoCo
-  state before each step (infos/qpos, infos/qvel) and the action's log prob."""
+  state before each step (infos/qpos, infos/qvel) and the action's log prob. Its collector state
+  for checkpoints is the inner backend's plus that recording (`recording/<key>` arrays)."""
 
   def __init__(self, inner):
     import gymnasium
-    import numpy as np
-    self.inner, self.spec, self._np = inner, inner.spec, np
+    self.inner, self.spec, self.kind = inner, inner.spec, inner.kind
     self.chunks: list[dict] = []
 
     class StateRecorder(gymnasium.Wrapper):
@@ -117,7 +126,6 @@ class RecordingBackend:
 
   def collect(self, policy, params, collectors, num_steps):
     from adaptive_q.data.behavior import LogProbPolicy
-    np = self._np
     recorder = LogProbPolicy(policy)
     transitions, collectors, info = self.inner.collect(recorder, params, collectors, num_steps)
     env = collectors.envs[0]  # seed 0 (the behaviour run has one seed)
@@ -136,72 +144,242 @@ class RecordingBackend:
 
   def buffer(self) -> dict:
     """Every transition collected so far, in order (D4RL keys)."""
-    return {k: self._np.concatenate([c[k] for c in self.chunks]) for k in self.chunks[0]}
+    return {k: np.concatenate([c[k] for c in self.chunks]) for k in self.chunks[0]}
 
+  def save_collectors(self, collectors):
+    arrays, meta = self.inner.save_collectors(collectors)
+    recording = {f"recording/{k}": v for k, v in self.buffer().items()} if self.chunks else {}
+    return {**arrays, **recording}, meta
 
-def save_checkpoint(directory: str, trainer, backend, loop_state: dict) -> None:
-  """Atomically writes trainer state, collector envs (adaptive_q.checkpoint's exact MuJoCo
-  state), the recorded buffer and loop counters, as one pickle."""
-  import pickle
-  import jax
-  import numpy as np
-  from adaptive_q import checkpoint
-  os.makedirs(directory, exist_ok=True)
-  tmp = os.path.join(directory, f"checkpoint.tmp.{os.getpid()}")
-  with open(tmp, "wb") as f:
-    pickle.dump({"state": jax.device_get(trainer.state), "key": np.asarray(trainer.key),
-                 "updates": trainer.updates, "env_steps": trainer.env_steps,
-                 "collectors": checkpoint.collector_arrays(backend.inner, trainer.collectors),
-                 "buffer": backend.buffer(), "loop": loop_state}, f, protocol=4)
-    f.flush()
-    os.fsync(f.fileno())
-  os.replace(tmp, os.path.join(directory, "checkpoint.pkl"))
-
-
-def load_checkpoint(directory: str, trainer, backend) -> dict:
-  """Restores what save_checkpoint wrote into a freshly built trainer; returns the loop state."""
-  import pickle
-  import jax
-  import jax.numpy as jnp
-  from adaptive_q import checkpoint
-  with open(os.path.join(directory, "checkpoint.pkl"), "rb") as f:
-    ck = pickle.load(f)
-  trainer.state = jax.tree.map(jnp.asarray, ck["state"])
-  trainer.key = jnp.asarray(ck["key"])
-  trainer.updates, trainer.env_steps = ck["updates"], ck["env_steps"]
-  arrays, meta = ck["collectors"]
-  trainer.collectors = checkpoint.restore_collectors(backend.inner, trainer.collectors, arrays,
-                                                       meta, directory)
-  buf = ck["buffer"]
-  backend.chunks = [buf]
-  rows = {"observations": buf["observations"], "actions": buf["actions"], "rewards": buf["rewards"],
-          "next_observations": buf["next_observations"],
-          "dones": buf["terminals"].astype("float32")}
-  rows = {k: v[None] for k, v in rows.items()}  # [S = 1, T, ...]
-  layout = getattr(trainer, "layout", None)  # adaptive_q.sharding, where the Trainer has one
-  trainer.device_replay = (layout.add_rows(trainer.device_replay, rows) if layout is not None
-                           else trainer.device_replay.add(rows))
-  return ck["loop"]
+  def restore_collectors(self, collectors, arrays, meta, source: str):
+    """The inner backend's collectors, and the recording, as `save_collectors` saved them."""
+    recording = {k[len("recording/"):]: v for k, v in arrays.items() if k.startswith("recording/")}
+    self.chunks = [recording] if recording else []
+    return self.inner.restore_collectors(collectors, arrays, meta, source)
 
 
 def _versions() -> dict:
   import gymnasium
   import jax
   import mujoco
-  import numpy
   return {"jax": jax.__version__, "gymnasium": gymnasium.__version__, "mujoco": mujoco.__version__,
-          "numpy": numpy.__version__, "python": platform.python_version(),
+          "numpy": np.__version__, "python": platform.python_version(),
           "devices": [str(d) for d in jax.devices()], "host": platform.node()}
+
+
+class StopRun(Exception):
+  """The snapshot rule ended the run at an iteration boundary, after its checkpoint."""
+
+
+class SnapshotRule:
+  """A behaviour run's rule at each iteration boundary of `Trainer.run` (its `boundary` hook).
+
+  At the boundary after iteration k's training, when an evaluation is due (every --eval_every env
+  steps; every --expert_eval_every once the medium snapshot is taken; at the budget's end), it
+  evaluates the actor that collected iteration k's steps (trained through iteration k - 1, so the
+  medium-replay buffer dumped with it holds the steps it has seen plus its own 1000), records
+  that with iteration k's training metrics and episodes, and applies the snapshot rule: the
+  medium snapshot and its replay buffer once the --medium_rule evaluation reaches the target;
+  with --expert, the best evaluation after it, until the expert target. It checkpoints (the
+  Trainer's checkpoint, plus this rule's state) every --checkpoint_every env steps, at the end,
+  and when it stops the run (StopRun): at the medium snapshot without --expert, at the expert
+  target, or past --max_wall_minutes.
+  """
+
+  def __init__(self, trainer, backend, records, checkpoints, targets: dict, command: str):
+    self.trainer, self.backend, self.records = trainer, backend, records
+    self.checkpoints, self.targets, self.command = checkpoints, targets, command
+    self.env_name, self.seed = backend.spec.name, trainer.config.seed
+    self.saved, self.best, self.best_any, self.written = {}, None, None, []
+    self.resumed_at = None  # the iteration of the checkpoint resumed from: its boundary ran
+    self.previous = None    # the actor of the previous boundary: it collected the last iteration
+    self.start = self.session_start = self.last_eval_time = time.time()
+    self.last_eval_steps = self.last_checkpoint = 0
+
+  def restore(self, ckpt) -> None:
+    """The trainer and this rule as `_checkpoint` saved them in `ckpt`."""
+    from adaptive_q import checkpoint
+    self.trainer.restore(ckpt)
+    state = ckpt.meta["snapshot_rule"]
+    self.saved, self.best_any = state["saved"], state["best_any"]
+    self.written = ckpt.meta["records"]
+    if state["best_record"] is not None:
+      template = self.trainer.learner.policy_params(self.trainer.state)
+      params = checkpoint.tree_from_arrays("best", template, ckpt.arrays, ckpt.path)
+      self.best = (params, state["best_record"])
+    self.resumed_at = ckpt.iteration
+    self.start = time.time() - ckpt.meta["wall_time"]  # wall_time counts the earlier sessions
+    self.last_eval_steps = self.last_checkpoint = self.trainer.env_steps
+
+  def __call__(self, trainer, host_state, elapsed) -> None:
+    i, final, stop = trainer.iteration, trainer.iteration == trainer.num_iterations, False
+    if i not in (0, self.resumed_at) and self._evaluation_due():
+      stop = self._evaluate(self.previous)
+    self.previous = trainer.learner.policy_params(host_state)
+    due = trainer.env_steps - self.last_checkpoint >= _CHECKPOINT_EVERY.value
+    if i != self.resumed_at and (stop or final or due):
+      self._checkpoint(host_state)
+    if stop:
+      raise StopRun()
+
+  def _evaluation_due(self) -> bool:
+    every = _EXPERT_EVAL_EVERY.value if "medium" in self.saved else _EVAL_EVERY.value
+    steps = self.trainer.env_steps
+    return steps % every == 0 or steps >= self.trainer.config.schedule.online_steps
+
+  def _eval_stats(self, params, iteration, deterministic=True):
+    if deterministic:
+      r = self.trainer.evaluate(params, iteration)[0]
+    else:  # the stochastic policy the datasets are sampled from
+      r = self.backend.inner.evaluate(_Stochastic(self.trainer.learner.actor), params,
+                                      self.trainer.config.schedule.eval_episodes,
+                                      self.seed * 100_003 + iteration + 7_919)[0]
+    return float(np.mean(r)), float(np.std(r)), [float(x) for x in r]
+
+  def _evaluate(self, actor_host) -> bool:
+    """Records the evaluation of `actor_host` and applies the snapshot rule; True: stop."""
+    from adaptive_q import data
+    from adaptive_q.data import behavior
+    trainer, env_name, i = self.trainer, self.env_name, self.trainer.iteration
+    mean, std, returns = self._eval_stats(actor_host, i)
+    stochastic = None  # the data-collecting policy's evaluation, where the medium rule needs it
+    if "medium" not in self.saved and _MEDIUM_RULE.value == "stochastic":
+      stochastic = self._eval_stats(actor_host, i, deterministic=False)
+    medium_test = mean if stochastic is None else stochastic[0]  # what the rule compares
+    training = trainer.training_record
+    now = time.time()
+    record = {"iteration": i, "env_steps": trainer.env_steps,
+              "updates": trainer.updates - trainer.config.schedule.t_offline,
+              "wall_time": round(now - self.start, 2),
+              "sec_per_10k_steps": round((now - self.last_eval_time)
+                                         / (trainer.env_steps - self.last_eval_steps) * 1e4, 1),
+              "eval_return_mean": mean, "eval_return_std": std, "eval_returns": returns,
+              **({} if stochastic is None else {"stochastic_eval_return_mean": stochastic[0]}),
+              "normalized_score": float(data.normalized_score(env_name, mean)),
+              "train_episode_returns": training["train_episode_returns"][0],
+              **{k: float(np.mean(v)) for k, v in training.items()
+                 if k in ("critic_loss", "actor_loss", "alpha", "q_mean", "entropy")}}
+    self.last_eval_time, self.last_eval_steps = now, trainer.env_steps
+    self.records.append(record)
+    self.written.append(record)
+    print(f"{env_name} steps {trainer.env_steps:>7d}  eval {mean:7.1f} +- {std:6.1f}  "
+          f"alpha {record['alpha']:.3f}  q {record['q_mean']:.1f}  "
+          f"{record['sec_per_10k_steps']:.0f} s/10K  ({record['wall_time']:.0f} s)", flush=True)
+    if self.best_any is None or mean > self.best_any:
+      self.best_any = mean
+      behavior.save_policy(env_name, "best", _one_seed(actor_host),
+                           {"env_steps": trainer.env_steps, "eval_return_mean": mean,
+                            "eval_return_std": std, "command": self.command},
+                           self.records.workdir)
+    out_of_time = (_MAX_MINUTES.value is not None
+                   and now - self.session_start > 60 * _MAX_MINUTES.value)
+    if "medium" not in self.saved and medium_test >= self.targets["medium"]:
+      self.saved["medium"] = self._snapshot("medium", actor_host, record, stochastic)
+      self._save_replay(record)
+      if not _EXPERT.value:
+        return True
+    if _EXPERT.value and "medium" in self.saved:
+      if self.best is None or mean > self.best[1]["eval_return_mean"]:
+        self.best = (actor_host, record)
+      if mean >= self.targets["expert"]:
+        return True
+    if out_of_time:
+      print(f"stopping: --max_wall_minutes={_MAX_MINUTES.value} reached", flush=True)
+    return out_of_time
+
+  def _snapshot(self, level, params, record, stochastic=None):
+    """Saves `level`'s policy; `stochastic`: its stochastic evaluation if already run."""
+    from adaptive_q import data
+    from adaptive_q.data import behavior
+    from adaptive_q.envs.tasks import ENVS
+    from adaptive_q.networks import LOG_STD_MAX
+    from adaptive_q.runner import git_commit
+    env_name, spec, actor = self.env_name, self.backend.spec, self.trainer.learner.actor
+    config = self.trainer.config
+    mean_s, std_s, _ = stochastic or self._eval_stats(params, record["iteration"], False)
+    meta = {"env_id": ENVS[env_name].gym_id, "seed": self.seed, "env_steps": record["env_steps"],
+            "updates": record["updates"], "wall_time_s": record["wall_time"],
+            "eval_return_mean": record["eval_return_mean"], "eval_return_std": record["eval_return_std"],
+            "eval_returns": record["eval_returns"], "eval_episodes": config.schedule.eval_episodes,
+            "eval_policy": "deterministic tanh(mean)",
+            "stochastic_eval_return_mean": mean_s, "stochastic_eval_return_std": std_s,
+            "normalized_eval_return": float(data.normalized_score(env_name, record["eval_return_mean"])),
+            "target_return": self.targets[level], "hidden_dims": list(config.agent.hidden_dims),
+            **({"medium_rule": _MEDIUM_RULE.value} if level == "medium" else {}),
+            "obs_dim": spec.obs_dim, "act_dim": spec.act_dim,
+            "log_std_bounds": [actor.log_std_min, LOG_STD_MAX],
+            "algorithm": "SAC (adaptive_q Learner: num_critics=2, num_target_critics=2, W=0, UTD 1)",
+            "config": self.records.read_config()["config"], "command": self.command,
+            "commit": git_commit(), "versions": _versions()}
+    npz, js = behavior.save_policy(env_name, level, _one_seed(params), meta, _policy_dir())
+    print(f"saved {level}: {npz} ({os.path.getsize(npz) / 1e3:.0f} KB), {js}; "
+          f"stochastic eval {mean_s:.1f} +- {std_s:.1f}", flush=True)
+    return meta
+
+  def _save_replay(self, record) -> None:
+    """The medium-replay buffer: every transition collected up to the medium snapshot."""
+    from adaptive_q.data import behavior
+    from adaptive_q.envs.tasks import ENVS
+    buf = self.backend.buffer()
+    path = behavior.write_replay_buffer(
+        behavior.replay_path(self.env_name, _policy_dir()), self.env_name, buf,
+        {"env_id": ENVS[self.env_name].gym_id, "seed": self.seed,
+         "env_steps": self.trainer.env_steps, "policy_env_steps": record["env_steps"],
+         "command": self.command,
+         "note": "the SAC replay buffer at the medium snapshot (D4RL convert_buffer.py)"})
+    print(f"saved medium_replay: {path} ({len(buf['rewards'])} rows, "
+          f"{os.path.getsize(path) / 1e6:.1f} MB)", flush=True)
+
+  def _checkpoint(self, host_state) -> None:
+    """The Trainer's checkpoint of this boundary, with this rule's state (the expert candidate's
+    parameters as `best*` arrays)."""
+    from adaptive_q import checkpoint
+    arrays, meta = self.trainer.snapshot(host_state)
+    if self.best is not None:
+      arrays.update(checkpoint.tree_to_arrays("best", self.best[0]))
+    state = {"saved": self.saved, "best_any": self.best_any,
+             "best_record": None if self.best is None else self.best[1]}
+    self.checkpoints.save(self.trainer.iteration, arrays,
+                          {**meta, "records": self.written, "wall_time": time.time() - self.start,
+                           "snapshot_rule": state})
+    self.last_checkpoint = self.trainer.env_steps
+
+  def finish(self, levels: list) -> None:
+    """The expert snapshot (with --expert), summary.json; exit status 2 without a medium one."""
+    if _EXPERT.value and self.best is not None:
+      self.saved["expert"] = self._snapshot("expert", *self.best)
+    summary = {"env": self.env_name, "seed": self.seed, "env_steps": self.trainer.env_steps,
+               "wall_time_s": round(time.time() - self.start, 1), "targets": self.targets,
+               "reached": {lv: lv in self.saved for lv in levels},
+               "snapshots": {lv: {k: m[k] for k in ("env_steps", "eval_return_mean",
+                                                    "eval_return_std",
+                                                    "stochastic_eval_return_mean")}
+                             for lv, m in self.saved.items()}}
+    self.records.write_summary(summary)
+    print(json.dumps(summary, indent=2), flush=True)
+    if "medium" not in self.saved:
+      print(f"medium target {self.targets['medium']:.0f} not reached in {self.trainer.env_steps} "
+            "steps", flush=True)
+      sys.exit(2)
+
+
+def _one_seed(params):
+  """Seed 0's parameters of a seed-stacked (S = 1) pytree, as NumPy."""
+  import jax
+  return jax.tree.map(lambda x: np.asarray(x[0]), params)
+
+
+def _policy_dir() -> str:
+  from adaptive_q.data import behavior
+  return _POLICY_DIR.value or str(behavior.POLICY_DIR)
 
 
 def main(argv):
   del argv
-  import jax
-  import numpy as np
   from adaptive_q import data, envs
+  from adaptive_q.checkpoint import Checkpointer
+  from adaptive_q.config import to_dict
   from adaptive_q.data import behavior
-  from adaptive_q.networks import LOG_STD_MAX
-  from adaptive_q.envs.tasks import ENVS
   from adaptive_q.loop import Trainer
   from adaptive_q.records import RunRecords
   from adaptive_q.runner import git_commit
@@ -211,27 +389,24 @@ def main(argv):
       or _MAX_STEPS.value % T_ONLINE):
     raise app.UsageError(f"--eval_every, --expert_eval_every and --max_steps must be multiples "
                          f"of {T_ONLINE}.")
-  policy_dir = _POLICY_DIR.value or str(behavior.POLICY_DIR)
   workdir = _WORKDIR.value or os.path.join("experiments", "results", "behavior", f"{env_name}_s{seed}")
   levels = ["medium"] + (["expert"] if _EXPERT.value else [])
-  existing = [p for lv in levels for p in behavior.policy_paths(env_name, lv, policy_dir)
-              if p.exists()] + [p for p in [behavior.replay_path(env_name, policy_dir)] if p.exists()]
+  existing = [p for lv in levels for p in behavior.policy_paths(env_name, lv, _policy_dir())
+              if p.exists()] + [p for p in [behavior.replay_path(env_name, _policy_dir())]
+                                if p.exists()]
   if existing and not (_OVERWRITE.value or _RESUME.value):
     raise app.UsageError(f"{', '.join(map(str, existing))} exist; pass --overwrite to replace.")
+  checkpoint_dir = _CHECKPOINT_DIR.value or os.path.join("runs", "behavior", f"{env_name}_s{seed}")
+  checkpoints = _checkpoints(Checkpointer(checkpoint_dir))
 
   hidden = tuple(int(h) for h in _HIDDEN.value)
   config = behaviour_config(env_name, seed, _MAX_STEPS.value, hidden, _EVAL_EPISODES.value)
   ref = data.reference_scores(env_name)[1]
   targets = {"medium": _MEDIUM_FRACTION.value * ref, "expert": _EXPERT_FRACTION.value * ref}
   command = "python -m experiments.train_behavior " + " ".join(shlex.quote(a) for a in sys.argv[1:])
-  checkpoint_dir = _CHECKPOINT_DIR.value or os.path.join("runs", "behavior", f"{env_name}_s{seed}")
-  resuming = _RESUME.value and os.path.exists(os.path.join(checkpoint_dir, "checkpoint.pkl"))
-  if _RESUME.value and not resuming:
-    raise app.UsageError(f"--resume: no checkpoint in {checkpoint_dir}.")
   records = RunRecords(workdir)
-  records.write_config({"config": __import__("adaptive_q.config", fromlist=["to_dict"]).to_dict(config),
-                        "targets": targets, "command": command, "commit": git_commit(),
-                        **_versions()})
+  records.write_config({"config": to_dict(config), "targets": targets, "command": command,
+                        "commit": git_commit(), **_versions()})
 
   backend = RecordingBackend(envs.make(env_name, backend="gymnasium"))
   spec = backend.spec
@@ -241,137 +416,36 @@ def main(argv):
            "next_observations": np.zeros((0, spec.obs_dim), np.float32),
            "terminals": np.zeros((0,), np.float32)}
   trainer = Trainer(config, backend, empty, lambda r: data.normalized_score(env_name, r))
-  actor = trainer.learner.actor
-
-  def eval_stats(params, iteration, deterministic=True):
-    if deterministic:
-      r = trainer.evaluate(params, iteration)[0]
-    else:  # the stochastic policy the datasets are sampled from
-      r = backend.inner.evaluate(_Stochastic(actor), params, config.schedule.eval_episodes,
-                                 seed * 100_003 + iteration + 7_919)[0]
-    return float(np.mean(r)), float(np.std(r)), [float(x) for x in r]
-
-  def snapshot(level, params, record, stochastic=None):
-    """Saves `level`'s policy; `stochastic`: its stochastic evaluation if already run."""
-    params_one = jax.tree.map(lambda x: np.asarray(x[0]), params)
-    mean_s, std_s, _ = stochastic or eval_stats(params, record["iteration"], deterministic=False)
-    meta = {"env_id": ENVS[env_name].gym_id, "seed": seed, "env_steps": record["env_steps"],
-            "updates": record["updates"], "wall_time_s": record["wall_time"],
-            "eval_return_mean": record["eval_return_mean"], "eval_return_std": record["eval_return_std"],
-            "eval_returns": record["eval_returns"], "eval_episodes": config.schedule.eval_episodes,
-            "eval_policy": "deterministic tanh(mean)",
-            "stochastic_eval_return_mean": mean_s, "stochastic_eval_return_std": std_s,
-            "normalized_eval_return": float(data.normalized_score(env_name, record["eval_return_mean"])),
-            "target_return": targets[level], "hidden_dims": list(hidden),
-            **({"medium_rule": _MEDIUM_RULE.value} if level == "medium" else {}),
-            "obs_dim": spec.obs_dim, "act_dim": spec.act_dim,
-            "log_std_bounds": [actor.log_std_min, LOG_STD_MAX],
-            "algorithm": "SAC (adaptive_q Learner: num_critics=2, num_target_critics=2, W=0, UTD 1)",
-            "config": records_config["config"], "command": command, "commit": git_commit(),
-            "versions": _versions()}
-    npz, js = behavior.save_policy(env_name, level, params_one, meta, policy_dir)
-    print(f"saved {level}: {npz} ({os.path.getsize(npz) / 1e3:.0f} KB), {js}; "
-          f"stochastic eval {mean_s:.1f} +- {std_s:.1f}", flush=True)
-    return meta
-
-  records_config = json.load(open(os.path.join(workdir, "config.json")))
-  saved, best, best_any, iteration, elapsed = {}, None, None, 0, 0.0
-  if resuming:
-    loop = load_checkpoint(checkpoint_dir, trainer, backend)
-    saved, best_any, iteration, elapsed = loop["saved"], loop["best_any"], loop["iteration"], loop["elapsed"]
-    best = loop["best"]
-    records.start_metrics(records.read_metrics()[:loop["num_records"]])
+  rule = SnapshotRule(trainer, backend, records, checkpoints, targets, command)
+  if _RESUME.value:
+    rule.restore(checkpoints.load_latest(warn=lambda msg: print(msg, file=sys.stderr, flush=True)))
+    records.start_metrics(rule.written)
     print(f"resumed from {checkpoint_dir} at {trainer.env_steps} env steps", flush=True)
   else:
     records.start_metrics()
-  start = time.time() - elapsed  # wall_time counts the earlier part of a resumed run
-  session_start = last_eval_time = time.time()
-  last_eval_steps = trainer.env_steps
-  last_checkpoint = trainer.env_steps
+  try:
+    trainer.run(None, rule)  # no evaluation per iteration: the rule evaluates when it is due
+  except StopRun:
+    pass
+  rule.finish(levels)
 
-  def checkpoint():
-    save_checkpoint(checkpoint_dir, trainer, backend, {
-        "saved": saved, "best": best, "best_any": best_any, "iteration": iteration,
-        "elapsed": time.time() - start, "num_records": len(records.read_metrics())})
 
-  while trainer.env_steps < config.schedule.online_steps:
-    actor_host = jax.device_get(trainer.state.actor)  # waits for the previous chunk
-    info = trainer.collect(actor_host)
-    chunks = trainer.train(config.schedule.t_offline)
-    iteration += 1
-    every = _EXPERT_EVAL_EVERY.value if "medium" in saved else _EVAL_EVERY.value
-    if trainer.env_steps % every and trainer.env_steps < config.schedule.online_steps:
-      continue
-    # Evaluate the actor that just collected (it has seen env_steps - 1000 steps); the buffer
-    # dumped with it holds those steps plus its own 1000.
-    mean, std, returns = eval_stats(actor_host, iteration)
-    stochastic = None  # the data-collecting policy's evaluation, where the medium rule needs it
-    if "medium" not in saved and _MEDIUM_RULE.value == "stochastic":
-      stochastic = eval_stats(actor_host, iteration, deterministic=False)
-    medium_test = mean if stochastic is None else stochastic[0]  # what the rule compares
-    metrics = jax.device_get(chunks[-1])
-    if not bool(np.all(metrics["finite"])):
-      raise RuntimeError(f"non-finite losses at {trainer.env_steps} env steps")
-    now = time.time()
-    record = {"iteration": iteration, "env_steps": trainer.env_steps,
-              "updates": trainer.updates - config.schedule.t_offline,
-              "wall_time": round(now - start, 2),
-              "sec_per_10k_steps": round((now - last_eval_time) / (trainer.env_steps - last_eval_steps) * 1e4, 1),
-              "eval_return_mean": mean, "eval_return_std": std, "eval_returns": returns,
-              **({} if stochastic is None else {"stochastic_eval_return_mean": stochastic[0]}),
-              "normalized_score": float(data.normalized_score(env_name, mean)),
-              "train_episode_returns": info["episode_returns"][0],
-              **{k: float(np.asarray(v).mean()) for k, v in metrics.items()
-                 if k in ("critic_loss", "actor_loss", "alpha", "q_mean", "entropy")}}
-    last_eval_time, last_eval_steps = now, trainer.env_steps
-    records.append(record)
-    print(f"{env_name} steps {trainer.env_steps:>7d}  eval {mean:7.1f} +- {std:6.1f}  "
-          f"alpha {record['alpha']:.3f}  q {record['q_mean']:.1f}  "
-          f"{record['sec_per_10k_steps']:.0f} s/10K  ({record['wall_time']:.0f} s)", flush=True)
-    if best_any is None or mean > best_any:
-      best_any = mean
-      behavior.save_policy(env_name, "best", jax.tree.map(lambda x: np.asarray(x[0]), actor_host),
-                           {"env_steps": trainer.env_steps, "eval_return_mean": mean,
-                            "eval_return_std": std, "command": command}, workdir)
-    out_of_time = _MAX_MINUTES.value is not None and now - session_start > 60 * _MAX_MINUTES.value
-    if "medium" not in saved and medium_test >= targets["medium"]:
-      saved["medium"] = snapshot("medium", actor_host, record, stochastic)
-      buf = backend.buffer()
-      path = behavior.write_replay_buffer(
-          behavior.replay_path(env_name, policy_dir), env_name, buf,
-          {"env_id": ENVS[env_name].gym_id, "seed": seed, "env_steps": trainer.env_steps,
-           "policy_env_steps": record["env_steps"], "command": command,
-           "note": "the SAC replay buffer at the medium snapshot (D4RL convert_buffer.py)"})
-      print(f"saved medium_replay: {path} ({len(buf['rewards'])} rows, "
-            f"{os.path.getsize(path) / 1e6:.1f} MB)", flush=True)
-      if not _EXPERT.value:
-        break
-    if _EXPERT.value and "medium" in saved:
-      if best is None or mean > best[1]["eval_return_mean"]:
-        best = (actor_host, record)
-      if mean >= targets["expert"]:
-        break
-    if out_of_time:
-      print(f"stopping: --max_wall_minutes={_MAX_MINUTES.value} reached", flush=True)
-      break
-    if trainer.env_steps - last_checkpoint >= _CHECKPOINT_EVERY.value:
-      checkpoint()
-      last_checkpoint = trainer.env_steps
-  checkpoint()  # the run can go on with --resume (e.g. a larger --max_steps or on to --expert)
-  if _EXPERT.value and best is not None:
-    saved["expert"] = snapshot("expert", best[0], best[1])
-  summary = {"env": env_name, "seed": seed, "env_steps": trainer.env_steps,
-             "wall_time_s": round(time.time() - start, 1), "targets": targets,
-             "reached": {lv: lv in saved for lv in levels},
-             "snapshots": {lv: {k: m[k] for k in ("env_steps", "eval_return_mean", "eval_return_std",
-                                                  "stochastic_eval_return_mean")}
-                           for lv, m in saved.items()}}
-  records.write_summary(summary)
-  print(json.dumps(summary, indent=2), flush=True)
-  if "medium" not in saved:
-    print(f"medium target {targets['medium']:.0f} not reached in {trainer.env_steps} steps",
-          flush=True)
-    sys.exit(2)
+def _checkpoints(checkpoints):
+  """`checkpoints`, checked against --resume / --overwrite (and cleared to start over)."""
+  directory, found = checkpoints.directory, checkpoints.iterations()
+  if _RESUME.value and not found:
+    if os.path.exists(os.path.join(directory, "checkpoint.pkl")):
+      raise app.UsageError(f"--resume: {directory}/checkpoint.pkl is the pickle checkpoint of "
+                           "train_behavior before issue 17, which this version does not read; "
+                           "resume it with the commit that wrote it (its run's config.json names "
+                           "it), or start over without --resume.")
+    raise app.UsageError(f"--resume: no checkpoint in {directory}.")
+  if found and not _RESUME.value:
+    if not _OVERWRITE.value:
+      raise app.UsageError(f"{directory} holds checkpoints of a behaviour run; pass --resume to "
+                           "continue it or --overwrite to start over.")
+    checkpoints.clear()
+  return checkpoints
 
 
 class _Stochastic:

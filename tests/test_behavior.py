@@ -222,6 +222,41 @@ def test_medium_rule_tests_the_return_it_names(tmp_path):
   assert max(det, sto) >= meta["target_return"] > min(det, sto)
 
 
+def _behavior_cli(d, *args):
+  import os
+  import subprocess
+  import sys
+  return subprocess.run(
+      [sys.executable, "-m", "experiments.train_behavior", "--env=hopper", "--eval_every=1000",
+       "--eval_episodes=2", "--hidden_dims=32,32", "--medium_fraction=0.9",
+       f"--policy_dir={d}/pol", f"--workdir={d}/wd", f"--checkpoint_dir={d}/ck", *args],
+      cwd=os.path.dirname(os.path.dirname(__file__)), capture_output=True, text=True, timeout=300)
+
+
+def test_behaviour_run_resumes_from_the_trainers_checkpoint(tmp_path):
+  """A behaviour run stopped at its budget and resumed with a larger one (--resume --max_steps)
+  records what one run records: Trainer.run's checkpoint holds the trainer, the recorded buffer
+  and the snapshot rule's state. A fresh start over checkpoints, and the pickle checkpoint of
+  before issue 17, are refused naming the fix."""
+  records = lambda d: [{k: v for k, v in r.items() if k not in ("wall_time", "sec_per_10k_steps")}
+                       for r in map(json.loads, open(d / "wd" / "metrics.jsonl"))]
+  assert _behavior_cli(tmp_path / "one", "--max_steps=2000").returncode == 2  # target not reached
+  split = tmp_path / "split"
+  assert _behavior_cli(split, "--max_steps=1000").returncode == 2
+  assert [p.name for p in (split / "ck").iterdir()] == ["iter_000001"]
+  out = _behavior_cli(split, "--max_steps=1000")
+  assert out.returncode != 0 and "holds checkpoints of a behaviour run; pass --resume" in out.stderr
+  out = _behavior_cli(split, "--max_steps=2000", "--resume")
+  assert out.returncode == 2 and "resumed from" in out.stdout, out.stderr
+  assert records(split) == records(tmp_path / "one") and len(records(split)) == 2
+  old = tmp_path / "old"
+  (old / "ck").mkdir(parents=True)
+  (old / "ck" / "checkpoint.pkl").write_bytes(b"")
+  out = _behavior_cli(old, "--max_steps=1000", "--resume")
+  assert out.returncode != 0 and "checkpoint.pkl is the pickle checkpoint of train_behavior " \
+      "before issue 17, which this version does not read; resume it with the commit" in out.stderr
+
+
 def test_rebuilding_from_the_shipped_policy_gives_the_same_file(monkeypatch, tmp_path):
   """A dataset rebuilt from a shipped policy on a fresh machine is the same file, byte for byte
   (what lets us ship policies instead of 1M-row datasets)."""
