@@ -39,15 +39,15 @@ def make_train_chunk(learner: Learner, replay_config: ReplayConfig, num_updates:
                      layout: Optional[SeedLayout] = None):
   """jit(state, replay, key) -> (state, per-seed means of the metrics over `num_updates`).
 
-  The whole chunk is one compiled `lax.scan`: `learner.sampler` draws the batches on the device
-  (OORB's rule, or e.g. Off2On's prioritised one), then `learner.step` updates, per step.
+  The whole chunk is one compiled `lax.scan`: `learner.sampler` draws the batches of
+  `replay_config.batch_size` rows on the device (OORB's rule, or e.g. Off2On's prioritised one),
+  then `learner.step` updates, per step.
 
   With a sharded `layout` (adaptive_q/sharding.py), `learner` holds ONE device's seeds (S / D)
   and the chunk runs under shard_map: device d updates global seeds [d S/D, (d+1) S/D) with
   their own keys (seed_keys from d S/D), so each seed draws what it draws unsharded (its floats
   agree up to rounding: tests/test_sharding.py).
   """
-  batch_size = learner.config.batch_size
   sample = learner.sampler
 
   sharded = layout is not None and layout.sharded
@@ -57,7 +57,7 @@ def make_train_chunk(learner: Learner, replay_config: ReplayConfig, num_updates:
 
     def body(state, key):
       k_sample, k_update = (seed_keys(k, learner.num_seeds, first) for k in jax.random.split(key))
-      batch, weights, from_online = sample(state, replay, k_sample, replay_config, batch_size)
+      batch, weights, from_online = sample(state, replay, k_sample, replay_config)
       state, metrics = learner.step(state, batch, weights, k_update)
       metrics["online_fraction"] = from_online.astype(jnp.float32)
       return state, metrics
@@ -119,6 +119,15 @@ class Trainer:
   def num_iterations(self) -> int:
     return self.config.schedule.online_steps // self.config.schedule.t_online
 
+  @property
+  def training_record(self) -> dict[str, Any]:
+    """At an iteration boundary: the iteration trained last, its counters, mean training
+    metrics ([S] each) and training episodes (`train_episode_returns`, per seed)."""
+    if not isinstance(self.pending, dict):
+      raise RuntimeError("training_record is read at an iteration boundary (Trainer.run's "
+                         "`boundary` hook), once the iteration's training has settled")
+    return self.pending
+
   def train(self, num_updates: int, dispatched: Optional[Callable] = None):
     """Dispatches `num_updates` updates (asynchronously); returns device metrics.
     `dispatched(metrics, updates)` follows each chunk (updates: the count once it is done)."""
@@ -145,12 +154,14 @@ class Trainer:
     seed = self.layout.host_seed(self.config.seed * 100_003 + iteration)
     return self.env.evaluate(self.learner.actor, actor_host, self.config.schedule.eval_episodes, seed)
 
-  def run(self, report: Callable[[dict], None], boundary: Optional[Callable] = None,
+  def run(self, report: Optional[Callable[[dict], None]], boundary: Optional[Callable] = None,
           start_time: Optional[float] = None, dispatched: Optional[Callable] = None):
     """Algorithm 1, from the start or from a restored boundary. `report(record)` gets one record
-    per evaluation (iteration 0 = after pre-training). `boundary(trainer, host_state, elapsed)`
-    runs at every iteration boundary (see the module doc), e.g. to checkpoint. `dispatched`:
-    see `train` (e.g. a progress bar)."""
+    per evaluation (iteration 0 = after pre-training); None: no evaluation per iteration (the
+    `boundary` hook evaluates when it wants, as experiments/train_behavior's snapshot rule).
+    `boundary(trainer, host_state, elapsed)` runs at every iteration boundary (see the module
+    doc), e.g. to checkpoint; it may stop the run by raising. `dispatched`: see `train` (e.g. a
+    progress bar)."""
     start = time.time() if start_time is None else start_time
     if self.pending is None:
       self.pending = (self.train(self.config.schedule.t_initial, dispatched), {})
@@ -166,8 +177,9 @@ class Trainer:
         s = self.config.schedule
         self.pending = (self.train(s.t_offline if self.env_steps > s.random_steps else 0, dispatched),
                         info)
-      returns = self.evaluate(actor_host, done["iteration"])  # overlaps with the training
-      report(self._record(done, returns, time.time() - start))
+      if report is not None:
+        returns = self.evaluate(actor_host, done["iteration"])  # overlaps with the training
+        report(self._record(done, returns, time.time() - start))
       if done["iteration"] == self.num_iterations:
         return self.state
 
