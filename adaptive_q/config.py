@@ -300,6 +300,34 @@ def validate(config: Config) -> None:
     raise ValueError("invalid config: " + "; ".join(errors))
 
 
+PACK_FREE = ("task", "seed", "num_seeds")  # what runs packed into one program may differ in
+
+
+def _flat(tree: dict, prefix: str = "") -> dict:
+  out = {}
+  for k, v in tree.items():
+    out.update(_flat(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v})
+  return out
+
+
+def check_packable(configs) -> None:
+  """Raises ValueError unless the runs of `configs` can share one compiled program: one env, and
+  every value but task, seed and num_seeds (PACK_FREE) the same (method, agent, replay,
+  schedule: constants of the compiled update)."""
+  envs = sorted({c.env_name for c in configs})
+  if len(envs) > 1:
+    raise ValueError(f"runs packed into one program need one env, got {', '.join(envs)} (tasks "
+                     f"{', '.join(c.task for c in configs)}); run each env on its own")
+  shared = lambda c: _flat({k: v for k, v in to_dict(c).items() if k not in PACK_FREE})
+  first = shared(configs[0])
+  for c in configs[1:]:
+    other = shared(c)
+    differ = [f"{k}: {first[k]!r} vs {other[k]!r}" for k in first if first[k] != other[k]]
+    if differ:
+      raise ValueError(f"{c.task} cannot share a program with {configs[0].task}: they differ in "
+                       f"{'; '.join(differ)}; packed runs differ only in task, seed and num_seeds")
+
+
 def to_dict(config: Config) -> dict:
   return dataclasses.asdict(config)
 

@@ -1,7 +1,9 @@
-"""Algorithm 1 for S seeds at once: pre-train, then {collect T_on, update T_off} until the budget.
+"""Algorithm 1 for S learners at once: pre-train, then {collect T_on, update T_off} until the budget.
 
+The learners are one run's seeds, or the seeds of several runs of one env and method packed into
+one compiled program (each run with its own dataset, keys, envs and records: `Trainer`).
 The data path runs one way:
-  dataset --> DeviceReplay (on the device once, shared by the seeds)
+  datasets --> DeviceReplay (on the device once each, shared by the seeds of a run)
   per iteration: env.collect(actor) -> transitions -> DeviceReplay.add
                  (uniform actions instead while env_steps < random_steps; an iteration trains
                  only once more than random_steps online steps are stored: REDQ's warm-up)
@@ -19,13 +21,13 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from typing import Any, Callable, Optional
+from typing import Any, Callable, Mapping, Optional, Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from adaptive_q.config import Config, ReplayConfig
+from adaptive_q.config import Config, ReplayConfig, check_packable
 from adaptive_q.agents import Learner, make_learner, seed_keys
 from adaptive_q.replay import FIELDS, DeviceReplay, dataset_to_rows, transitions_to_rows
 from adaptive_q.sharding import AXIS, SeedLayout
@@ -35,38 +37,61 @@ class TrainingDiverged(RuntimeError):
   """A loss or parameter became NaN/Inf."""
 
 
+def learner_keys(keys, run_of, index_in_run):
+  """Per-learner keys [S] of runs packed into one program: learner s gets
+  fold_in(keys[run_of[s]], index_in_run[s]), the key `seed_keys` gives seed index_in_run[s] of
+  run run_of[s] when that run is alone. keys [R, 2], one per run."""
+  return jax.vmap(lambda r, i: jax.random.fold_in(keys[r], i))(run_of, index_in_run)
+
+
 def make_train_chunk(learner: Learner, replay_config: ReplayConfig, num_updates: int,
-                     layout: Optional[SeedLayout] = None):
+                     layout: Optional[SeedLayout] = None, runs: Optional[Sequence[int]] = None):
   """jit(state, replay, key) -> (state, per-seed means of the metrics over `num_updates`).
 
   The whole chunk is one compiled `lax.scan`: `learner.sampler` draws the batches of
   `replay_config.batch_size` rows on the device (OORB's rule, or e.g. Off2On's prioritised one),
   then `learner.step` updates, per step.
 
-  With a sharded `layout` (adaptive_q/sharding.py), `learner` holds ONE device's seeds (S / D)
-  and the chunk runs under shard_map: device d updates global seeds [d S/D, (d+1) S/D) with
-  their own keys (seed_keys from d S/D), so each seed draws what it draws unsharded (its floats
-  agree up to rounding: tests/test_sharding.py).
+  `runs`: the learners of each run packed into the program (Trainer), in order on the learner
+  axis; the chunk then takes one key per run [R, 2], and learner k of run r draws from run r's key
+  what seed k of run r draws when the run is alone. None: the learners are one run's seeds and
+  the chunk takes that run's key.
+
+  With a sharded `layout` (adaptive_q/sharding.py), `learner` holds ONE device's learners (S / D)
+  and the chunk runs under shard_map: device d updates learners [d S/D, (d+1) S/D) with their own
+  keys, so each one draws what it draws unsharded (its floats agree up to rounding:
+  tests/test_sharding.py).
   """
   sample = learner.sampler
-
   sharded = layout is not None and layout.sharded
+  sizes = tuple(runs) if runs is not None else (
+      learner.num_seeds * (layout.num_devices if sharded else 1),)
+  run_of = np.repeat(np.arange(len(sizes)), sizes).astype(np.int32)
+  index_in_run = np.concatenate([np.arange(n) for n in sizes]).astype(np.int32)
 
-  def chunk(state, replay: DeviceReplay, key):
+  def chunk(state, replay: DeviceReplay, keys):
     first = jax.lax.axis_index(AXIS) * learner.num_seeds if sharded else 0
+    local = first + jnp.arange(learner.num_seeds)
+    run, index = jnp.asarray(run_of)[local], jnp.asarray(index_in_run)[local]
 
-    def body(state, key):
-      k_sample, k_update = (seed_keys(k, learner.num_seeds, first) for k in jax.random.split(key))
+    def body(state, step_keys):  # [R, 2]: each run's key of this step
+      k_sample, k_update = (learner_keys(k, run, index)
+                            for k in jnp.swapaxes(jax.vmap(jax.random.split)(step_keys), 0, 1))
       batch, weights, from_online = sample(state, replay, k_sample, replay_config)
       state, metrics = learner.step(state, batch, weights, k_update)
       metrics["online_fraction"] = from_online.astype(jnp.float32)
       return state, metrics
-    state, metrics = jax.lax.scan(body, state, jax.random.split(key, num_updates))
+    steps = jnp.swapaxes(jax.vmap(lambda k: jax.random.split(k, num_updates))(keys), 0, 1)
+    state, metrics = jax.lax.scan(body, state, steps)
     means = {k: v.mean(0) for k, v in metrics.items()}
     means["finite"] = jnp.all(jnp.stack([jnp.isfinite(v).all(0) for v in metrics.values()]), 0)
     return state, means
 
-  return jax.jit(layout.shard_chunk(chunk) if sharded else chunk, donate_argnums=0)
+  def one_run(state, replay: DeviceReplay, key):
+    return chunk(state, replay, key[None])
+
+  fn = one_run if runs is None else chunk
+  return jax.jit(layout.shard_chunk(fn) if sharded else fn, donate_argnums=0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -90,30 +115,84 @@ def non_finite_leaves(tree) -> list[str]:
           if np.issubdtype(np.asarray(x).dtype, np.inexact) and not np.isfinite(x).all()]
 
 
-class Trainer:
-  """Holds everything Algorithm 1 needs; `run` drives it and reports each iteration."""
+def take(tree, rows: slice):
+  """The learners `rows` of a host pytree with a leading learner axis."""
+  return jax.tree.map(lambda x: x[rows], tree)
 
-  def __init__(self, config: Config, env, dataset: dict, normalize: Callable[[np.ndarray], np.ndarray],
+
+def _concat(trees):
+  """Host pytrees of consecutive learners as one pytree (their learner axes end to end)."""
+  return jax.tree.map(lambda *x: np.concatenate(x), *trees)
+
+
+def split_record(record: dict, slices: Sequence[slice]) -> list[dict]:
+  """A record of all packed learners (per-learner fields are lists) as one record per run."""
+  return [{k: v[rows] if isinstance(v, list) else v for k, v in record.items()} for rows in slices]
+
+
+def merge_records(records: Sequence[dict]) -> dict:
+  """The inverse of split_record: the runs' records (of one iteration) as one record."""
+  return {k: sum((r[k] for r in records), []) if isinstance(v, list) else v
+          for k, v in records[0].items()}
+
+
+class Trainer:
+  """Holds everything Algorithm 1 needs; `run` drives it and reports each iteration.
+
+  One run (S seeds of one config), or several runs packed into one program: the configs of one
+  env and method (config.check_packable: they differ in task, seed and num_seeds only), each with
+  its own dataset. Run r's learners are `slices[r]` of the learner axis; each has its own keys
+  (run r's from PRNGKey(its seed), as when it runs alone), W draws, dataset and online rows,
+  collector envs and evaluation episodes."""
+
+  def __init__(self, config, env, dataset, normalize: Callable[[np.ndarray], np.ndarray],
                layout: Optional[SeedLayout] = None):
-    """`layout` (adaptive_q/sharding.py): how the seeds spread over devices and processes;
-    default one device. The host side (collectors, evaluation) holds this process's seeds."""
-    self.config, self.env, self.normalize = config, env, normalize
-    self.layout = layout = layout or SeedLayout(config.num_seeds)
-    if layout.num_seeds != config.num_seeds:
-      raise ValueError(f"layout of {layout.num_seeds} seeds for num_seeds={config.num_seeds}")
+    """`config`: a Config, or the Configs of the runs to pack; `dataset`: its dataset dict, or one
+    per run (a dict passed for several runs is stored once). `layout`
+    (adaptive_q/sharding.py): how the learners of all runs spread over devices and processes;
+    default one device. The host side (collectors, evaluation) holds this process's learners."""
+    self.configs = (config,) if isinstance(config, Config) else tuple(config)
+    datasets = [dataset] * len(self.configs) if isinstance(dataset, Mapping) else list(dataset)
+    check_packable(self.configs)
+    self.config = config = self.configs[0]  # agent, replay, schedule and env are every run's
+    self.env, self.normalize = env, normalize
+    sizes = [c.num_seeds for c in self.configs]
+    self.layout = layout = layout or SeedLayout(sum(sizes))
+    if layout.num_seeds != sum(sizes):
+      raise ValueError(f"layout of {layout.num_seeds} seeds for {sum(sizes)} learners")
+    if len(sizes) > 1 and layout.process_count > 1:
+      raise ValueError("runs are packed into one process; a multi-process run holds one run")
+    local = [n // layout.process_count for n in sizes]
+    self.slices = tuple(slice(a - n, a) for a, n in zip(np.cumsum(local), local))
     spec, s = env.spec, config.schedule
-    self.learner = make_learner(config.agent, spec.obs_dim, spec.act_dim, config.num_seeds)
-    self.device_replay = layout.device_replay(dataset_to_rows(dataset), s.online_steps)
-    self.key = jax.random.PRNGKey(config.seed)
-    self.key, init_key = jax.random.split(self.key)
-    self.state = layout.init(self.learner, init_key)
-    self.collectors = env.init_collectors(layout.local_seeds, layout.host_seed(config.seed))
+    self.learner = make_learner(config.agent, spec.obs_dim, spec.act_dim, sum(sizes))
+    distinct = {id(d): d for d in datasets}  # by identity: a dict given for several runs once
+    order = list(distinct)
+    self.device_replay = layout.device_replay(
+        [dataset_to_rows(d) for d in distinct.values()],
+        np.repeat([order.index(id(d)) for d in datasets], sizes), s.online_steps)
+    keys = [jax.random.split(jax.random.PRNGKey(c.seed)) for c in self.configs]
+    self.keys = jnp.stack([k[0] for k in keys])  # [R, 2]: each run's loop key
+    self.state = self._init_state([k[1] for k in keys])
+    self.collectors = [env.init_collectors(n, layout.host_seed(c.seed))
+                       for c, n in zip(self.configs, local)]
     device_learner = (make_learner(config.agent, spec.obs_dim, spec.act_dim, layout.seeds_per_device)
                       if layout.sharded else self.learner)
-    self._chunk = make_train_chunk(device_learner, config.replay, s.updates_per_call, layout)
+    self._chunk = make_train_chunk(device_learner, config.replay, s.updates_per_call, layout,
+                                   runs=sizes)
     self.updates, self.env_steps = 0, 0
     self.iteration = 0  # the iteration whose training was dispatched last
     self.pending = None  # its (chunks, info) as dispatched, then its training record
+
+  def _init_state(self, init_keys):
+    """Every run's learners initialised from its key (seed s of a run from fold_in(key, s), as
+    alone), end to end on the learner axis."""
+    if len(init_keys) == 1:
+      return self.layout.init(self.learner, init_keys[0])
+    spec = self.env.spec
+    states = [make_learner(self.config.agent, spec.obs_dim, spec.act_dim, c.num_seeds).init(k)
+              for c, k in zip(self.configs, init_keys)]
+    return self.layout.put_seeds(_concat(jax.device_get(states)))
 
   @property
   def num_iterations(self) -> int:
@@ -133,7 +212,7 @@ class Trainer:
     `dispatched(metrics, updates)` follows each chunk (updates: the count once it is done)."""
     chunks, per_call = [], self.config.schedule.updates_per_call
     for _ in range(num_updates // per_call):
-      self.key, k = jax.random.split(self.key)
+      self.keys, k = jnp.swapaxes(_split_each(self.keys), 0, 1)
       self.state, metrics = self._chunk(self.state, self.device_replay, self.layout.replicate(k))
       chunks.append(metrics)
       if dispatched is not None:
@@ -142,17 +221,27 @@ class Trainer:
     return chunks
 
   def collect(self, actor_host):
+    """T_on env steps of every learner, each run in its own collector envs."""
     warm_up = self.env_steps < self.config.schedule.random_steps
     policy = UniformPolicy(self.env.spec.act_dim) if warm_up else self.learner.actor
-    transitions, self.collectors, info = self.env.collect(
-        policy, actor_host, self.collectors, self.config.schedule.t_online)
-    self.device_replay = self.layout.add_rows(self.device_replay, transitions_to_rows(transitions))
+    rows, returns = [], []
+    for r, rows_r in enumerate(self.slices):
+      transitions, self.collectors[r], info = self.env.collect(
+          policy, take(actor_host, rows_r), self.collectors[r], self.config.schedule.t_online)
+      rows.append(transitions_to_rows(transitions))
+      returns.append(info.get("episode_returns"))
+    self.device_replay = self.layout.add_rows(self.device_replay, _concat(rows))
     self.env_steps += self.config.schedule.t_online
-    return info
+    return {"episode_returns": None if None in returns else sum(returns, [])}
 
   def evaluate(self, actor_host, iteration: int) -> np.ndarray:
-    seed = self.layout.host_seed(self.config.seed * 100_003 + iteration)
-    return self.env.evaluate(self.learner.actor, actor_host, self.config.schedule.eval_episodes, seed)
+    """Returns [S, E] of every learner's evaluation episodes; run r's seeded by its seed."""
+    returns = []
+    for c, rows in zip(self.configs, self.slices):
+      seed = self.layout.host_seed(c.seed * 100_003 + iteration)
+      returns.append(self.env.evaluate(self.learner.actor, take(actor_host, rows),
+                                       self.config.schedule.eval_episodes, seed))
+    return np.concatenate(returns)
 
   def run(self, report: Optional[Callable[[dict], None]], boundary: Optional[Callable] = None,
           start_time: Optional[float] = None, dispatched: Optional[Callable] = None):
@@ -219,38 +308,56 @@ class Trainer:
             "normalized_score": self.normalize(returns).mean(1).tolist(), **train_record}
 
   # ---- checkpoints (adaptive_q/checkpoint.py) -------------------------------------------------
-  def snapshot(self, host_state) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-    """(arrays, JSON-able meta) holding everything needed to continue from this boundary, except
-    the offline dataset (config.json has its sha256)."""
+  def snapshots(self, host_state) -> list[tuple[dict[str, np.ndarray], dict[str, Any]]]:
+    """Per run, (arrays, JSON-able meta) holding everything that run needs to continue from this
+    boundary, except its offline dataset (its config.json has the sha256): the checkpoint it
+    would write alone, so it resumes packed or alone."""
     from adaptive_q import checkpoint  # needs the env packages, which training alone does not
     n = int(np.asarray(self.layout.fetch(self.device_replay.num_online))[0])  # rows per seed
     online = self.layout.fetch({k: v[:, :n] for k, v in self.device_replay.online.items()})
-    arrays, collectors = checkpoint.collector_arrays(self.env, self.collectors)
-    arrays.update(checkpoint.tree_to_arrays("state", host_state))
-    arrays.update({f"online/{k}": v for k, v in online.items()})
-    arrays["key"] = np.asarray(self.key)
-    meta = {"updates": self.updates, "env_steps": self.env_steps, "pending": self.pending,
-            "collectors": collectors}
+    pending = split_record(self.pending, self.slices)
+    out = []
+    for r, rows in enumerate(self.slices):
+      arrays, collectors = checkpoint.collector_arrays(self.env, self.collectors[r])
+      arrays.update(checkpoint.tree_to_arrays("state", take(host_state, rows)))
+      arrays.update({f"online/{k}": v[rows] for k, v in online.items()})
+      arrays["key"] = np.asarray(self.keys[r])
+      out.append((arrays, {"updates": self.updates, "env_steps": self.env_steps,
+                           "pending": pending[r], "collectors": collectors}))
+    return out
+
+  def snapshot(self, host_state) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """`snapshots` of a trainer of one run."""
+    (arrays, meta), = self.snapshots(host_state)
     return arrays, meta
 
-  def restore(self, ckpt) -> None:
-    """Continues from `ckpt` (a checkpoint.Checkpoint of `snapshot`'s arrays and meta) instead
-    of the freshly built state."""
+  def restore(self, *ckpts) -> None:
+    """Continues from one checkpoint.Checkpoint per run (of `snapshots`' arrays and meta, all of
+    one iteration) instead of the freshly built state."""
     from adaptive_q import checkpoint
-    arrays, meta = ckpt.arrays, ckpt.meta
-    local = lambda x: jax.ShapeDtypeStruct((self.layout.local_seeds,) + x.shape[1:], x.dtype)
-    state = checkpoint.tree_from_arrays("state", jax.tree.map(local, self.state), arrays, ckpt.path)
-    self.state = self.layout.put_seeds(state)  # copies: the train chunk donates its input
-    self.key = jnp.array(arrays["key"])
-    online = {k: arrays[f"online/{k}"] for k in FIELDS}
+    if len(ckpts) != len(self.configs) or len({c.iteration for c in ckpts}) > 1:
+      raise ValueError(f"restore takes one checkpoint per run ({len(self.configs)}) of one "
+                       f"iteration; got iterations {[c.iteration for c in ckpts]}")
+    states = []
+    for ckpt, rows in zip(ckpts, self.slices):
+      local = lambda x: jax.ShapeDtypeStruct((rows.stop - rows.start,) + x.shape[1:], x.dtype)
+      states.append(checkpoint.tree_from_arrays("state", jax.tree.map(local, self.state),
+                                                ckpt.arrays, ckpt.path))
+    self.state = self.layout.put_seeds(_concat(states))  # copies: the train chunk donates its input
+    self.keys = jnp.stack([jnp.array(c.arrays["key"]) for c in ckpts])
+    online = _concat([{k: c.arrays[f"online/{k}"] for k in FIELDS} for c in ckpts])
     if online["rewards"].shape[1]:
       self.device_replay = self.layout.add_rows(self.device_replay, online)
-    self.collectors = checkpoint.restore_collectors(self.env, self.collectors, arrays,
-                                                    meta["collectors"],
-                                                    ckpt.path)
-    self.iteration, self.updates = ckpt.iteration, meta["updates"]
+    self.collectors = [checkpoint.restore_collectors(self.env, collectors, c.arrays,
+                                                     c.meta["collectors"], c.path)
+                       for c, collectors in zip(ckpts, self.collectors)]
+    meta = ckpts[0].meta
+    self.iteration, self.updates = ckpts[0].iteration, meta["updates"]
     self.env_steps = meta["env_steps"]
-    self.pending = meta["pending"]
+    self.pending = merge_records([c.meta["pending"] for c in ckpts])
+
+
+_split_each = jax.jit(jax.vmap(jax.random.split))  # [R, 2] keys -> [R, 2, 2]: each key split in two
 
 
 _DIVERGED_FIX = ("lower the learning rates or cql_alpha and start a fresh run (resuming repeats "

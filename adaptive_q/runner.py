@@ -16,7 +16,7 @@ import subprocess
 import sys
 import threading
 import time
-from typing import Optional
+from typing import Optional, Sequence
 
 import jax
 import numpy as np
@@ -25,7 +25,7 @@ from adaptive_q import config as config_lib
 from adaptive_q import data, envs, sharding
 from adaptive_q.checkpoint import (Checkpointer, CheckpointError, check_same_run,
                                    config_differences)
-from adaptive_q.loop import Trainer, TrainingDiverged
+from adaptive_q.loop import Trainer, TrainingDiverged, split_record
 from adaptive_q.progress import ProgressBar
 from adaptive_q.records import (ResultsExist, RunRecords, TensorBoardEvents, WorkdirError,
                                 summarize)
@@ -158,62 +158,157 @@ def run(config: config_lib.Config, workdir: str, profile: str = "paper", env_bac
 
   The seeds are sharded over `num_devices` devices (None: all of them, on every process; see
   adaptive_q/sharding.py). A seed's random draws do not depend on it (its floats only up to
-  rounding, tests/test_sharding.py), so a run may resume on another device count. With several processes (jax.distributed), process p writes the run of its seeds
-  to <workdir>/process_<p>.
+  rounding, tests/test_sharding.py), so a run may resume on another device count. With several
+  processes (jax.distributed), process p writes the run of its seeds to <workdir>/process_<p>.
 
   `deadline` (a time.time() value): stop with a checkpoint and RunPaused at the first iteration
   boundary from which the next iteration (timed like the last one) would end after it."""
-  check_run_args(config, env_backend, dataset_mode, precision, checkpoint_every)
+  return run_packed([config], [workdir], [dataset_path], profile=profile, env_backend=env_backend,
+                    dataset_mode=dataset_mode, precision=precision, overwrite=overwrite,
+                    progress=progress, resume=resume, checkpoint_every=checkpoint_every,
+                    num_devices=num_devices, deadline=deadline)[0]
+
+
+def run_packed(configs: Sequence[config_lib.Config], workdirs: Sequence[str],
+               dataset_paths: Optional[Sequence[Optional[str]]] = None, profile: str = "paper",
+               env_backend: str = "auto", dataset_mode: str = "d4rl", precision: str = "default",
+               overwrite: bool = False, progress: bool = True, resume: bool = True,
+               checkpoint_every: int = 1, num_devices: Optional[int] = None,
+               deadline: Optional[float] = None) -> list[dict]:
+  """`run` for several runs of one env and method (config.check_packable: they differ in task,
+  seed and num_seeds only) whose learners share one compiled program, each on its own dataset
+  (`dataset_paths[r]`, None: its task's; a file named by several runs is stored once). Run r
+  writes the standard run directory to `workdirs[r]`, as it would alone, and its checkpoints are
+  the ones it would write alone. Returns the summaries in order.
+
+  Finished runs are not run again (their summary is returned, as `run` does); the others resume
+  together from the newest checkpoint iteration they all hold, or start fresh when none holds a
+  checkpoint (CheckpointError when they hold none in common: run them one by one, each resumes
+  alone). One process (jax.distributed runs take one run); the other arguments are `run`'s."""
+  for config in configs:
+    check_run_args(config, env_backend, dataset_mode, precision, checkpoint_every)
+  dataset_paths = list(dataset_paths or [None] * len(configs))
+  if not len(configs) == len(workdirs) == len(dataset_paths) >= 1:
+    raise ValueError(f"run_packed takes one workdir and dataset path per config: {len(configs)} "
+                     f"configs, {len(workdirs)} workdirs, {len(dataset_paths)} dataset paths")
+  if len({os.path.abspath(w) for w in workdirs}) < len(workdirs):
+    raise ValueError(f"packed runs need distinct workdirs, got {list(workdirs)}")
+  config_lib.check_packable(configs)
   sharding.initialize_distributed()
-  layout = sharding.make_layout(config.num_seeds, num_devices)
+  layout = sharding.make_layout(sum(c.num_seeds for c in configs), num_devices)
   if layout.process_count > 1:
-    workdir = os.path.join(workdir, f"process_{layout.process_index}")
-  records = RunRecords(workdir)
-  with records.lock():
-    checkpoints = Checkpointer(os.path.join(workdir, "checkpoints"))
-    if overwrite:
-      checkpoints.clear()
-      records.discard_summary()
-    elif checkpoints.iterations() and not resume and not records.finished:
-      raise CheckpointError(f"{checkpoints.directory} holds checkpoints of an unfinished run; drop "
-                            "--noresume to continue it, or pass --overwrite to start over")
+    if len(configs) > 1:
+      raise ValueError("packed runs need one process; run them one by one under jax.distributed")
+    workdirs = [os.path.join(workdirs[0], f"process_{layout.process_index}")]
+  records = [RunRecords(w) for w in workdirs]
+  with contextlib.ExitStack() as locks:
+    for r in records:
+      locks.enter_context(r.lock())
+    checkpoints = [Checkpointer(os.path.join(w, "checkpoints")) for w in workdirs]
+    for r, c in zip(records, checkpoints):
+      if overwrite:
+        c.clear()
+        r.discard_summary()
+      elif c.iterations() and not resume and not r.finished:
+        raise CheckpointError(f"{c.directory} holds checkpoints of an unfinished run; drop "
+                              "--noresume to continue it, or pass --overwrite to start over")
     if precision != "default":
       jax.config.update("jax_default_matmul_precision", precision)
-    dataset, path = load_dataset(config, dataset_path, dataset_mode, progress)
     backend = default_backend() if env_backend == "auto" else env_backend
-    info = {"config": config_lib.to_dict(config), "profile": profile, "env_backend": backend,
-            "dataset": {"path": path and os.path.abspath(path), "mode": dataset_mode,
-                        "rows": int(len(dataset["rewards"])), "sha256": path and _checksum(path)},
-            "precision": precision, "commit": git_commit(),
-            "devices": [str(d) for d in jax.devices()], "sharding": layout.describe(),
-            "jax": jax.__version__,
-            "host": platform.node(), "started": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
-    if records.finished:
-      return _finished_summary(records, info)
-    ckpt = None
-    if checkpoints.iterations():
-      saved = _saved_config(records)
-      check_same_run(saved, info, workdir)
-      ckpt = checkpoints.load_latest(warn=lambda msg: print(msg, file=sys.stderr, flush=True))
-      sharding.same_on_every_process(ckpt.iteration, "the checkpoint iteration to resume from")
-      resumed = {"iteration": ckpt.iteration, "commit": info["commit"], "at": info["started"],
-                 "devices": layout.num_devices}
-      info = {**saved, "resumes": saved.get("resumes", []) + [resumed]}
-    env = envs.make(config.env_name, backend=backend)
-    trainer = Trainer(config, env, dataset, lambda r: data.normalized_score(config.env_name, r),
-                      layout)
-    written = []
-    if ckpt is not None:
-      trainer.restore(ckpt)
-      written = list(ckpt.meta["records"])
-    records.write_config(info)  # only once the dataset, env and learner were built
-    records.start_metrics(written)
-    with stop_on_signals() as received:
-      _drive(trainer, records, checkpoints, written, ckpt, checkpoint_every, received, progress,
-             deadline)
-    summary = summarize(records.read_metrics())
-    records.write_summary(summary)
-  return summary
+    datasets, infos = _datasets_and_infos(configs, dataset_paths, dataset_mode, progress,
+                                          dict(profile=profile, env_backend=backend,
+                                               precision=precision))
+    summaries = [_finished_summary(r, i) if r.finished else None for r, i in zip(records, infos)]
+    todo = [k for k, s in enumerate(summaries) if s is None]
+    if todo:
+      pick = lambda xs: [xs[k] for k in todo]
+      layout = sharding.make_layout(sum(configs[k].num_seeds for k in todo), num_devices)
+      done = _run_together(pick(configs), pick(records), pick(checkpoints), pick(infos),
+                           pick(datasets), layout, backend, checkpoint_every, progress, deadline)
+      for k, summary in zip(todo, done):
+        summaries[k] = summary
+  return summaries
+
+
+def _datasets_and_infos(configs, dataset_paths, dataset_mode, progress, run_info):
+  """Each run's dataset (one dict per distinct file) and its config.json (`info`; `sharding`
+  is set once the runs to train are known)."""
+  loaded, datasets, infos = {}, [], []
+  for config, dataset_path in zip(configs, dataset_paths):
+    key = os.path.abspath(dataset_path) if dataset_path else config.task
+    if key not in loaded:
+      dataset, path = load_dataset(config, dataset_path, dataset_mode, progress)
+      loaded[key] = dataset, path, path and _checksum(path)
+    dataset, path, checksum = loaded[key]
+    datasets.append(dataset)
+    infos.append({"config": config_lib.to_dict(config), "profile": run_info["profile"],
+                  "env_backend": run_info["env_backend"],
+                  "dataset": {"path": path and os.path.abspath(path), "mode": dataset_mode,
+                              "rows": int(len(dataset["rewards"])), "sha256": checksum},
+                  "precision": run_info["precision"], "commit": git_commit(),
+                  "devices": [str(d) for d in jax.devices()], "sharding": None,
+                  "jax": jax.__version__,
+                  "host": platform.node(), "started": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
+  return datasets, infos
+
+
+def _run_together(configs, records, checkpoints, infos, datasets, layout, backend,
+                  checkpoint_every, progress, deadline) -> list[dict]:
+  """The unfinished runs in one program, from their common checkpoint (or fresh); summaries."""
+  for info in infos:
+    info["sharding"] = layout.describe()
+  ckpts = _resume_point(records, checkpoints, infos)
+  if ckpts is not None:
+    sharding.same_on_every_process(ckpts[0].iteration, "the checkpoint iteration to resume from")
+    for k, ckpt in enumerate(ckpts):
+      saved = _saved_config(records[k])
+      resumed = {"iteration": ckpt.iteration, "commit": infos[k]["commit"],
+                 "at": infos[k]["started"], "devices": layout.num_devices}
+      infos[k] = {**saved, "resumes": saved.get("resumes", []) + [resumed]}
+  env_name = configs[0].env_name
+  env = envs.make(env_name, backend=backend)
+  trainer = Trainer(configs, env, datasets, lambda r: data.normalized_score(env_name, r), layout)
+  written = [[] for _ in configs]
+  if ckpts is not None:
+    trainer.restore(*ckpts)
+    written = [list(ckpt.meta["records"]) for ckpt in ckpts]
+  for r, info, w in zip(records, infos, written):
+    r.write_config(info)  # only once the datasets, env and learners were built
+    r.start_metrics(w)
+  with stop_on_signals() as received:
+    _drive(trainer, records, checkpoints, written, ckpts, checkpoint_every, received, progress,
+           deadline)
+  summaries = [summarize(r.read_metrics()) for r in records]
+  for r, summary in zip(records, summaries):
+    r.write_summary(summary)
+  return summaries
+
+
+def _resume_point(records, checkpoints, infos) -> Optional[list]:
+  """One checkpoint per run to resume from (None: start fresh, no run holds one): the newest good
+  one of a single run; the newest iteration every packed run holds and loads."""
+  if not any(c.iterations() for c in checkpoints):
+    return None
+  for r, c, info in zip(records, checkpoints, infos):
+    if c.iterations():
+      check_same_run(_saved_config(r), info, r.workdir)
+  warn = lambda msg: print(msg, file=sys.stderr, flush=True)
+  if len(checkpoints) == 1:
+    return [checkpoints[0].load_latest(warn=warn)]
+  held = [c.iterations() for c in checkpoints]
+  common = sorted(set.intersection(*map(set, held)))
+  refused = []
+  for it in reversed(common):
+    try:
+      return [c.load(it) for c in checkpoints]
+    except CheckpointError as e:
+      refused.append(str(e))
+      warn(f"refusing checkpoint: {e}; trying the previous iteration every packed run holds")
+  what = (f"no usable checkpoint iteration common to the packed runs ({'; '.join(refused)})"
+          if refused else "the packed runs hold no checkpoint iteration in common (" + "; ".join(
+              f"{c.directory}: {held[k] or 'none'}" for k, c in enumerate(checkpoints)) + ")")
+  raise CheckpointError(f"{what}; run them one by one (each resumes from its own checkpoints), "
+                        "or pass --overwrite to start them over (this deletes their checkpoints)")
 
 
 def _saved_config(records: RunRecords) -> Optional[dict]:
@@ -240,19 +335,22 @@ def _finished_summary(records: RunRecords, info: dict) -> dict:
   return records.read_summary()
 
 
-def _drive(trainer: Trainer, records: RunRecords, checkpoints: Checkpointer, written: list,
-           ckpt, checkpoint_every: int, received: list, progress: bool,
+def _drive(trainer: Trainer, records: list, checkpoints: list, written: list, ckpts,
+           checkpoint_every: int, received: list, progress: bool,
            deadline: Optional[float] = None) -> None:
-  """trainer.run with its records, TensorBoard events, checkpoints, the stop signal, the
-  deadline and a progress bar."""
+  """trainer.run with each run's records, TensorBoard events and checkpoints, the stop signal,
+  the deadline and a progress bar."""
   config = trainer.config
-  bar = ProgressBar(trainer, f"{config.task} {config.algo}") if progress else None
-  events = TensorBoardEvents(records.workdir, len(written) * config.schedule.t_online)
+  tasks = "+".join(c.task for c in trainer.configs)
+  bar = ProgressBar(trainer, f"{tasks} {config.algo}") if progress else None
+  events = [TensorBoardEvents(r.workdir, len(w) * config.schedule.t_online)
+            for r, w in zip(records, written)]
 
   def report(record):
-    records.append(record)
-    written.append(record)
-    events.add(record)
+    for k, part in enumerate(split_record(record, trainer.slices)):
+      records[k].append(part)
+      written[k].append(part)
+      events[k].add(part)
     if bar is not None:
       bar.record(record)
 
@@ -266,30 +364,38 @@ def _drive(trainer: Trainer, records: RunRecords, checkpoints: Checkpointer, wri
     next_s = per_update * trainer.config.schedule.t_offline
     out_of_time = deadline is not None and i < trainer.num_iterations and now + next_s > deadline
     due = i % checkpoint_every == 0 or i == trainer.num_iterations or received or out_of_time
-    if due and (ckpt is None or i != ckpt.iteration):
-      arrays, meta = trainer.snapshot(host_state)
-      checkpoints.save(i, arrays, {**meta, "records": written, "wall_time": elapsed})
+    if due and (ckpts is None or i != ckpts[0].iteration):
+      for c, w, (arrays, meta) in zip(checkpoints, written, trainer.snapshots(host_state)):
+        c.save(i, arrays, {**meta, "records": w, "wall_time": elapsed})
+    where = _holding([c.path(i) for c in checkpoints], f"iteration {i}")
     if received:
       name = signal.Signals(received[0]).name
-      raise RunInterrupted(f"stopped by {name} after the record of iteration {i - 1}; "
-                           f"{checkpoints.path(i)} holds iteration {i}; rerun the same command "
-                           "to resume", received[0])
+      raise RunInterrupted(f"stopped by {name} after the record of iteration {i - 1}; {where}; "
+                           "rerun the same command to resume", received[0])
     if out_of_time:
       raise RunPaused(f"the time limit would pass during iteration {i + 1} of "
-                      f"{trainer.num_iterations}; {checkpoints.path(i)} holds iteration {i}; "
-                      "rerun the same command to resume")
+                      f"{trainer.num_iterations}; {where}; rerun the same command to resume")
 
-  start = time.time() - (ckpt.meta["wall_time"] if ckpt is not None else 0.0)
+  start = time.time() - (ckpts[0].meta["wall_time"] if ckpts is not None else 0.0)
   finished = False
   try:
     trainer.run(report, boundary, start_time=start, dispatched=bar and bar.dispatched)
     finished = True
   except TrainingDiverged as e:
-    kept = checkpoints.iterations()
-    kept_note = (f"the last good checkpoint, {checkpoints.path(kept[-1])} (iteration {kept[-1]}), "
-                 "is kept" if kept else "no checkpoint was written")
+    kept = checkpoints[0].iterations()
+    paths = ", ".join(c.path(kept[-1]) for c in checkpoints) if kept else ""
+    kept_note = ("no checkpoint was written" if not kept else
+                 f"the last good checkpoint, {paths} (iteration {kept[-1]}), is kept"
+                 if len(checkpoints) == 1 else
+                 f"the last good checkpoints, {paths} (iteration {kept[-1]}), are kept")
     raise TrainingDiverged(f"{e}; {kept_note}") from None
   finally:
-    events.close()
+    for e in events:
+      e.close()
     if bar is not None:
       bar.close(finished)
+
+
+def _holding(paths: list[str], what: str) -> str:
+  """'<path> holds <what>', or for several runs' paths '<path>, <path> hold <what>'."""
+  return f"{', '.join(paths)} {'holds' if len(paths) == 1 else 'hold'} {what}"

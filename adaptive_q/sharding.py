@@ -23,7 +23,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-from typing import Any, Mapping, Optional
+from typing import Any, Mapping, Optional, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -177,12 +177,13 @@ class SeedLayout:
       return learner.init(key)
     return jax.jit(learner.init, out_shardings=self.seed_sharding)(self.replicate(key))
 
-  def device_replay(self, rows: Mapping[str, np.ndarray], max_online: int) -> DeviceReplay:
-    """DeviceReplay.create for all S seeds: the dataset replicated, online rows seed-sharded."""
+  def device_replay(self, datasets: Sequence[Mapping[str, np.ndarray]], dataset_of: Sequence[int],
+                    max_online: int) -> DeviceReplay:
+    """DeviceReplay.pack for all S learners (learner s on `datasets[dataset_of[s]]`): the
+    datasets replicated, online rows and each learner's dataset start and size sharded."""
     if not self.sharded:
-      return DeviceReplay.create(rows, self.num_seeds, max_online)
-    return DeviceReplay.create(rows, self.num_seeds, max_online, self.replicated,
-                               self.seed_sharding)
+      return DeviceReplay.pack(datasets, dataset_of, max_online)
+    return DeviceReplay.pack(datasets, dataset_of, max_online, self.replicated, self.seed_sharding)
 
   def add_rows(self, replay: DeviceReplay, rows: Mapping[str, np.ndarray]) -> DeviceReplay:
     """DeviceReplay.add of this process's rows [S_local, T, ...] (in place when sharded)."""
@@ -193,10 +194,11 @@ class SeedLayout:
     return replay.replace(online=online, num_online=num_online)
 
   def replay_specs(self, replay: DeviceReplay) -> DeviceReplay:
-    """shard_map specs of a DeviceReplay: dataset replicated, online rows and counts per seed."""
+    """shard_map specs of a DeviceReplay: datasets replicated, online rows, counts and each
+    learner's dataset start and size per seed."""
     return replay.replace(dataset=jax.tree.map(lambda _: P(), replay.dataset),
                           online=jax.tree.map(lambda _: P(AXIS), replay.online),
-                          num_online=P(AXIS))
+                          num_online=P(AXIS), dataset_start=P(AXIS), dataset_size=P(AXIS))
 
   def shard_chunk(self, chunk):
     """chunk(state, replay, key) of one device's seeds -> the same over all seeds, each device

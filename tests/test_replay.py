@@ -110,3 +110,37 @@ def test_device_sampling_rule():
   np.testing.assert_array_equal(np.asarray(w), np.where(src, 0.0, 1.0))
   r = np.asarray(batch["rewards"])  # [draws, seeds, B]
   assert r[src].min() >= 10 and r[src].max() < 30  # the 20 newest online rows
+
+
+def test_packed_datasets_each_learner_samples_its_own():
+  """Three learners on two datasets stored once, end to end: each learner's logical rows (its
+  dataset ++ its online rows) equal its own host buffers', eviction included; OORB's draws read
+  only its own dataset."""
+  cfg = ReplayConfig(batch_size=64, online_capacity=5, offline_capacity=9, online_prob=0.5,
+                     t_start=2)
+  datasets, dataset_of = [rows(100, 7), rows(200, 4)], [1, 0, 1]
+  dev = DeviceReplay.pack(datasets, dataset_of, max_online=9)
+  assert dev.dataset["rewards"].shape == (11,) and dev.max_dataset_size == 7
+  np.testing.assert_array_equal(dev.dataset_start, [7, 0, 7])
+  np.testing.assert_array_equal(dev.dataset_size, [4, 7, 4])
+  hosts = [OnlineOfflineReplay(datasets[d], cfg) for d in dataset_of]
+  for chunk in range(3):
+    new = [rows(10 * s + 3 * chunk, 3) for s in range(3)]
+    for h, r in zip(hosts, new):
+      h.add(r)
+    dev = dev.add({k: np.stack([r[k] for r in new]) for k in FIELDS})
+  for s, h in enumerate(hosts):
+    n, d, start = int(dev.num_online[s]), int(dev.dataset_size[s]), int(dev.dataset_start[s])
+    online_s = {k: v[s] for k, v in dev.online.items()}
+    for buf, positions in [(h.offline, lambda u: offline_positions(n, d, cfg.offline_capacity, u)),
+                           (h.online, lambda u: d + online_positions(n, cfg.online_capacity, u))]:
+      u = (np.arange(len(buf)) + 0.5) / len(buf)
+      got = rows_at(dev.dataset, online_s, positions(jnp.asarray(u, jnp.float32)), d, start)
+      for k in FIELDS:
+        np.testing.assert_array_equal(np.asarray(got[k]), buf.get(np.arange(len(buf)))[k])
+  batch, _, _ = jax.jit(lambda key: sample_device(dev, jax.random.split(key, 3), cfg))(
+      jax.random.PRNGKey(0))
+  r = np.asarray(batch["rewards"])
+  assert set(np.unique(r[1])) <= set(range(100, 107)) | set(range(10, 19))
+  for s in (0, 2):
+    assert set(np.unique(r[s])) <= set(range(200, 204)) | set(range(10 * s, 10 * s + 9))

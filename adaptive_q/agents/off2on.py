@@ -203,21 +203,22 @@ class Off2OnLearner(AgentBase):
   def sample(self, state: Off2OnState, replay, keys, replay_config):
     """Per seed: the RL batch (by priority over the drawable rows: uniform over the dataset until
     online rows enter), the density-ratio batches, W, and the fraction of online rows drawn."""
-    d, max_online = replay.dataset_size, replay.online["rewards"].shape[1]
-    if d == 0:
+    d_max, max_online = replay.max_dataset_size, replay.online["rewards"].shape[1]
+    if d_max == 0:
       raise ValueError("off2on needs an offline dataset (its density ratio is online vs offline)")
-    if d + max_online > math.prod(state.priorities.shape[1:]):
-      raise ValueError(f"dataset ({d}) plus online rows ({max_online}) exceed off2on_max_rows="
+    if d_max + max_online > math.prod(state.priorities.shape[1:]):
+      raise ValueError(f"dataset ({d_max}) plus online rows ({max_online}) exceed off2on_max_rows="
                        f"{self.rule.max_rows}; raise it")
     batch_size, ratio_batch = replay_config.batch_size, self.rule.ratio_batch_size
 
-    def one(online_s, n, priorities, block_sums, num_rows, key):
+    def one(online_s, n, start, d, priorities, block_sums, num_rows, key):
       k_rl, k_online, k_offline = jax.random.split(key, 3)
       limit = jnp.maximum(num_rows, d)
       positions = sample_proportional(priorities, block_sums, limit, k_rl, batch_size)
-      online = rows_at(replay.dataset, online_s, d + uniform_positions(k_online, ratio_batch, n), d)
-      offline = rows_at(replay.dataset, online_s, uniform_positions(k_offline, ratio_batch, d), d)
-      batch = dict(rows_at(replay.dataset, online_s, positions, d), positions=positions,
+      rows = lambda p: rows_at(replay.dataset, online_s, p, d, start)
+      online = rows(d + uniform_positions(k_online, ratio_batch, n))
+      offline = rows(uniform_positions(k_offline, ratio_batch, d))
+      batch = dict(rows(positions), positions=positions,
                    ratio_online_observations=online["observations"],
                    ratio_online_actions=online["actions"],
                    ratio_offline_observations=offline["observations"],
@@ -226,9 +227,10 @@ class Off2OnLearner(AgentBase):
       return batch, w.astype(jnp.float32), jnp.mean((positions >= d).astype(jnp.float32))
 
     batch, weights, online_fraction = jax.vmap(one)(
-        replay.online, replay.num_online, state.priorities, state.block_sums, state.num_rows, keys)
-    total = d + replay.num_online
-    return dict(batch, num_rows=total, dataset_size=jnp.full_like(total, d)), weights, online_fraction
+        replay.online, replay.num_online, replay.dataset_start, replay.dataset_size,
+        state.priorities, state.block_sums, state.num_rows, keys)
+    total = replay.dataset_size + replay.num_online
+    return dict(batch, num_rows=total, dataset_size=replay.dataset_size), weights, online_fraction
 
   # ---- one update of all seeds --------------------------------------------------------------
   def step(self, state: Off2OnState, batch, weights, keys):

@@ -1,15 +1,18 @@
-"""OORB (section 4.3) of S seeds on the device, sampled inside the compiled update loop.
+"""OORB (section 4.3) of S learners on the device, sampled inside the compiled update loop.
 
-The dataset sits on the device once (replicated when the seeds are sharded); each seed's online
-transitions are appended in arrival order (seed-sharded). A ring buffer's content is "the last
-`capacity` rows ever added", so both buffers of OORB are index maps over (dataset ++ online
-rows): no row is copied per seed. A learner draws its batches through a `Sampler`: OORB's rule
-(`sample_oorb`, lines 14-22 of Algorithm 1), or its own (Off2On's prioritised replay).
+The learners' datasets sit on the device once each (replicated when the learners are sharded),
+end to end in one array: the seeds of a run share their dataset, and runs of other datasets
+packed into the same program (adaptive_q.loop.Trainer) each find theirs at their own start and
+size. Each learner's online transitions are appended in arrival order (sharded by learner). A
+ring buffer's content is "the last `capacity` rows ever added", so both buffers of OORB are index
+maps over (its dataset ++ its online rows): no row is copied per learner. A learner draws its
+batches through a `Sampler`: OORB's rule (`sample_oorb`, lines 14-22 of Algorithm 1), or its own
+(Off2On's prioritised replay).
 """
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Mapping, Optional, Protocol
+from typing import Any, Mapping, Optional, Protocol, Sequence
 
 import flax
 import jax
@@ -47,32 +50,63 @@ class ReplayConfig:
 
 @flax.struct.dataclass
 class DeviceReplay:
-  """OORB of S seeds on the device: a shared dataset and per-seed online rows."""
-  dataset: dict            # [max(D, 1), ...] (one unused row when there is no dataset)
-  online: dict             # [S, max_online, ...], rows in arrival order
-  num_online: jnp.ndarray  # [S] int32, rows appended so far per seed
-  dataset_size: int = flax.struct.field(pytree_node=False, default=0)  # D
+  """OORB of S learners on the device: their datasets, each stored once, and per-learner online
+  rows. Learner s's dataset is rows [dataset_start[s], dataset_start[s] + dataset_size[s]) of
+  `dataset`."""
+  dataset: dict               # [max(sum of the distinct datasets' rows, 1), ...] end to end
+  online: dict                # [S, max_online, ...], rows in arrival order
+  num_online: jnp.ndarray     # [S] int32, rows appended so far per learner
+  dataset_start: jnp.ndarray  # [S] int32, the first row of each learner's dataset
+  dataset_size: jnp.ndarray   # [S] int32, D of each learner
+  max_dataset_size: int = flax.struct.field(pytree_node=False, default=0)  # max D over learners
 
   @classmethod
   def create(cls, dataset_rows: Mapping[str, np.ndarray], num_seeds: int, max_online: int,
              dataset_sharding: Optional[Any] = None, seed_sharding: Optional[Any] = None):
-    """An empty online part for `num_seeds` seeds; the shardings place the dataset and the
-    per-seed arrays (None: the default device)."""
-    size = len(dataset_rows["rewards"])
-    data = {k: np.asarray(dataset_rows[k], np.float32) for k in FIELDS}
-    if size == 0:
+    """One dataset shared by `num_seeds` learners, with an empty online part; the shardings
+    place the dataset and the per-learner arrays (None: the default device)."""
+    return cls.pack([dataset_rows], [0] * num_seeds, max_online, dataset_sharding, seed_sharding)
+
+  @classmethod
+  def pack(cls, datasets: Sequence[Mapping[str, np.ndarray]], dataset_of: Sequence[int],
+           max_online: int, dataset_sharding: Optional[Any] = None,
+           seed_sharding: Optional[Any] = None):
+    """Learner s trains on `datasets[dataset_of[s]]`; each dataset is stored once. The datasets
+    must have the same row shapes (one env)."""
+    sizes = [len(rows["rewards"]) for rows in datasets]
+    shapes = {tuple(np.shape(rows[k])[1:] for k in FIELDS) for rows in datasets}
+    if len(shapes) > 1:
+      raise ValueError(f"datasets of one replay need the same row shapes (one env); got {shapes}")
+    data = {k: _end_to_end([np.asarray(rows[k], np.float32) for rows in datasets]) for k in FIELDS}
+    if sum(sizes) == 0:
       data = {k: np.zeros((1,) + v.shape[1:], np.float32) for k, v in data.items()}
     dataset = {k: jax.device_put(v, dataset_sharding) for k, v in data.items()}
-    online = {k: jnp.zeros((num_seeds, max(max_online, 1)) + v.shape[1:], jnp.float32,
+    online = {k: jnp.zeros((len(dataset_of), max(max_online, 1)) + v.shape[1:], jnp.float32,
                            device=seed_sharding) for k, v in data.items()}
-    num_online = jnp.zeros((num_seeds,), jnp.int32, device=seed_sharding)
-    return cls(dataset=dataset, online=online, num_online=num_online, dataset_size=size)
+    starts = np.cumsum([0] + sizes[:-1])
+    return cls(dataset=dataset, online=online,
+               num_online=jnp.zeros((len(dataset_of),), jnp.int32, device=seed_sharding),
+               dataset_start=_per_learner(starts, dataset_of, seed_sharding),
+               dataset_size=_per_learner(sizes, dataset_of, seed_sharding),
+               max_dataset_size=max(sizes[i] for i in dataset_of))
 
   def add(self, rows: Mapping[str, np.ndarray]) -> "DeviceReplay":
-    """Appends [S, T, ...] rows (the same call for every seed: T each)."""
+    """Appends [S, T, ...] rows (the same call for every learner: T each)."""
     rows = {k: jnp.asarray(rows[k], jnp.float32) for k in FIELDS}
     online, num_online = append_rows(self.online, self.num_online, rows)
     return self.replace(online=online, num_online=num_online)
+
+
+def _per_learner(values, dataset_of, sharding) -> jnp.ndarray:
+  """[S] int32: each learner's dataset's value, placed by `sharding` (a jitted constant, so it
+  also builds a global array when the learners span processes)."""
+  out = np.asarray(values, np.int32)[np.asarray(dataset_of, np.int64)]
+  return jax.jit(lambda: jnp.asarray(out), out_shardings=sharding)()
+
+
+def _end_to_end(arrays: list[np.ndarray]) -> np.ndarray:
+  """The arrays concatenated on the first axis (one array: itself, not a copy)."""
+  return arrays[0] if len(arrays) == 1 else np.concatenate(arrays)
 
 
 def append_rows(online, num_online, rows):
@@ -83,10 +117,12 @@ def append_rows(online, num_online, rows):
   return online, num_online + t
 
 
-def rows_at(dataset, online_s, positions, dataset_size):
-  """Rows at logical positions of (dataset ++ online rows of one seed)."""
+def rows_at(dataset, online_s, positions, dataset_size, dataset_start=0):
+  """Rows at logical positions of (a learner's dataset ++ its online rows); its dataset is rows
+  [dataset_start, dataset_start + dataset_size) of `dataset`."""
   from_dataset = positions < dataset_size
-  ds = {k: v[jnp.clip(positions, 0, v.shape[0] - 1)] for k, v in dataset.items()}
+  last = jnp.maximum(dataset_size - 1, 0)
+  ds = {k: v[dataset_start + jnp.clip(positions, 0, last)] for k, v in dataset.items()}
   on = {k: v[jnp.clip(positions - dataset_size, 0, v.shape[0] - 1)] for k, v in online_s.items()}
   mask = lambda x: from_dataset.reshape(from_dataset.shape + (1,) * (x.ndim - 1))
   return {k: jnp.where(mask(ds[k]), ds[k], on[k]) for k in FIELDS}
@@ -105,25 +141,28 @@ def online_positions(num_online, online_capacity, u):
 
 
 def sample_device(replay: DeviceReplay, keys, config: ReplayConfig):
-  """One batch per seed [S, B, ...] (B = config.batch_size) with W [S] and from_online [S];
+  """One batch per learner [S, B, ...] (B = config.batch_size) with W [S] and from_online [S];
   keys [S]; jittable."""
-  dataset_size, batch_size = replay.dataset_size, config.batch_size
+  batch_size = config.batch_size
 
-  def one(online_s, n, key):
+  def one(online_s, n, dataset_start, dataset_size, key):
     k_src, k_on, k_off = jax.random.split(key, 3)
     from_online = (jax.random.uniform(k_src) < config.online_prob) & (n > config.t_start)
     if config.online_prob <= 0:
       from_online = jnp.zeros((), bool)
     u_on, u_off = jax.random.uniform(k_on, (batch_size,)), jax.random.uniform(k_off, (batch_size,))
-    on = rows_at(replay.dataset, online_s, dataset_size + online_positions(n, config.online_capacity, u_on),
-               dataset_size)
+    on = rows_at(replay.dataset, online_s,
+                 dataset_size + online_positions(n, config.online_capacity, u_on), dataset_size,
+                 dataset_start)
     off = rows_at(replay.dataset, online_s,
-                offline_positions(n, dataset_size, config.offline_capacity, u_off), dataset_size)
+                  offline_positions(n, dataset_size, config.offline_capacity, u_off), dataset_size,
+                  dataset_start)
     batch = {k: jnp.where(from_online, on[k], off[k]) for k in FIELDS}
     w = jnp.where(from_online, config.weight_online, config.weight_offline).astype(jnp.float32)
     return batch, w, from_online
 
-  return jax.vmap(one)(replay.online, replay.num_online, keys)
+  return jax.vmap(one)(replay.online, replay.num_online, replay.dataset_start,
+                       replay.dataset_size, keys)
 
 
 class Sampler(Protocol):
