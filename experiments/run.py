@@ -1,5 +1,10 @@
 r"""Runs one method on one task for --num_seeds seeds: `python -m experiments.run --config=hopper_random`.
 
+Several tasks of one env (`--config=hopper_random,hopper_medium`) pack their runs into one
+compiled program: each task's --num_seeds seeds train on its own dataset and write its own run
+directory (`--workdir` with `{task}`, e.g. --workdir=runs/{task}_gcql_s0), exactly the directory
+the task's run writes alone (BUILD.md "Packing runs").
+
 Every field of the agent, replay and schedule configs is also a flag (e.g. --online_prob=0.3,
 --t_initial=200000, --cql_alpha=5), and so is every knob of each learner's own section, named
 <learner>_<field> (--td3bc_alpha=3 sets agent.rule.alpha of learner td3bc; it needs an --algo
@@ -20,7 +25,8 @@ from adaptive_q import config as config_lib
 
 _START = time.time()  # --max_minutes counts from here
 FLAGS = flags.FLAGS
-flags.DEFINE_enum("config", None, tuple(config_lib.TASKS), "Task: <env>_<dataset>.")
+flags.DEFINE_list("config", None, "Task: <env>_<dataset>; several tasks of one env, "
+                  "comma-separated, pack their runs into one program (one run directory each).")
 flags.DEFINE_enum("algo", "gcql", tuple(config_lib.ALGOS), "Method (a preset of the same learner).")
 flags.DEFINE_enum("profile", "paper", tuple(config_lib.PROFILES), "paper: section 5.1; quick: CPU smoke.")
 flags.DEFINE_integer("seed", 0, "Base seed; seed s of --num_seeds derives from it.")
@@ -28,7 +34,9 @@ flags.DEFINE_integer("num_seeds", 1, "Seeds run together (vmapped), sharded over
                      "a multiple of the device count.")
 flags.DEFINE_integer("num_devices", None, "Devices to shard the seeds over (default: every visible "
                      "device, of every process under jax.distributed).", lower_bound=1)
-flags.DEFINE_string("workdir", None, "Output directory (default runs/<config>_<algo>_<profile>_s<seed>).")
+flags.DEFINE_string("workdir", None, "Output directory (default "
+                    "runs/{task}_<algo>_<profile>_s<seed>); '{task}' is replaced by the task "
+                    "(needed when --config names several).")
 flags.DEFINE_bool("overwrite", False, "Replace a finished or unfinished run in --workdir.")
 flags.DEFINE_bool("resume", True, "Continue the unfinished run in --workdir from its newest good "
                   "checkpoint (refused when the configuration or dataset differ).")
@@ -36,7 +44,9 @@ flags.DEFINE_integer("checkpoint_every", 1, "Checkpoint every this many iteratio
                      "end, and on SIGTERM / SIGINT).", lower_bound=1)
 flags.DEFINE_enum("env_backend", "auto", ("auto", "gymnasium", "mjx"),
                   "auto: the measured-faster backend (gymnasium for now, see BUILD.md).")
-flags.DEFINE_string("dataset_path", None, "A D4RL HDF5 file or Minari dataset dir instead of ours.")
+flags.DEFINE_multi_string("dataset_path", None, "A D4RL HDF5 file or Minari dataset dir instead of "
+                          "ours; with several --config tasks once per task, in their order ('' "
+                          "keeps that task's own).")
 flags.DEFINE_enum("dataset_mode", "d4rl", ("d4rl", "exact"),
                   "d4rl: qlearning_dataset semantics; exact: stored next_observations.")
 flags.DEFINE_enum("precision", "default", ("default", "tensorfloat32", "highest"),
@@ -125,11 +135,50 @@ def fail(message: str) -> typing.NoReturn:
   sys.exit(1)
 
 
-def build_config() -> config_lib.Config:
-  if FLAGS.config is None:
+def build_configs() -> list[config_lib.Config]:
+  """One config per --config task (their runs are packed into one program when several)."""
+  if not FLAGS.config:
     raise ValueError(f"--config is required; one of: {', '.join(config_lib.TASKS)}")
-  return config_lib.make_config(FLAGS.config, FLAGS.algo, FLAGS.profile, FLAGS.seed,
-                                FLAGS.num_seeds, overrides_from_flags())
+  repeated = sorted({t for t in FLAGS.config if FLAGS.config.count(t) > 1})
+  if repeated:
+    raise ValueError(f"--config names {', '.join(repeated)} more than once; name each task once "
+                     "(--num_seeds gives each task its seeds)")
+  overrides = overrides_from_flags()
+  configs = [config_lib.make_config(task, FLAGS.algo, FLAGS.profile, FLAGS.seed, FLAGS.num_seeds,
+                                    overrides) for task in FLAGS.config]
+  config_lib.check_packable(configs)
+  return configs
+
+
+def build_config() -> config_lib.Config:
+  """The config of the one --config task (commands that run a single task: experiments.sweep)."""
+  configs = build_configs()
+  if len(configs) > 1:
+    raise ValueError(f"--config names {len(configs)} tasks; this command runs one")
+  return configs[0]
+
+
+def dataset_paths(tasks: list[str]) -> list[typing.Optional[str]]:
+  """Each task's --dataset_path (None: the task's own dataset)."""
+  given = FLAGS.dataset_path or []
+  if not given:
+    return [None] * len(tasks)
+  if len(given) != len(tasks):
+    raise ValueError(f"--dataset_path is given {len(given)} times for {len(tasks)} tasks "
+                     f"(--config={','.join(tasks)}); give it once per task, in their order ('' "
+                     "for a task's own dataset)")
+  return [path or None for path in given]
+
+
+def workdirs(configs: list[config_lib.Config]) -> list[str]:
+  """Each run's directory: --workdir (default runs/{task}_<algo>_<profile>_s<seed>) with
+  '{task}' replaced by its task."""
+  c = configs[0]
+  template = FLAGS.workdir or os.path.join("runs", f"{{task}}_{c.algo}_{FLAGS.profile}_s{c.seed}")
+  if len(configs) > 1 and "{task}" not in template:
+    raise ValueError(f"--workdir={template} must contain {{task}} when --config names several "
+                     "tasks (each run writes its own directory), e.g. --workdir=runs/{task}_s0")
+  return [template.replace("{task}", config.task) for config in configs]
 
 
 def deadline() -> typing.Optional[float]:
@@ -150,32 +199,34 @@ def main(argv):
   from adaptive_q import sharding
   sharding.initialize_distributed()  # before anything touches a JAX backend
   try:
-    config = build_config()
+    configs = build_configs()
+    paths, dirs = dataset_paths(FLAGS.config), workdirs(configs)
   except ValueError as e:
     fail(str(e))
-  workdir = FLAGS.workdir or os.path.join(
-      "runs", f"{config.task}_{config.algo}_{FLAGS.profile}_s{config.seed}")
   from adaptive_q import runner  # heavy imports after flag validation
   try:
-    runner.check_run_args(config, FLAGS.env_backend, FLAGS.dataset_mode, FLAGS.precision,
-                          FLAGS.checkpoint_every)
-    sharding.make_layout(config.num_seeds, FLAGS.num_devices)
+    for config in configs:
+      runner.check_run_args(config, FLAGS.env_backend, FLAGS.dataset_mode, FLAGS.precision,
+                            FLAGS.checkpoint_every)
+    sharding.make_layout(sum(c.num_seeds for c in configs), FLAGS.num_devices)
   except ValueError as e:
     fail(str(e))
   try:
-    summary = runner.run(config, workdir, profile=FLAGS.profile, env_backend=FLAGS.env_backend,
-                         dataset_path=FLAGS.dataset_path, dataset_mode=FLAGS.dataset_mode,
-                         precision=FLAGS.precision, overwrite=FLAGS.overwrite,
-                         progress=FLAGS.progress, resume=FLAGS.resume,
-                         checkpoint_every=FLAGS.checkpoint_every, num_devices=FLAGS.num_devices,
-                         deadline=deadline())
+    summaries = runner.run_packed(
+        configs, dirs, paths, profile=FLAGS.profile, env_backend=FLAGS.env_backend,
+        dataset_mode=FLAGS.dataset_mode, precision=FLAGS.precision, overwrite=FLAGS.overwrite,
+        progress=FLAGS.progress, resume=FLAGS.resume, checkpoint_every=FLAGS.checkpoint_every,
+        num_devices=FLAGS.num_devices, deadline=deadline())
   except runner.RUN_ERRORS as e:
     print(f"{type(e).__name__}: {e}", file=sys.stderr)
     sys.exit(getattr(e, "exit_code", 1))
-  best, final = summary["max_normalized_score"], summary["final_normalized_score"]
-  print(f"{config.task} {config.algo} x{len(best['per_seed'])}: max normalized {best['mean']:.1f} "
-        f"+- {best['std']:.1f}, final {final['mean']:.1f} +- {final['std']:.1f} "
-        f"({summary['wall_time']:.0f} s) -> {workdir}")
+  except ValueError as e:  # runs that cannot be packed (one process, distinct workdirs)
+    fail(str(e))
+  for config, summary, workdir in zip(configs, summaries, dirs):
+    best, final = summary["max_normalized_score"], summary["final_normalized_score"]
+    print(f"{config.task} {config.algo} x{len(best['per_seed'])}: max normalized "
+          f"{best['mean']:.1f} +- {best['std']:.1f}, final {final['mean']:.1f} +- "
+          f"{final['std']:.1f} ({summary['wall_time']:.0f} s) -> {workdir}")
 
 
 if __name__ == "__main__":

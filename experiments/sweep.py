@@ -75,6 +75,7 @@ def set_flags(point: dict[str, str], defaults: dict[str, object]) -> None:
   for name, value in defaults.items():
     FLAGS[name].value = value
   for name, value in point.items():
+    FLAGS[name].present = 0  # a multi flag (--dataset_path) would append to the restored value
     FLAGS[name].parse(value)
 
 
@@ -104,8 +105,13 @@ def main(argv):
       run_cli.fail(f"sweep point {point_name(point)}: {e}")
     plan.append((point, config))
   set_flags({}, defaults)
+  try:
+    dataset_path, = run_cli.dataset_paths([plan[0][1].task])
+  except ValueError as e:
+    run_cli.fail(str(e))
   root = FLAGS.workdir or os.path.join(
-      "runs", f"sweep_{FLAGS.config}_{FLAGS.algo}_{FLAGS.profile}_s{FLAGS.seed}")
+      "runs", f"sweep_{FLAGS.config and ','.join(FLAGS.config)}_{FLAGS.algo}_{FLAGS.profile}"
+      f"_s{FLAGS.seed}")
   os.makedirs(root, exist_ok=True)
 
   results, failed = [], 0
@@ -122,7 +128,7 @@ def main(argv):
       try:
         entry["summary"] = runner.run(
             config, workdir, profile=FLAGS.profile, env_backend=FLAGS.env_backend,
-            dataset_path=FLAGS.dataset_path, dataset_mode=FLAGS.dataset_mode,
+            dataset_path=dataset_path, dataset_mode=FLAGS.dataset_mode,
             precision=FLAGS.precision, overwrite=FLAGS.overwrite, progress=FLAGS.progress,
             resume=FLAGS.resume, checkpoint_every=FLAGS.checkpoint_every,
             num_devices=FLAGS.num_devices, deadline=run_cli.deadline())

@@ -1,0 +1,210 @@
+"""Runs of one env and method packed into one program (loop.Trainer over several configs,
+runner.run_packed, `experiments.run --config=a,b`): a packed learner equals the same learner run
+alone, each run writes the directory and checkpoints it writes alone, and a killed packed run
+resumes bit-exactly.
+
+What is exact and what is within a tolerance: everything a learner draws from its keys (the
+source of every batch and its W, hence `online_fraction` and `conservative_weight`), the
+counters, the record layout and the checkpoint layout are identical to the run alone. The floats
+agree to ~5e-7 relative after 3 iterations (tested at rtol 1e-5), not bitwise: the packed program
+vmaps another number of learners (and GCQL's CQL block, GCQLLearner._cql_gaps, gathers the
+learners with W > 0 among ALL packed learners into a block of another size), and XLA's CPU code
+for another operand shape rounds differently, as for sharded seeds (tests/test_sharding.py).
+Measured on TINY: redq 2 seeds alone vs packed beside 1 seed of another task, 8e-8 .. 2e-7;
+gcql 2 vs 2 + 2 and 4 vs 4 + 4, 2e-7 .. 5e-7. The same packed program repeated (or killed and
+resumed) is bitwise identical.
+"""
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from adaptive_q import runner
+from adaptive_q.checkpoint import Checkpointer, CheckpointError
+from adaptive_q.config import check_packable, make_config
+from adaptive_q.data import generate_random, write_d4rl
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+TINY = {"agent": dict(hidden_dims=(32, 32), cql_num_actions=4),
+        "schedule": dict(t_initial=50, t_online=100, t_offline=50, online_steps=300,
+                         updates_per_call=50, eval_episodes=1),
+        "replay": dict(batch_size=32, online_capacity=150, t_start=100)}
+LAST = 3  # online_steps / t_online: records 0..3
+TASKS = ("hopper_random", "hopper_medium")
+RTOL, ATOL = 1e-5, 1e-6  # floats of a packed learner vs alone (see the module doc)
+EXACT = ("iteration", "updates", "env_steps", "online_fraction", "conservative_weight")
+
+
+@pytest.fixture(scope="module")
+def datasets(tmp_path_factory):
+  """A tiny dataset per task, of different sizes and data."""
+  root = tmp_path_factory.mktemp("data")
+  out = {}
+  for task, rows, seed in ((TASKS[0], 1500, 0), (TASKS[1], 1000, 1)):
+    out[task] = str(root / f"{task}.hdf5")
+    write_d4rl(out[task], generate_random("hopper", rows, seed=seed), {"task": task})
+  return out
+
+
+def config(task, algo="gcql", seed=3, num_seeds=2):
+  return make_config(task, algo, "quick", seed=seed, num_seeds=num_seeds, overrides=TINY)
+
+
+def run(configs, workdirs, datasets, **kwargs):
+  return runner.run_packed(configs, [str(w) for w in workdirs],
+                           [datasets[c.task] for c in configs], profile="quick",
+                           env_backend="gymnasium", progress=False, **kwargs)
+
+
+def metrics(workdir):
+  """metrics.jsonl without wall_time (the one field that differs between runs)."""
+  with open(os.path.join(workdir, "metrics.jsonl")) as f:
+    return [{k: v for k, v in json.loads(line).items() if k != "wall_time"} for line in f]
+
+
+def final_arrays(workdir):
+  return Checkpointer(os.path.join(workdir, "checkpoints")).load(LAST).arrays
+
+
+def assert_same_arrays(got, want):
+  assert sorted(got) == sorted(want)
+  for k in want:  # learner state, optimiser states, key, online rows, collectors
+    np.testing.assert_array_equal(got[k], want[k], err_msg=k)
+
+
+@pytest.fixture(scope="module")
+def packed(datasets, tmp_path_factory):
+  """GCQL on both tasks, seeds 3 and 4 each, in one program (the CLI test's runs)."""
+  root = tmp_path_factory.mktemp("packed")
+  run([config(t) for t in TASKS], [root / t for t in TASKS], datasets)
+  return {t: str(root / t) for t in TASKS}
+
+
+def assert_close_records(got_dir, want_dir):
+  """Records of a packed run and of the same run alone: draws exact, floats within rounding."""
+  got, want = metrics(got_dir), metrics(want_dir)
+  assert [sorted(r) for r in got] == [sorted(r) for r in want] and len(got) == LAST + 1
+  for g, w in zip(got, want):
+    for k in w:
+      if k in EXACT:
+        assert g[k] == w[k], k
+      elif k == "train_episode_returns":
+        assert [len(e) for e in g[k]] == [len(e) for e in w[k]]
+        np.testing.assert_allclose(sum(g[k], []), sum(w[k], []), rtol=RTOL, atol=ATOL)
+      else:
+        np.testing.assert_allclose(g[k], w[k], rtol=RTOL, atol=ATOL, err_msg=k)
+
+
+def test_packed_redq_runs_equal_their_runs_alone(datasets, tmp_path):
+  """Runs of other seeds and seed counts in one program: each one's records equal its run
+  alone's, and its checkpoint is the one it writes alone (names, shapes, dtypes, key)."""
+  configs = [config(TASKS[0], "redq", seed=0, num_seeds=1), config(TASKS[1], "redq")]
+  summaries = run(configs, [tmp_path / "packed" / c.task for c in configs], datasets)
+  assert [len(s["max_normalized_score"]["per_seed"]) for s in summaries] == [1, 2]
+  for c in configs:
+    packed, alone = tmp_path / "packed" / c.task, tmp_path / "alone" / c.task
+    run([c], [alone], datasets)
+    assert_close_records(packed, alone)
+    got, want = final_arrays(packed), final_arrays(alone)
+    assert {k: (v.shape, v.dtype) for k, v in got.items()} == {
+        k: (v.shape, v.dtype) for k, v in want.items()}
+    np.testing.assert_array_equal(got["key"], want["key"])
+    saved = json.load(open(packed / "config.json"))
+    assert saved["config"] == json.load(open(alone / "config.json"))["config"]
+    assert saved["dataset"]["path"] == datasets[c.task]
+
+
+def test_packed_gcql_learner_equals_its_run_alone(datasets, packed, tmp_path):
+  """The same with the CQL penalty on the offline batches; the two packed runs learn from their
+  own datasets (different records)."""
+  alone = tmp_path / TASKS[1]
+  run([config(TASKS[1])], [alone], datasets)
+  assert_close_records(packed[TASKS[1]], alone)
+  assert metrics(packed[TASKS[0]])[0]["critic_loss"] != metrics(alone)[0]["critic_loss"]
+
+
+def cli_args(workdirs, datasets):
+  values = {k: ",".join(map(str, v)) if isinstance(v, tuple) else v
+            for section in TINY.values() for k, v in section.items()}
+  return [sys.executable, "-m", "experiments.run", f"--config={','.join(TASKS)}",
+          "--profile=quick", "--seed=3", "--num_seeds=2", "--env_backend=gymnasium",
+          *(f"--dataset_path={datasets[t]}" for t in TASKS), f"--workdir={workdirs}",
+          "--noprogress", *(f"--{k}={v}" for k, v in values.items())]
+
+
+def test_killed_packed_cli_run_resumes_bit_exactly(datasets, packed, tmp_path):
+  template = str(tmp_path / "{task}")
+  last = str(tmp_path / TASKS[-1] / "metrics.jsonl")
+  proc = subprocess.Popen(cli_args(template, datasets), cwd=REPO, stdout=subprocess.DEVNULL,
+                          stderr=subprocess.DEVNULL)
+  deadline = time.time() + 240
+  while time.time() < deadline and proc.poll() is None:
+    if os.path.exists(last) and sum(1 for _ in open(last)) >= 2:
+      break
+    time.sleep(0.01)
+  assert proc.poll() is None, "the run ended before it could be killed"
+  proc.send_signal(signal.SIGKILL)
+  proc.wait()
+  assert not any(os.path.exists(tmp_path / t / "summary.json") for t in TASKS)
+  out = subprocess.run(cli_args(template, datasets), cwd=REPO, capture_output=True, text=True,
+                       timeout=300)
+  assert out.returncode == 0, out.stderr
+  assert [line.split(":")[0] for line in out.stdout.splitlines()] == [
+      f"{t} gcql x2" for t in TASKS]
+  for t in TASKS:
+    assert metrics(tmp_path / t) == metrics(packed[t])
+    assert_same_arrays(final_arrays(tmp_path / t), final_arrays(packed[t]))
+    assert len(json.load(open(tmp_path / t / "config.json"))["resumes"]) == 1
+  summary = open(tmp_path / TASKS[0] / "summary.json", "rb").read()
+  out = subprocess.run(cli_args(template, datasets), cwd=REPO, capture_output=True, text=True,
+                       timeout=300)
+  assert out.returncode == 0 and out.stderr.count("already holds this finished run") == 2
+  assert open(tmp_path / TASKS[0] / "summary.json", "rb").read() == summary
+
+
+def test_packed_runs_resume_from_their_common_checkpoint(datasets, packed, tmp_path):
+  """Killed while saving the last boundary (one run has its newest checkpoint, the other not):
+  both resume from the iteration both hold and end as the uninterrupted runs did. With one run
+  finished, only the other trains; with no iteration in common, the resume is refused."""
+  dirs = {t: str(tmp_path / t) for t in TASKS}
+  for t in TASKS:
+    shutil.copytree(packed[t], dirs[t])
+    os.remove(os.path.join(dirs[t], "summary.json"))
+  shutil.rmtree(Checkpointer(os.path.join(dirs[TASKS[1]], "checkpoints")).path(LAST))
+  run([config(t) for t in TASKS], dirs.values(), datasets)
+  for t in TASKS:
+    assert metrics(dirs[t]) == metrics(packed[t])
+    assert_same_arrays(final_arrays(dirs[t]), final_arrays(packed[t]))
+
+  summary = open(os.path.join(dirs[TASKS[0]], "summary.json"), "rb").read()
+  os.remove(os.path.join(dirs[TASKS[1]], "summary.json"))
+  shutil.rmtree(os.path.join(dirs[TASKS[1]], "checkpoints"))
+  _, second = run([config(t) for t in TASKS], dirs.values(), datasets)
+  assert open(os.path.join(dirs[TASKS[0]], "summary.json"), "rb").read() == summary
+  assert second["evaluations"] == LAST + 1  # trained alone, from the start
+
+  for t in TASKS:
+    os.remove(os.path.join(dirs[t], "summary.json"))
+  shutil.rmtree(os.path.join(dirs[TASKS[1]], "checkpoints"))
+  with pytest.raises(CheckpointError, match="hold no checkpoint iteration in common"):
+    run([config(t) for t in TASKS], dirs.values(), datasets)
+
+
+def test_what_cannot_be_packed_is_refused():
+  with pytest.raises(ValueError, match="need one env, got hopper, walker2d"):
+    check_packable([config("hopper_random"), config("walker2d_random")])
+  other = make_config("hopper_medium", "gcql", "quick", seed=3, num_seeds=2,
+                      overrides={**TINY, "agent": {**TINY["agent"], "cql_alpha": 5.0}})
+  with pytest.raises(ValueError, match="differ in agent.cql_alpha: 10.0 vs 5.0"):
+    check_packable([config("hopper_random"), other])
+  check_packable([config("hopper_random", seed=0, num_seeds=1), config("hopper_medium")])
+  cli = lambda *a: subprocess.run([sys.executable, "-m", "experiments.run", *a], cwd=REPO,
+                                  capture_output=True, text=True, timeout=120)
+  out = cli("--config=hopper_random,hopper_medium", "--workdir=/tmp/one_dir")
+  assert out.returncode == 1 and "must contain {task} when --config names several" in out.stderr
