@@ -8,13 +8,16 @@ r"""Lease-sized campaigns: a grid of experiments.run jobs, each sized to finish 
   python -m experiments.campaign collect --archive=DIR/table1_random.tgz
 
 A campaign is experiments/campaigns/<name>.py (or a path to such a file): get_config() returns
-{tasks, algos, seeds, profile, overrides}; overrides are experiments.run flags for every job.
-Cell (task, algo, seed) lives in <results_root>/<name>/<task>/<algo>/s<first>[-<last>]/, the
-standard run directory of the job that packs seeds first..last (`--seed=first --num_seeds=n`;
-cell seed first+k is learner k of that run). The plan is recomputed from the grid and the run
-directories found, so finished cells are never planned again and an unfinished run directory
-is resumed by the same command. Time estimates: startup_s + updates x (seconds per update of an
-S-seed program, from the bench table) / efficiency, plus dataset_s when the job's dataset is
+{tasks, algos, seeds, profile, overrides} (optionally datasets, pack_tasks); overrides are
+experiments.run flags for every job. Cell (task, algo, seed) lives in
+<results_root>/<name>/<task>/<algo>/s<first>[-<last>]/, the standard run directory of the run
+that packs seeds first..last (`--seed=first --num_seeds=n`; cell seed first+k is learner k of
+that run). With pack_tasks (the default) one job may hold that run of several tasks of one env,
+sharing one compiled program (`--config=<task>,<task> --workdir=.../{task}/<algo>/s...`), each
+writing its own run directory. The plan is recomputed from the grid and the run directories
+found, so finished cells are never planned again and an unfinished run directory is resumed by
+the same command. Time estimates: startup_s + updates x (seconds per update of a program of all
+the job's learners, from the bench table) / efficiency, plus dataset_s per task whose dataset is
 not on the machine (its first job builds it). experiments/campaign_jobs.py runs the jobs,
 experiments/campaign_archive.py packs and collects them (BUILD.md "Campaigns").
 """
@@ -83,6 +86,7 @@ class Campaign:
   profile: str
   overrides: dict
   datasets: dict = dataclasses.field(default_factory=dict)  # task -> D4RL HDF5 / Minari path
+  pack_tasks: bool = True  # a job may pack several tasks of one env (their runs share a program)
 
   def config(self, task: str, algo: str, seed: int = 0, num_seeds: int = 1):
     values = {name: tuple(value) if isinstance(value, list) else value
@@ -101,20 +105,23 @@ def load_campaign(spec: str) -> Campaign:
   module = importlib.util.module_from_spec(module_spec)
   module_spec.loader.exec_module(module)
   raw = dict(module.get_config())
-  unknown = set(raw) - {"tasks", "algos", "seeds", "profile", "overrides", "datasets"}
+  unknown = set(raw) - {"tasks", "algos", "seeds", "profile", "overrides", "datasets",
+                        "pack_tasks"}
   if unknown:
     raise CampaignError(f"{path}: unknown keys {sorted(unknown)}; use tasks, algos, seeds, "
-                        "profile, overrides, datasets")
+                        "profile, overrides, datasets, pack_tasks")
   seeds = raw.get("seeds", 1)
   seeds = tuple(range(seeds)) if isinstance(seeds, int) else tuple(seeds)
   c = Campaign(os.path.basename(path)[:-3], tuple(raw.get("tasks", ())), tuple(raw.get("algos", ())),
                seeds, raw.get("profile", "paper"), dict(raw.get("overrides", {})),
-               {t: os.path.abspath(p) for t, p in dict(raw.get("datasets", {})).items()})
+               {t: os.path.abspath(p) for t, p in dict(raw.get("datasets", {})).items()},
+               raw.get("pack_tasks", True))
   checks = [(c.tasks, f"tasks: give at least one of {', '.join(config_lib.TASKS)}"),
             (c.algos, f"algos: give at least one of {', '.join(config_lib.ALGOS)}"),
             (c.seeds and all(isinstance(s, int) and s >= 0 for s in c.seeds)
              and len(set(c.seeds)) == len(c.seeds), f"seeds={seeds!r} must be a count >= 1 or "
-             "distinct integers >= 0")]
+             "distinct integers >= 0"),
+            (isinstance(c.pack_tasks, bool), f"pack_tasks={c.pack_tasks!r} must be True or False")]
   for task, file in c.datasets.items():
     checks.append((task in c.tasks, f"datasets: {task!r} is not one of the campaign's tasks"))
     checks.append((os.path.exists(file), f"datasets: {task}: {file} does not exist"))
@@ -281,12 +288,12 @@ def cells(campaign: Campaign, runs: list[RunDir]) -> dict:
 
 @dataclasses.dataclass
 class Job:
-  task: str
+  tasks: tuple         # one task, or several of one env whose runs share one program
   algo: str
   seed: int
-  num_seeds: int
-  workdir: str
-  resume: bool         # continues an unfinished run directory
+  num_seeds: int       # per task
+  workdir: str         # the run directory; with several tasks a template holding {task}
+  resume: bool         # continues unfinished run directories
   updates: int         # per learner, whole run
   updates_left: int
   estimate_s: float    # one process from here to the end (without building a dataset)
@@ -295,12 +302,22 @@ class Job:
   leases: int
   source: str          # where the throughput came from
 
+  @property
+  def workdirs(self) -> list[str]:
+    """Each task's run directory."""
+    return [self.workdir.replace("{task}", t) for t in self.tasks]
+
+  @property
+  def learners(self) -> int:
+    return len(self.tasks) * self.num_seeds
+
   def argv(self, campaign: Campaign, python: str = "python") -> list[str]:
-    args = [python, "-m", "experiments.run", f"--config={self.task}", f"--algo={self.algo}",
-            f"--profile={campaign.profile}", f"--num_seeds={self.num_seeds}",
-            f"--seed={self.seed}", f"--workdir={self.workdir}", "--noprogress"]
-    if self.task in campaign.datasets:
-      args.append(f"--dataset_path={campaign.datasets[self.task]}")
+    args = [python, "-m", "experiments.run", f"--config={','.join(self.tasks)}",
+            f"--algo={self.algo}", f"--profile={campaign.profile}",
+            f"--num_seeds={self.num_seeds}", f"--seed={self.seed}", f"--workdir={self.workdir}",
+            "--noprogress"]
+    if any(t in campaign.datasets for t in self.tasks):  # '': that task's own dataset
+      args += [f"--dataset_path={campaign.datasets.get(t, '')}" for t in self.tasks]
     for name, value in sorted(campaign.overrides.items()):
       args.append(f"--{'' if value else 'no'}{name}" if isinstance(value, bool)
                   else f"--{name}={_flag_text(value)}")
@@ -311,54 +328,122 @@ def _flag_text(value) -> str:
   return ",".join(map(str, value)) if isinstance(value, (list, tuple)) else str(value)
 
 
+def _env(task: str) -> str:
+  return config_lib.TASKS[task][0]
+
+
 def plan(campaign: Campaign, root: str, budget_s: float, model: TimeModel) -> list[Job]:
   """Jobs for every cell not finished: unfinished run directories first (resumed), then the
-  pending seeds of each (task, algo), packed as many per job as fit `budget_s`. A pair whose
-  single learner does not fit becomes one job of as many pending seeds as reach their first
-  checkpoint within `budget_s`, continued across leases; CampaignError when one seed does not."""
+  pending seeds of each (task, algo), packed as many per job as fit `budget_s`, and with
+  `pack_tasks` the tasks of one env with the same pending seeds as many per job as fit (one
+  program; the time model counts all their learners). A task whose single learner does not fit
+  becomes one job of as many pending seeds as reach their first checkpoint within `budget_s`,
+  continued across leases; CampaignError when one seed does not."""
   claimed = cells(campaign, scan(campaign, root))
-  jobs = [_job(campaign, root, model, budget_s, r.task, r.algo, r.seeds[0], len(r.seeds), r)
-          for r in {id(r): r for r in claimed.values() if not r.done}.values()]
+  unfinished = {id(r): r for r in claimed.values() if not r.done}.values()
+  groups = {}  # unfinished runs that can resume together: one env, algo, seeds and checkpoint
+  for r in unfinished:
+    key = (_env(r.task) if campaign.pack_tasks else r.task, r.algo, os.path.basename(r.path),
+           r.seeds, r.updates_done)
+    groups.setdefault(key, []).append(r)
+  make = lambda runs: _job(campaign, root, model, budget_s, [r.task for r in runs], runs[0].algo,
+                           runs[0].seeds[0], len(runs[0].seeds), runs)
+  jobs = [make(part) for runs in groups.values() for part in _task_packs(runs, make)]
+  pending = {(t, a): _contiguous([s for s in campaign.seeds if (t, a, s) not in claimed])
+             for t in campaign.tasks for a in campaign.algos}
+  packs = {}  # (task, algo, seed group) -> the tasks of its job, decided at the group's first task
   for task in campaign.tasks:
     for algo in campaign.algos:
-      pending = [s for s in campaign.seeds if (task, algo, s) not in claimed]
-      make = lambda seed, n: _job(campaign, root, model, budget_s, task, algo, seed, n)
-      splits = []  # for 1, 2, ... seeds while a process reaches its first checkpoint in time
-      for n in range(1, len(pending) + 1):
-        try:
-          splits.append(make(pending[0], n).split)
-        except CampaignError:
-          if n == 1:
-            raise
-          break
-      size = max((n for n, split in enumerate(splits, 1) if not split), default=len(splits))
-      for group in _contiguous(pending):
-        k = math.ceil(len(group) / size)
-        sizes = [len(group) // k + (i < len(group) % k) for i in range(k)]
-        jobs += [make(group[sum(sizes[:i])], n) for i, n in enumerate(sizes)]
+      for group in map(tuple, pending[(task, algo)]):
+        if (task, algo, group) not in packs:
+          bucket = [t for t in campaign.tasks if (t, algo, group) not in packs
+                    and group in map(tuple, pending[(t, algo)])
+                    and (t == task or campaign.pack_tasks and _env(t) == _env(task))]
+          for pack in _seed_group_packs(campaign, root, model, budget_s, bucket, algo, group):
+            packs.update({(t, algo, group): pack for t in pack})
+        pack = packs[(task, algo, group)]
+        if pack[0] == task:  # a job at its first task's place: the plan without packing
+          jobs += _pending_jobs(campaign, root, model, budget_s, pack, algo, list(group))
   return jobs
 
 
-def _job(campaign, root, model, budget_s, task, algo, seed, n, run: Optional[RunDir] = None) -> Job:
-  s = campaign.config(task, algo, seed, n).schedule
-  dtype = campaign.config(task, algo).agent.compute_dtype
+def _task_packs(items: list, make) -> list[list]:
+  """`items` (tasks, or run directories of one seed range) in as few near-equal packs as the
+  largest one `make(pack)` fits a lease with (not split); one per pack when even two do not."""
+  size = next((m for m in range(len(items), 1, -1) if _fits(lambda: make(items[:m]))), 1)
+  k = math.ceil(len(items) / size)
+  sizes = [len(items) // k + (i < len(items) % k) for i in range(k)]
+  return [items[sum(sizes[:i]):sum(sizes[:i + 1])] for i in range(k)]
+
+
+def _fits(job) -> bool:
+  """Whether the job `job()` builds fits one budget (False when it cannot even reach its first
+  checkpoint)."""
+  try:
+    return not job().split
+  except CampaignError:
+    return False
+
+
+def _seed_group_packs(campaign, root, model, budget_s, tasks, algo, group) -> list[list[str]]:
+  """`tasks` (one env, the same pending seeds `group`) in near-equal packs of as many as one
+  job of all their seeds fits; one per pack when one task's seeds alone do not fit."""
+  whole = lambda ts: _job(campaign, root, model, budget_s, ts, algo, group[0], len(group))
+  if len(tasks) == 1 or not _fits(lambda: whole(tasks[:1])):
+    return [[t] for t in tasks]
+  return _task_packs(tasks, whole)
+
+
+def _pending_jobs(campaign, root, model, budget_s, tasks, algo, group) -> list[Job]:
+  """The jobs of the pending seeds `group` (contiguous) of `tasks`: one job of them all when
+  several tasks are packed; for one task, its seeds as many per job as fit (or as reach their
+  first checkpoint)."""
+  make = lambda ts, seed, n: _job(campaign, root, model, budget_s, ts, algo, seed, n)
+  if len(tasks) > 1:
+    return [make(tasks, group[0], len(group))]
+  splits = []  # for 1, 2, ... seeds while a process reaches its first checkpoint in time
+  for n in range(1, len(group) + 1):
+    try:
+      splits.append(make(tasks, group[0], n).split)
+    except CampaignError:
+      if n == 1:
+        raise
+      break
+  size = max((n for n, split in enumerate(splits, 1) if not split), default=len(splits))
+  k = math.ceil(len(group) / size)
+  sizes = [len(group) // k + (i < len(group) % k) for i in range(k)]
+  return [make(tasks, group[sum(sizes[:i])], n) for i, n in enumerate(sizes)]
+
+
+def _job(campaign, root, model, budget_s, tasks, algo, seed, n,
+         runs: Optional[list[RunDir]] = None) -> Job:
+  """The job of `tasks` x seeds seed..seed+n-1 (`runs`: their unfinished run directories, one
+  per task), timed for all its learners; datasets count dataset_s each unless the campaign
+  names their files."""
+  s = campaign.config(tasks[0], algo, seed, n).schedule
+  dtype = campaign.config(tasks[0], algo).agent.compute_dtype
+  learners = len(tasks) * n
+  builds = model.dataset_s * sum(t not in campaign.datasets for t in tasks)
   updates = s.t_initial + s.online_steps // s.t_online * s.t_offline
-  done = run.updates_done if run else 0
+  done = runs[0].updates_done if runs else 0
   first = s.t_offline if done else max(s.t_initial, s.t_offline)
-  estimate = model.seconds(algo, dtype, n, updates - done)
-  segment = model.seconds(algo, dtype, n, first)
-  if segment + model.dataset_s > budget_s:
+  estimate = model.seconds(algo, dtype, learners, updates - done)
+  segment = model.seconds(algo, dtype, learners, first)
+  if segment + builds > budget_s:
     raise CampaignError(
-        f"budget_min={budget_s / 60:g} is too small for {task} {algo} x{n}: a process needs "
-        f"{(segment + model.dataset_s) / 60:.1f} min to reach its first checkpoint (startup, "
-        f"dataset and {first} updates); raise --budget_min or lower t_initial / t_offline")
-  split = estimate + model.dataset_s > budget_s
-  usable = budget_s - model.startup_s - model.dataset_s
+        f"budget_min={budget_s / 60:g} is too small for {'+'.join(tasks)} {algo} x{learners}: a "
+        f"process needs {(segment + builds) / 60:.1f} min to reach its first checkpoint "
+        f"(startup, dataset and {first} updates); raise --budget_min or lower t_initial / "
+        "t_offline")
+  split = estimate + builds > budget_s
+  usable = budget_s - model.startup_s - builds
   leases = math.ceil((estimate - model.startup_s) / usable) if split else 1
-  workdir = run.path if run else os.path.join(campaign_dir(campaign, root), task, algo,
-                                              run_name(seed, n))
-  return Job(task, algo, seed, n, workdir, run is not None, updates, updates - done, estimate,
-             segment, split, leases, model.step_s(algo, dtype, n)[1])
+  name = os.path.basename(runs[0].path) if runs else run_name(seed, n)
+  workdir = (runs[0].path if runs and len(runs) == 1 else
+             os.path.join(campaign_dir(campaign, root), tasks[0] if len(tasks) == 1 else "{task}",
+                          algo, name))
+  return Job(tuple(tasks), algo, seed, n, workdir, runs is not None, updates, updates - done,
+             estimate, segment, split, leases, model.step_s(algo, dtype, learners)[1])
 
 
 def _contiguous(seeds: list[int]) -> list[list[int]]:
@@ -405,15 +490,17 @@ def describe(campaign: Campaign, root: str, jobs: list[Job], model: TimeModel,
            f"{len(campaign.seeds)} seeds, profile {campaign.profile}, at most {budget_s / 60:g} "
            f"min per job; cells: " + ", ".join(f"{states.count(k)} {k}" for k in
                                              ("done", "partial", "pending")),
-           f"{'#':>3}  {'job':<40}{'seeds':>6}{'updates left':>14}{'est min':>9}  throughput"]
+           f"{'#':>3}  {'job':<40}{'learners':>9}{'updates left':>14}{'est min':>9}  throughput"]
   for i, j in enumerate(jobs, 1):
-    name = os.path.relpath(j.workdir, campaign_dir(campaign, root))
-    lines.append(f"{i:>3}  {name + (' (resume)' if j.resume else ''):<40}{j.num_seeds:>6}"
+    name = os.path.relpath(j.workdir, campaign_dir(campaign, root)).replace("{task}",
+                                                                            "+".join(j.tasks))
+    lines.append(f"{i:>3}  {name + (' (resume)' if j.resume else ''):<40}{j.learners:>9}"
                  f"{j.updates_left:>14}{j.estimate_s / 60:>9.1f}  {j.source}"
                  + (f"; ~{j.leases} leases" if j.split else ""))
   for i, j in enumerate(jobs, 1):
     if j.split:
-      lines.append(f"note: job {i} ({j.task} {j.algo} x{j.num_seeds}) needs {j.estimate_s / 60:.1f} "
+      lines.append(f"note: job {i} ({'+'.join(j.tasks)} {j.algo} x{j.learners}) needs "
+                   f"{j.estimate_s / 60:.1f} "
                    f"min, more than one {budget_s / 60:g}-min job: it runs across ~{j.leases} "
                    "leases, each stopping at an iteration boundary with a checkpoint "
                    "(experiments.run --max_minutes) and resumed by the next; that checkpoint must "
@@ -434,10 +521,11 @@ def leases_needed(jobs: list[Job], budget_s: float, model: TimeModel) -> int:
     if j.split:
       n, left = n + j.leases, 0.0
       continue
-    if j.estimate_s + (0 if j.task in tasks else model.dataset_s) > left:
+    need = lambda: j.estimate_s + model.dataset_s * len(set(j.tasks) - tasks)
+    if need() > left:
       n, left, tasks = n + 1, budget_s, set()
-    left -= j.estimate_s + (0 if j.task in tasks else model.dataset_s)
-    tasks.add(j.task)
+    left -= need()
+    tasks.update(j.tasks)
   return n
 
 

@@ -15,9 +15,11 @@ from typing import Optional
 from experiments.campaign import PAUSED, Campaign, CampaignError, Job, TimeModel, campaign_dir
 
 
-def _has_dataset(campaign: Campaign, task: str, algo: str) -> bool:
+def _missing_datasets(campaign: Campaign, job: Job) -> int:
+  """How many of the job's tasks' datasets this machine would have to build first."""
   from adaptive_q.data import registry
-  return not campaign.config(task, algo).replay.use_dataset or registry.dataset_path(task).exists()
+  return sum(campaign.config(t, job.algo).replay.use_dataset and t not in campaign.datasets
+             and not registry.dataset_path(t).exists() for t in job.tasks)
 
 
 def _die_with_parent():
@@ -27,6 +29,28 @@ def _die_with_parent():
     ctypes.CDLL(None).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG (Linux)
   except (OSError, AttributeError):
     pass
+
+
+def _start(argv: list[str], log_paths: list[str], **popen) -> subprocess.Popen:
+  """The job's process, its output piped to `_tee`."""
+  for path in log_paths:
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+  return subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, **popen)
+
+
+def _tee(process: subprocess.Popen, log_paths: list[str]) -> int:
+  """Appends the process's output to every log (each run directory of a packed job has the
+  job's whole log); its exit status once it ends."""
+  logs = [open(path, "ab") for path in log_paths]
+  try:
+    for line in process.stdout:
+      for log in logs:
+        log.write(line)
+        log.flush()
+  finally:
+    for log in logs:
+      log.close()
+  return process.wait()
 
 
 def _log(path: str, **entry) -> None:
@@ -54,8 +78,8 @@ def execute(campaign: Campaign, root: str, jobs: list[Job], model: TimeModel, mi
   try:
     for i, job in enumerate(jobs, 1):
       left = minutes * 60 - (time.time() - start)
-      need = (job.segment_s if job.split else job.estimate_s) + (
-          0 if _has_dataset(campaign, job.task, job.algo) else model.dataset_s)
+      need = ((job.segment_s if job.split else job.estimate_s)
+              + model.dataset_s * _missing_datasets(campaign, job))
       if need > left or received:
         print(f"stopping before {job.workdir}: it needs ~{need / 60:.1f} min and "
               f"{max(left, 0) / 60:.1f} are left; rerun to continue", flush=True)
@@ -63,17 +87,16 @@ def execute(campaign: Campaign, root: str, jobs: list[Job], model: TimeModel, mi
         return 128 + received[0] if received else PAUSED
       argv = job.argv(campaign, sys.executable) + [f"--max_minutes={left / 60:.3f}"]
       print(f"[{i}/{len(jobs)}] python {' '.join(argv[1:])}", flush=True)
-      os.makedirs(job.workdir, exist_ok=True)
       t0 = time.time()
-      with open(os.path.join(job.workdir, "log.txt"), "a") as out:
-        child[0] = subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT,
-                                    start_new_session=True, preexec_fn=_die_with_parent)
-        rc = child[0].wait()
+      logs = [os.path.join(w, "log.txt") for w in job.workdirs]
+      child[0] = _start(argv, logs, start_new_session=True, preexec_fn=_die_with_parent)
+      rc = _tee(child[0], logs)
       child[0] = None
       rc = 128 - rc if rc < 0 else rc
       _log(log, event="job", workdir=job.workdir, command=shlex.join(["python"] + argv[1:]), rc=rc,
            seconds=round(time.time() - t0, 1))
-      print(f"  rc={rc} after {time.time() - t0:.0f} s: {_last_line(job.workdir)}", flush=True)
+      print(f"  rc={rc} after {time.time() - t0:.0f} s: {_last_line(job.workdirs[-1])}",
+            flush=True)
       if rc == PAUSED or rc >= 128:
         return rc
       if rc != 0:
@@ -92,11 +115,10 @@ def _last_line(workdir: str) -> str:
   return lines[-1][:300] if lines else ""
 
 
-def run_command(argv: list[str], cwd: str, log_path: str) -> int:
-  """One job as a submitit task: the command, its output appended to `log_path`; its exit status."""
-  os.makedirs(os.path.dirname(log_path), exist_ok=True)
-  with open(log_path, "a") as out:
-    return subprocess.run(argv, cwd=cwd, stdout=out, stderr=subprocess.STDOUT).returncode
+def run_command(argv: list[str], cwd: str, log_paths: list[str]) -> int:
+  """One job as a submitit task: the command, its output appended to each of `log_paths` (one
+  per run directory); its exit status."""
+  return _tee(_start(argv, log_paths, cwd=cwd), log_paths)
 
 
 def submit(campaign: Campaign, root: str, jobs: list[Job], executor: str, budget_min: float,
@@ -116,7 +138,7 @@ def submit(campaign: Campaign, root: str, jobs: list[Job], executor: str, budget
   ex.update_parameters(timeout_min=math.ceil(budget_min) + 5)
   argvs = [j.argv(campaign, sys.executable) + [f"--max_minutes={budget_min}"] for j in jobs]
   handles = ex.map_array(run_command, argvs, [os.getcwd()] * len(jobs),
-                         [os.path.join(j.workdir, "log.txt") for j in jobs])
+                         [[os.path.join(w, "log.txt") for w in j.workdirs] for j in jobs])
   for job, handle in zip(jobs, handles):
     print(f"submitted {handle.job_id}: {job.workdir}", flush=True)
   if executor != "local":

@@ -1,5 +1,6 @@
 """experiments.campaign: a tiny campaign planned within its budget, run, killed mid-job, resumed,
 packed on the "device", collected and reported; experiments.run --max_minutes; submitit."""
+import dataclasses
 import json
 import os
 import signal
@@ -63,7 +64,8 @@ def test_plan_packs_seeds_within_the_budget(setup, tmp_path):
     jobs = cl.plan(campaign, str(tmp_path), budget, MODEL)
     assert len(jobs) == 8 // seeds and {j.num_seeds for j in jobs} == {seeds}
     assert all(j.estimate_s == pytest.approx(estimate) and not j.split for j in jobs)
-    assert sorted((j.task, j.algo, j.seed + k) for j in jobs for k in range(j.num_seeds)) == sorted(every)
+    assert sorted((t, j.algo, j.seed + k) for j in jobs for t in j.tasks
+                  for k in range(j.num_seeds)) == sorted(every)
   jobs = cl.plan(campaign, str(tmp_path), 12, MODEL)  # one learner (16 s) does not fit: split
   assert [(j.num_seeds, j.split, j.leases) for j in jobs] == [(2, True, 2)] * 4  # 18.75 s / 11 s
   assert "runs across ~2 leases" in cl.describe(campaign, str(tmp_path), jobs, MODEL, 12)
@@ -78,7 +80,7 @@ def test_plan_packs_seeds_within_the_budget(setup, tmp_path):
   assert model.step_s("gcql", "bfloat16", 1)[0] == pytest.approx(1 / 3040, rel=1e-3)
   assert model.step_s("td3bc", "float32", 1) == (pytest.approx(2 / 2282, rel=1e-3), "fallback")
   jobs = cl.plan(paper, str(tmp_path), 20 * 60, model)
-  assert len({(j.task, j.algo, j.seed + k) for j in jobs for k in range(j.num_seeds)}) == 45
+  assert len({(t, j.algo, j.seed + k) for j in jobs for t in j.tasks for k in range(j.num_seeds)}) == 45
   assert sum(j.num_seeds for j in jobs) == 45 and not any(j.split for j in jobs)
   assert all(j.estimate_s + 150 <= 20 * 60 for j in jobs)
   assert [j.num_seeds for j in jobs[:10]] == [1] * 5 + [2, 2, 1] + [3, 2]  # gcql, cql, redq
@@ -252,3 +254,77 @@ def test_submitit_local_executor_runs_the_plan(setup, tmp_path):
   assert out.stdout.count("submitted") == 1
   summary = json.load(open(f"{tmp_path}/one/hopper_random/gcql/s0-1/summary.json"))
   assert summary["evaluations"] == 3 and len(summary["max_normalized_score"]["per_seed"]) == 2
+
+
+def fake_unfinished_run(path, seeds, updates_done):
+  """A run directory as a killed job leaves it: config.json and a checkpoint's meta.json."""
+  os.makedirs(f"{path}/checkpoints/iter_000001")
+  s = dict(online_steps=200, t_online=100)
+  json.dump({"config": {"seed": seeds[0], "num_seeds": len(seeds), "schedule": s}},
+            open(f"{path}/config.json", "w"))
+  json.dump({"updates": updates_done}, open(f"{path}/checkpoints/iter_000001/meta.json", "w"))
+
+
+def test_plan_packs_tasks_of_one_env_within_the_budget(setup, tmp_path):
+  """Tasks of one env with the same pending seeds share a job when all their learners fit (4
+  learners: 0.175 s a step, 1 s + 150 x 0.175 = 27.25 s; 6: 34.75 s), in near-equal packs;
+  unfinished run directories at one checkpoint resume in one job; pack_tasks=False: one task
+  per job."""
+  data = os.path.dirname(cl.load_campaign(setup[0]).datasets["hopper_random"])
+  tasks = ("hopper_random", "hopper_medium", "hopper_expert")
+  spec = write_campaign(tmp_path / "three.py", tasks=tasks, algos=("gcql",),
+                        datasets={t: f"{data}/hopper_random_tiny.hdf5" for t in tasks})
+  campaign = cl.load_campaign(spec)
+  root = str(tmp_path / "results")
+  jobs = cl.plan(campaign, root, 30, MODEL)
+  assert [(j.tasks, j.num_seeds, j.learners) for j in jobs] == [(tasks[:2], 2, 4), (tasks[2:], 2, 2)]
+  assert jobs[0].estimate_s == pytest.approx(MODEL.seconds("gcql", "float32", 4, 150))
+  assert jobs[0].workdir == f"{root}/three/{{task}}/gcql/s0-1"
+  assert jobs[0].workdirs == [f"{root}/three/{t}/gcql/s0-1" for t in tasks[:2]]
+  argv = jobs[0].argv(campaign)
+  assert "--config=hopper_random,hopper_medium" in argv and f"--workdir={jobs[0].workdir}" in argv
+  assert [a for a in argv if a.startswith("--dataset_path=")] == [
+      f"--dataset_path={campaign.datasets[t]}" for t in tasks[:2]]
+  assert [j.tasks for j in cl.plan(campaign, root, 40, MODEL)] == [tasks]
+  single = dataclasses.replace(campaign, pack_tasks=False)
+  assert [j.tasks for j in cl.plan(single, root, 40, MODEL)] == [(t,) for t in tasks]
+
+  for t in tasks[:2]:
+    fake_unfinished_run(f"{root}/three/{t}/gcql/s0-1", (0, 1), 100)
+  resume, rest = cl.plan(campaign, root, 30, MODEL)
+  assert (resume.tasks, resume.resume, resume.updates_left) == (tasks[:2], True, 50)
+  assert resume.workdirs == [f"{root}/three/{t}/gcql/s0-1" for t in tasks[:2]]
+  assert rest.tasks == tasks[2:] and not rest.resume
+  assert "hopper_random+hopper_medium/gcql/s0-1 (resume)" in cl.describe(campaign, root, [resume],
+                                                                          MODEL, 30)
+
+
+def test_packed_campaign_job_killed_resumes_per_cell(setup, tmp_path):
+  """A job of two tasks x one seed (2 learners: 19.75 s of the 21 s budget) killed after its first
+  checkpoint: both cells partial, resumed by one packed job, then done and never rerun."""
+  spec = write_campaign(tmp_path / "packed.py", algos=("gcql",), seeds=1,
+                        datasets={t: os.path.join(setup[1]["ADAPTIVE_Q_DATA"], f"{t}_tiny.hdf5")
+                                  for t in ("hopper_random", "hopper_medium")})
+  env, root = setup[1], str(tmp_path / "results")
+  common = [f"--campaign={spec}", f"--results_root={root}", "--budget_min=0.35", *RATES]
+  runs = [f"{root}/packed/{t}/gcql/s0" for t in ("hopper_random", "hopper_medium")]
+  proc = subprocess.Popen([sys.executable, "-m", "experiments.campaign", "run", *common],
+                          cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                          start_new_session=True)
+  _wait_for(f"{runs[1]}/checkpoints/iter_000000/meta.json")
+  os.killpg(proc.pid, signal.SIGKILL)
+  proc.wait()
+  campaign = cl.load_campaign(spec)
+  assert list(cl.cell_states(campaign, root).values()) == ["partial", "partial"]
+  job, = cl.plan(campaign, root, 21, MODEL)
+  assert job.resume and job.tasks == ("hopper_random", "hopper_medium")
+  out = cli(env, "run", *common)
+  assert out.returncode == 0 and out.stdout.count("rc=0") == 1, out.stdout + out.stderr
+  assert list(cl.cell_states(campaign, root).values()) == ["done", "done"]
+  for run in runs:
+    assert len(json.load(open(f"{run}/config.json"))["resumes"]) == 1
+    assert "hopper_medium gcql x1: max normalized" in open(f"{run}/log.txt").read()
+  out = cli(env, "status", f"--campaign={spec}", f"--results_root={root}")
+  assert "2 done, 0 partial, 0 pending" in out.stdout
+  out = cli(env, "run", *common)
+  assert out.returncode == 0 and "rc=" not in out.stdout
