@@ -255,15 +255,16 @@ def _datasets_and_infos(configs, dataset_paths, dataset_mode, progress, run_info
 def _run_together(configs, records, checkpoints, infos, datasets, layout, backend,
                   checkpoint_every, progress, deadline) -> list[dict]:
   """The unfinished runs in one program, from their common checkpoint (or fresh); summaries."""
-  for info in infos:
-    info["sharding"] = layout.describe()
+  pack = _pack_info(configs)
+  for info, part in zip(infos, pack):
+    info.update(sharding=layout.describe(), **part)
   ckpts = _resume_point(records, checkpoints, infos)
   if ckpts is not None:
     sharding.same_on_every_process(ckpts[0].iteration, "the checkpoint iteration to resume from")
     for k, ckpt in enumerate(ckpts):
       saved = _saved_config(records[k])
       resumed = {"iteration": ckpt.iteration, "commit": infos[k]["commit"],
-                 "at": infos[k]["started"], "devices": layout.num_devices}
+                 "at": infos[k]["started"], "devices": layout.num_devices, **pack[k]}
       infos[k] = {**saved, "resumes": saved.get("resumes", []) + [resumed]}
   env_name = configs[0].env_name
   env = envs.make(env_name, backend=backend)
@@ -282,6 +283,17 @@ def _run_together(configs, records, checkpoints, infos, datasets, layout, backen
   for r, summary in zip(records, summaries):
     r.write_summary(summary)
   return summaries
+
+
+def _pack_info(configs) -> list[dict]:
+  """config.json's `pack` of each packed run: the runs of its program (task, seed, num_seeds) and
+  its learners there [first, last + 1); nothing for a run alone."""
+  if len(configs) == 1:
+    return [{}]
+  runs = [{"task": c.task, "seed": c.seed, "num_seeds": c.num_seeds} for c in configs]
+  ends = np.cumsum([c.num_seeds for c in configs]).tolist()
+  return [{"pack": {"runs": runs, "learners": [end - c.num_seeds, end]}}
+          for c, end in zip(configs, ends)]
 
 
 def _resume_point(records, checkpoints, infos) -> Optional[list]:

@@ -119,6 +119,33 @@ def test_sharded_run_matches_unsharded_per_seed(unsharded, sharded):
     np.testing.assert_allclose(a[k], b[k], rtol=1e-3, atol=1e-4, err_msg=k)
 
 
+def test_packed_runs_sharded_match_unsharded(tiny_dataset, tmp_path):
+  """Two tasks' runs packed into one program, their 2 + 2 learners over the 4 devices: each run's
+  draws exact, floats within rounding, against the same pack on one device (runner.run_packed)."""
+  other = str(tmp_path / "hopper_medium.hdf5")
+  write_d4rl(other, generate_random("hopper", 1500, seed=1), {"task": "hopper_medium"})
+  tasks, paths = ("hopper_random", "hopper_medium"), (tiny_dataset, other)
+  short = {**TINY, "schedule": {**TINY["schedule"], "online_steps": 300}}
+  configs = [make_config(t, "gcql", "quick", seed=3, num_seeds=2, overrides=short) for t in tasks]
+  runner.run_packed(configs, [str(tmp_path / "one" / t) for t in tasks], paths, profile="quick",
+                    env_backend="gymnasium", progress=False, num_devices=1)
+  args = [a for a in flag_args(str(tmp_path / "four" / "{task}"), tiny_dataset, num_seeds=2)
+          if not a.startswith(("--config=", "--dataset_path="))]
+  out = cli("experiments.run", *args, f"--config={','.join(tasks)}", "--online_steps=300",
+            *(f"--dataset_path={p}" for p in paths))
+  assert out.returncode == 0, out.stderr
+  for k, t in enumerate(tasks):
+    saved = json.load(open(tmp_path / "four" / t / "config.json"))
+    assert saved["sharding"]["devices"] == 4 and saved["pack"]["learners"] == [2 * k, 2 * k + 2]
+    got, want = metrics(tmp_path / "four" / t), metrics(tmp_path / "one" / t)
+    assert [sorted(r) for r in got] == [sorted(r) for r in want]
+    for g, w in zip(got, want):
+      for name in EXACT:
+        assert g[name] == w[name], (t, name, g["iteration"])
+      for name in ("critic_loss", "actor_loss", "eval_return", "normalized_score"):
+        np.testing.assert_allclose(g[name], w[name], rtol=RTOL, atol=ATOL, err_msg=name)
+
+
 def test_num_seeds_must_be_a_multiple_of_the_devices(tiny_dataset, tmp_path):
   out = cli("experiments.run", *flag_args(str(tmp_path / "run"), tiny_dataset, num_seeds=6))
   assert out.returncode != 0
