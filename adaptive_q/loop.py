@@ -1,4 +1,4 @@
-"""Algorithm 1 for S learners at once: pre-train, then {collect T_on, update T_off} until the budget.
+"""Algorithm 1 for S learners at once: pre-train, then {collect T_on, update T_off} to the budget.
 
 The learners are one run's seeds, or the seeds of several runs of one env and method packed into
 one compiled program (each run with its own dataset, keys, envs and records: `Trainer`).
