@@ -163,7 +163,7 @@ class Trainer:
     if len(sizes) > 1 and layout.process_count > 1:
       raise ValueError("runs are packed into one process; a multi-process run holds one run")
     local = [n // layout.process_count for n in sizes]
-    self.slices = tuple(slice(a - n, a) for a, n in zip(np.cumsum(local), local))
+    self.slices = tuple(slice(a - n, a) for a, n in zip(np.cumsum(local).tolist(), local))
     spec, s = env.spec, config.schedule
     self.learner = make_learner(config.agent, spec.obs_dim, spec.act_dim, sum(sizes))
     distinct = {id(d): d for d in datasets}  # by identity: a dict given for several runs once
