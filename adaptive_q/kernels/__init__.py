@@ -1,0 +1,1 @@
+"""Hand-written device kernels (Pallas), each beside the plain JAX path it replaces."""
