@@ -261,6 +261,10 @@ def validate(config: Config) -> None:
       (r.batch_size >= 1, f"batch_size={r.batch_size} must be >= 1"),
       (a.compute_dtype in ("float32", "bfloat16"),
        f"compute_dtype={a.compute_dtype!r} must be float32 or bfloat16"),
+      (a.cql_kernel in ("xla", "pallas"), f"cql_kernel={a.cql_kernel!r} must be xla or pallas"),
+      (a.cql_kernel != "pallas" or len(a.hidden_dims) == 2,
+       f"cql_kernel=pallas fuses critics of two hidden layers; hidden_dims={list(a.hidden_dims)} "
+       "has a different depth: use cql_kernel=xla"),
       (s.t_online <= r.online_capacity,
        f"t_online={s.t_online} exceeds online_capacity={r.online_capacity}: one chunk would "
        "overwrite itself; raise online_capacity or lower t_online"),
@@ -304,12 +308,19 @@ def to_dict(config: Config) -> dict:
   return dataclasses.asdict(config)
 
 
+# Fields added to a section after runs were written, with the value every such run ran with.
+ADDED_FIELDS = {"agent": {"cql_kernel": "xla"}}
+
+
 def upgrade_layout(config: dict) -> dict:
   """config.json's `config` entry in today's layout. Before the per-rule sections (issue 17),
   AgentConfig held `batch_size` and every rule's knobs flat (`td3bc_alpha`, `awac_lambda`, ...,
   named as their flags are today, `rule_flag`); such an entry gets `replay.batch_size`, its
   learner's knobs as `agent.rule` and the other rules' knobs dropped (they never acted on the
-  run), so an old run directory resumes. Today's layout is returned unchanged."""
+  run), so an old run directory resumes. A field of ADDED_FIELDS that an entry lacks gets the
+  value its run ran with. Today's layout is returned unchanged."""
+  config = {**config, **{name: {**added, **config.get(name, {})}
+                         for name, added in ADDED_FIELDS.items()}}
   agent = dict(config.get("agent", {}))
   if "batch_size" not in agent:
     return config

@@ -14,6 +14,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from adaptive_q.kernels.fused_mlp import fused_critic_q
+
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 
 
@@ -32,9 +34,12 @@ class MLP(nn.Module):
 
 @dataclasses.dataclass(frozen=True)
 class Critic:
-  """An ensemble of Q(s, a) MLPs; params carry a leading critic axis."""
+  """An ensemble of Q(s, a) MLPs; params carry a leading critic axis. `kernel` says how
+  `apply_tiled` computes: "xla" (plain JAX) or "pallas" (adaptive_q.kernels.fused_mlp, two hidden
+  layers only)."""
   hidden_dims: Sequence[int]
   dtype: Any = jnp.float32
+  kernel: str = "xla"
 
   @property
   def module(self) -> MLP:
@@ -57,7 +62,12 @@ class Critic:
     The same function as `apply` on the tiled observations, computed without tiling them: the
     first layer on [s; a] is s @ W_s (once per state) + a @ W_a (per action), and the small
     a @ W_a is a sum of act_dim broadcast products that XLA fuses with the bias and ReLU.
+    With kernel "pallas" the B x K rows [s; a] are built and scored by `fused_critic_q`.
     """
+    if self.kernel == "pallas":
+      b, k, _ = actions.shape
+      rows = jnp.concatenate([jnp.repeat(obs, k, axis=0), actions.reshape(b * k, -1)], axis=-1)
+      return fused_critic_q(params, rows, self.dtype).reshape(-1, b, k)
     d, o = self.dtype, obs.shape[-1]
     depth = len(self.hidden_dims)
 

@@ -143,6 +143,14 @@ def test_the_flat_layout_of_old_runs_reads_as_todays(algo):
   assert upgrade_layout(now) == now
 
 
+def test_a_run_written_before_cql_kernel_reads_as_the_xla_kernel():
+  """Runs written before the knob existed ran the XLA path: they resume under cql_kernel=xla."""
+  from adaptive_q.config import to_dict, upgrade_layout
+  now = json.loads(json.dumps(to_dict(make_config("hopper_random", "gcql", "quick"))))
+  before = {**now, "agent": {k: v for k, v in now["agent"].items() if k != "cql_kernel"}}
+  assert upgrade_layout(before) == now and upgrade_layout(flat_layout(before)) == now
+
+
 @pytest.mark.parametrize("algo,section,knobs", [
     ("gcql", None, {}), ("cql", "CQLConfig", {"policy_eval_start": 40_000}),
     ("td3bc_gc", "TD3BCConfig", {"alpha": 2.5, "policy_freq": 2}),

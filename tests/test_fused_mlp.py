@@ -13,9 +13,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from adaptive_q.agents.gcql import GCQLLearner
+from adaptive_q.config import make_config
 from adaptive_q.kernels import fused_mlp
 from adaptive_q.networks import Critic
-from tests.test_learner import ACT
+from tests.test_learner import ACT, CFG, OBS, make_batch
 
 
 def ensemble(din, hidden, groups, seed=0):
@@ -135,3 +137,33 @@ def test_the_kernels_lower_to_triton_for_a_gpu():
     assert text.count("__gpu$xla.gpu.triton") == 2
     assert text.count("grid_x = 20 : i32, grid_y = 8 : i32, grid_z = 2 : i32") == 2
     assert 'name = "fused_critic_q_fwd"' in text and 'name = "fused_critic_q_bwd"' in text
+
+
+def test_one_gcql_update_with_the_kernels_equals_the_xla_one():
+  """Two seeds, one with W = 1 (runs the penalty through the capacity block) and one with W = 0:
+  the same new state from cql_kernel=pallas as from xla. Adam's first step is lr g / (|g| + eps),
+  insensitive to float32 rounding of g unless |g| is near eps, hence 1e-6 absolute on the
+  parameters (lr = 3e-4 steps)."""
+  states, metrics = [], []
+  for kernel in ("xla", "pallas"):
+    learner = GCQLLearner(dataclasses.replace(CFG, cql_kernel=kernel), OBS, ACT, num_seeds=2)
+    state = learner.init(jax.random.PRNGKey(0))
+    batch = {k: np.stack([v, v[::-1]]) for k, v in make_batch(1).items()}
+    keys = jax.random.split(jax.random.PRNGKey(5), 2)
+    new, m = jax.jit(learner.step)(state, batch, jnp.array([1.0, 0.0]), keys)
+    states.append(new)
+    metrics.append(m)
+  assert float(metrics[1]["cql_penalty"][0]) > 0 and float(metrics[1]["cql_penalty"][1]) == 0
+  np.testing.assert_allclose(metrics[1]["cql_penalty"], metrics[0]["cql_penalty"], rtol=1e-5)
+  for a, b in zip(jax.tree.leaves(states[1]), jax.tree.leaves(states[0])):
+    np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+
+
+def test_config_takes_the_knob_and_refuses_what_it_cannot_fuse():
+  assert make_config("hopper_random").agent.cql_kernel == "xla"
+  assert make_config("hopper_random", overrides={"agent": {"cql_kernel": "pallas"}}).agent.cql_kernel == "pallas"
+  with pytest.raises(ValueError, match="cql_kernel='triton' must be xla or pallas"):
+    make_config("hopper_random", overrides={"agent": {"cql_kernel": "triton"}})
+  with pytest.raises(ValueError, match=r"cql_kernel=pallas fuses critics of two hidden layers; "
+                                       r"hidden_dims=\[256, 256, 256\]"):
+    make_config("hopper_random", "cql", overrides={"agent": {"cql_kernel": "pallas"}})

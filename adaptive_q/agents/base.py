@@ -49,6 +49,8 @@ class AgentConfig:
   cql_num_actions: int = 10      # per source: random, pi(s), pi(s')
   cql_temperature: float = 1.0
   compute_dtype: str = "float32"  # matmul dtype: float32 | bfloat16
+  cql_kernel: str = "xla"        # Q of the CQL(H) rows: xla | pallas (the fused kernels of
+                                 # adaptive_q.kernels.fused_mlp; two hidden layers only)
   rule: Any = None               # the learner's own section (LEARNERS[learner].section); None:
                                  # its defaults, or a rule without one (gcql)
 
@@ -127,7 +129,7 @@ class AgentBase:
 
   @property
   def critic(self) -> Critic:
-    return Critic(tuple(self.config.hidden_dims), self.dtype)
+    return Critic(tuple(self.config.hidden_dims), self.dtype, self.config.cql_kernel)
 
   @property
   def sampler(self) -> Sampler:
