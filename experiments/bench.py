@@ -11,6 +11,7 @@ Measures, in one process on whatever device JAX has:
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 import platform
 import time
@@ -31,6 +32,8 @@ flags.DEFINE_string("out", None, "Write the results as JSON here.")
 flags.DEFINE_list("algos", ["gcql", "cql", "redq"], "Methods to time.")
 flags.DEFINE_list("seeds", ["1", "5"], "Numbers of vmapped seeds.")
 flags.DEFINE_list("dtypes", ["float32"], "compute_dtype variants for gcql.")
+flags.DEFINE_list("cql_kernels", ["xla"], "cql_kernel variants for gcql (xla, pallas), timed "
+                  "side by side in this process.")
 flags.DEFINE_string("precision", "default", "jax_default_matmul_precision.")
 flags.DEFINE_integer("updates", 2000, "Updates per timed call (the fused chunk size).")
 flags.DEFINE_integer("repeats", 3, "Timed calls after one warm-up call.")
@@ -164,17 +167,19 @@ def main(argv):
          "agent": dataclasses.asdict(base.agent), "batch_size": base.replay.batch_size,
          "fused": [], "naive": None}
   for algo in FLAGS.algos:
-    for dtype in (FLAGS.dtypes if algo == "gcql" else ["float32"]):
+    variants = itertools.product(FLAGS.dtypes, FLAGS.cql_kernels) if algo == "gcql" else [
+        ("float32", "xla")]
+    for dtype, kernel in variants:
       cfg = make_config("hopper_random", algo, FLAGS.profile,
-                        overrides={"agent": {"compute_dtype": dtype}})
+                        overrides={"agent": {"compute_dtype": dtype, "cql_kernel": kernel}})
       for s in seeds:
         named = {"default": None, "plain": (0, s), "exact": tuple(range(s + 1))}
-        variants = [named[v] for v in FLAGS.capacity_variants] if algo == "gcql" and s > 1 else [None]
-        for caps in variants:
+        capacities = [named[v] for v in FLAGS.capacity_variants] if algo == "gcql" and s > 1 else [None]
+        for caps in capacities:
           r = time_fused(cfg, s, rows, caps)
-          r.update(algo=algo, compute_dtype=dtype)
+          r.update(algo=algo, compute_dtype=dtype, cql_kernel=kernel)
           out["fused"].append(r)
-          print(f"{algo:5s} {dtype:8s} S={s} caps={r['capacities']}: "
+          print(f"{algo:5s} {dtype:8s} {kernel:6s} S={s} caps={r['capacities']}: "
                 f"{r['updates_per_s_total']:9.0f} upd/s total, {r['updates_per_s_per_seed']:8.0f}/seed, "
                 f"compile {r['compile_s']:.0f}s, {r['model_flops_per_s'] / 1e12:.1f} TFLOP/s (model)",
                 flush=True)
@@ -184,10 +189,12 @@ def main(argv):
     out["fused_over_naive"] = fused1["updates_per_s_total"] / out["naive"]["updates_per_s_total"]
     print(f"naive gcql S=1: {out['naive']['updates_per_s_total']:.0f} upd/s; "
           f"fused/naive = {out['fused_over_naive']:.1f}x", flush=True)
-  singles = {r["algo"]: r for r in out["fused"] if r["num_seeds"] == 1 and r["compute_dtype"] == "float32"}
+  singles = {(r["algo"], r["cql_kernel"]): r for r in out["fused"]
+             if r["num_seeds"] == 1 and r["compute_dtype"] == "float32"}
   for r in out["fused"]:
-    if r["num_seeds"] > 1 and r["algo"] in singles:
-      r["total_over_single_seed"] = r["updates_per_s_total"] / singles[r["algo"]]["updates_per_s_total"]
+    single = singles.get((r["algo"], r["cql_kernel"]))
+    if r["num_seeds"] > 1 and single:
+      r["total_over_single_seed"] = r["updates_per_s_total"] / single["updates_per_s_total"]
   if dev.platform != "cpu":
     out["matmul_flops_per_s"] = {d: matmul_rate(getattr(jnp, d)) for d in ("float32", "bfloat16")}
     out["peak_bytes_in_use"] = dev.memory_stats().get("peak_bytes_in_use")

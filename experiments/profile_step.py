@@ -11,8 +11,10 @@ bytes per update. The optimized HLO goes beside it (gzipped), so a fusion named 
 be read; the raw trace only with --keep_trace.
 
 Variants (third field): `always` computes the CQL block for every learner with no branch (W
-multiplies it); `base` is the step of commit acbed50, imported from build/baseline (made by
-`experiments/baseline.sh`), so old and new run side by side in one process on one card.
+multiplies it); `pallas` scores the CQL rows with the fused Pallas kernels (cql_kernel=pallas;
+XLA's FLOP and byte counts leave the kernels out); `base` is the step of commit acbed50, imported
+from build/baseline (made by `experiments/baseline.sh`), so old and new run side by side in one
+process on one card.
 """
 from __future__ import annotations
 
@@ -57,8 +59,10 @@ def _baseline(algo):
 def profile_case(case: str, rows) -> dict:
   parts = case.split(":")
   algo, num, variant = parts[0], int(parts[1]), (parts[2] if len(parts) > 2 else "default")
-  cfg = make_config("hopper_random", algo, FLAGS.profile, overrides={"agent": {"compute_dtype": FLAGS.dtype}})
-  caps = {"default": None, "base": None, "always": (num,), "plain": (0, num)}[variant]
+  kernel = "pallas" if variant == "pallas" else "xla"
+  cfg = make_config("hopper_random", algo, FLAGS.profile,
+                    overrides={"agent": {"compute_dtype": FLAGS.dtype, "cql_kernel": kernel}})
+  caps = {"default": None, "base": None, "always": (num,), "plain": (0, num), "pallas": None}[variant]
   if cfg.agent.learner != "gcql":
     raise ValueError(f"{algo}: profile_step covers the GCQL learner family (gcql, redq, gcql_*, redq_online)")
   learner_cls, replay_cls, chunk_fn = GCQLLearner, DeviceReplay, make_train_chunk
@@ -92,7 +96,7 @@ def profile_case(case: str, rows) -> dict:
       with open(pb[0], "rb") as src, gzip.open(os.path.join(FLAGS.out_dir, f"trace_{tag}.xplane.pb.gz"), "wb") as dst:
         dst.write(src.read())
   return {"case": case, "algo": algo, "learners": num, "variant": variant, "capacities": list(learner.capacities),
-          "dtype": FLAGS.dtype, "updates_per_call": FLAGS.updates, "compile_s": round(compile_s, 1),
+          "dtype": FLAGS.dtype, "cql_kernel": kernel, "updates_per_call": FLAGS.updates, "compile_s": round(compile_s, 1),
           "wall_us_per_update": round(wall / FLAGS.updates * 1e6, 2),
           "updates_per_s_total": round(num * FLAGS.updates / wall, 1),
           "cql_fraction": float(np.mean(m["conservative_weight"])),

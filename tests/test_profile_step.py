@@ -22,13 +22,14 @@ def test_kernel_kinds():
   assert kind_of("Memcpy DtoH") == "copy"
 
 
-def test_one_case_on_the_cpu(tmp_path):
-  out = subprocess.run([sys.executable, "-m", "experiments.profile_step", "--cases=gcql:1",
+def test_one_case_and_its_pallas_variant_on_the_cpu(tmp_path):
+  out = subprocess.run([sys.executable, "-m", "experiments.profile_step", "--cases=gcql:1,gcql:1:pallas",
                         "--updates=2", "--repeats=1", "--dataset_size=500", "--profile=quick",
                         f"--out_dir={tmp_path}"], cwd=REPO, capture_output=True, text=True,
                        timeout=300)
   assert out.returncode == 0, out.stderr[-2000:]
-  case = json.load(open(tmp_path / "profile.json"))["cases"][0]
+  case, fused = json.load(open(tmp_path / "profile.json"))["cases"]
+  assert (fused["case"], fused["cql_kernel"], case["cql_kernel"]) == ("gcql:1:pallas", "pallas", "xla")
   assert case["case"] == "gcql:1" and case["updates_per_call"] == 2 and case["wall_us_per_update"] > 0
   assert abs(case["updates_per_s_total"] - 1e6 / case["wall_us_per_update"]) < 1  # one learner
   assert any(p["name"].startswith("/host") for p in case["planes"])  # the trace was read
