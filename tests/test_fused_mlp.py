@@ -92,8 +92,9 @@ def test_padding_is_inert_whatever_it_holds():
   nor any gradient entry of the real weights (the padded weights are zero, padded rows get dq = 0)."""
   din, h, groups, num_rows = 14, 32, 2, 40
   _, params = ensemble(din, (h, h), groups)
-  launch = fused_mlp._plan(num_rows, fused_mlp.Tiles(rows=16, cols=16, splits=2), jnp.float32, True)
-  rp, dp = launch.splits * launch.span, fused_mlp._width(din)
+  tiles = fused_mlp.Tiles(fwd_rows=16, fwd_cols=16, bwd_rows=16, bwd_cols=16, splits=2)
+  launches = fused_mlp._plan(num_rows, h, tiles, jnp.float32, True)
+  rp, dp = launches[0].splits * launches[0].span, fused_mlp._width(din)
   assert rp > num_rows and dp > din
   (k1, c1), (k2, c2), (k3, _) = ((params[f"Dense_{i}"]["kernel"], params[f"Dense_{i}"]["bias"])
                                  for i in range(3))
@@ -103,7 +104,7 @@ def test_padding_is_inert_whatever_it_holds():
   dq = fused_mlp._pad(jax.random.normal(jax.random.PRNGKey(3), (groups, num_rows)), (groups, rp))
 
   def run(x):
-    q, vjp = jax.vjp(lambda *w: fused_mlp._q(launch, *w, x), *weights)
+    q, vjp = jax.vjp(lambda *w: fused_mlp._q(launches, *w, x), *weights)
     dw1, *rest = vjp(dq)
     return q[:, :num_rows], [dw1[:, :din], *rest]
 
@@ -124,19 +125,31 @@ def test_seeds_under_vmap_equal_one_call_each():
     assert_close(jax.tree.map(lambda p: p[s], both), one, 1e-6)
 
 
-def test_the_kernels_lower_to_triton_for_a_gpu():
-  """The Triton lowering (no GPU needed) of the gradient at the paper's shapes, 2 seeds vmapped:
-  one forward and one backward kernel, grid (critics x column blocks, splits, seeds)."""
+def cuda_text(dtype=jnp.float32) -> str:
+  """The lowering for CUDA (Triton IR inside, no GPU needed) of the kernels' gradient at the
+  paper's shapes: 5 critics of 256 x 2, 7,680 rows of 14 inputs, 2 seeds under vmap."""
   critic = Critic((256, 256))
   params = jax.vmap(lambda k: critic.init(k, 5, 11, 3))(jax.random.split(jax.random.PRNGKey(0), 2))
+  loss = lambda p, x: jnp.sum(jax.vmap(
+      lambda p, x: fused_mlp.fused_critic_q(p, x, dtype, interpret=False))(p, x))
   rows = jnp.zeros((2, 7680, 14))
+  return jax.jit(jax.grad(loss)).trace(params, rows).lower(lowering_platforms=("cuda",)).as_text()
+
+
+def test_the_kernels_lower_to_triton_for_a_gpu():
+  """One forward and one backward kernel, grid (5 critics x 8 column blocks, 8 splits, 2 seeds);
+  `using_tiles` sets the blocks of the kernels traced inside it."""
   for dtype in (jnp.float32, jnp.bfloat16):
-    loss = lambda p, x: jnp.sum(jax.vmap(
-        lambda p, x: fused_mlp.fused_critic_q(p, x, dtype, interpret=False))(p, x))
-    text = jax.jit(jax.grad(loss)).trace(params, rows).lower(lowering_platforms=("cuda",)).as_text()
+    text = cuda_text(dtype)
     assert text.count("__gpu$xla.gpu.triton") == 2
-    assert text.count("grid_x = 20 : i32, grid_y = 8 : i32, grid_z = 2 : i32") == 2
+    assert text.count("grid_x = 40 : i32, grid_y = 8 : i32, grid_z = 2 : i32") == 2
     assert 'name = "fused_critic_q_fwd"' in text and 'name = "fused_critic_q_bwd"' in text
+  tiles = fused_mlp.Tiles.from_spec("bwd_cols=64/splits=4")
+  assert tiles == dataclasses.replace(fused_mlp.Tiles(), bwd_cols=64, splits=4)
+  with fused_mlp.using_tiles(tiles):
+    text = cuda_text()
+  assert "grid_x = 40 : i32, grid_y = 4 : i32" in text and "grid_x = 20 : i32, grid_y = 4" in text
+  assert "grid_y = 8" in cuda_text()  # the defaults again outside the block
 
 
 def test_one_gcql_update_with_the_kernels_equals_the_xla_one():
