@@ -35,3 +35,12 @@ def test_one_case_and_its_pallas_variant_on_the_cpu(tmp_path):
   assert any(p["name"].startswith("/host") for p in case["planes"])  # the trace was read
   with gzip.open(tmp_path / "hlo_gcql_1.txt.gz", "rt") as f:
     assert "ENTRY" in f.read()
+
+
+def test_kernel_resources_writes_each_kernels_triton_ir(tmp_path):
+  """experiments.kernel_resources' first step (the second needs the triton package)."""
+  from experiments import kernel_resources
+  kernel_resources.lower(str(tmp_path), ["default"])
+  cases = json.load(open(tmp_path / "cases.json"))
+  assert len(cases) == 8 and cases["w23_bfloat16_default_bwd"]["warps"] == 8
+  assert all('"tt.dot"' in (tmp_path / f"{name}.ttir").read_text() for name in cases)
