@@ -24,6 +24,7 @@ from absl import app, flags
 from adaptive_q.agents import make_learner, make_update_fn
 from adaptive_q.agents.gcql import GCQLLearner
 from adaptive_q.config import make_config
+from adaptive_q.kernels import fused_mlp
 from adaptive_q.loop import make_train_chunk
 from adaptive_q.replay import DeviceReplay, OnlineOfflineReplay
 
@@ -34,6 +35,8 @@ flags.DEFINE_list("seeds", ["1", "5"], "Numbers of vmapped seeds.")
 flags.DEFINE_list("dtypes", ["float32"], "compute_dtype variants for gcql.")
 flags.DEFINE_list("cql_kernels", ["xla"], "cql_kernel variants for gcql (xla, pallas), timed "
                   "side by side in this process.")
+flags.DEFINE_list("pallas_tiles", ["default"], "Block sizes timed for cql_kernel=pallas, each a "
+                  "fused_mlp.Tiles.from_spec spec, e.g. default,bwd_cols=64/splits=16.")
 flags.DEFINE_string("precision", "default", "jax_default_matmul_precision.")
 flags.DEFINE_integer("updates", 2000, "Updates per timed call (the fused chunk size).")
 flags.DEFINE_integer("repeats", 3, "Timed calls after one warm-up call.")
@@ -44,6 +47,12 @@ flags.DEFINE_list("capacity_variants", ["default", "plain"],
                   "CQL block sizes timed for gcql with S > 1: default (0, ~S/2, ~3S/4, S), "
                   "plain ((0, S): the penalty for every seed, like a vmapped select), "
                   "exact ((0, 1, ..., S)).")
+
+
+def kernel_variants() -> list[tuple[str, object]]:
+  """(cql_kernel, Tiles spec or None) pairs to time: each --pallas_tiles spec for pallas."""
+  return [(kernel, spec) for kernel in FLAGS.cql_kernels
+          for spec in (FLAGS.pallas_tiles if kernel == "pallas" else [None])]
 
 
 def synthetic_rows(n, obs_dim, act_dim, seed=0):
@@ -167,19 +176,20 @@ def main(argv):
          "agent": dataclasses.asdict(base.agent), "batch_size": base.replay.batch_size,
          "fused": [], "naive": None}
   for algo in FLAGS.algos:
-    variants = itertools.product(FLAGS.dtypes, FLAGS.cql_kernels) if algo == "gcql" else [
-        ("float32", "xla")]
-    for dtype, kernel in variants:
+    variants = itertools.product(FLAGS.dtypes, kernel_variants()) if algo == "gcql" else [
+        ("float32", ("xla", None))]
+    for dtype, (kernel, tiles) in variants:
       cfg = make_config("hopper_random", algo, FLAGS.profile,
                         overrides={"agent": {"compute_dtype": dtype, "cql_kernel": kernel}})
       for s in seeds:
         named = {"default": None, "plain": (0, s), "exact": tuple(range(s + 1))}
         capacities = [named[v] for v in FLAGS.capacity_variants] if algo == "gcql" and s > 1 else [None]
         for caps in capacities:
-          r = time_fused(cfg, s, rows, caps)
-          r.update(algo=algo, compute_dtype=dtype, cql_kernel=kernel)
+          with fused_mlp.using_tiles(fused_mlp.Tiles.from_spec(tiles or "default")):
+            r = time_fused(cfg, s, rows, caps)
+          r.update(algo=algo, compute_dtype=dtype, cql_kernel=kernel, pallas_tiles=tiles)
           out["fused"].append(r)
-          print(f"{algo:5s} {dtype:8s} {kernel:6s} S={s} caps={r['capacities']}: "
+          print(f"{algo:5s} {dtype:8s} {kernel:6s} {tiles or '':12s} S={s} caps={r['capacities']}: "
                 f"{r['updates_per_s_total']:9.0f} upd/s total, {r['updates_per_s_per_seed']:8.0f}/seed, "
                 f"compile {r['compile_s']:.0f}s, {r['model_flops_per_s'] / 1e12:.1f} TFLOP/s (model)",
                 flush=True)
@@ -189,10 +199,10 @@ def main(argv):
     out["fused_over_naive"] = fused1["updates_per_s_total"] / out["naive"]["updates_per_s_total"]
     print(f"naive gcql S=1: {out['naive']['updates_per_s_total']:.0f} upd/s; "
           f"fused/naive = {out['fused_over_naive']:.1f}x", flush=True)
-  singles = {(r["algo"], r["cql_kernel"]): r for r in out["fused"]
+  singles = {(r["algo"], r["cql_kernel"], r["pallas_tiles"]): r for r in out["fused"]
              if r["num_seeds"] == 1 and r["compute_dtype"] == "float32"}
   for r in out["fused"]:
-    single = singles.get((r["algo"], r["cql_kernel"]))
+    single = singles.get((r["algo"], r["cql_kernel"], r["pallas_tiles"]))
     if r["num_seeds"] > 1 and single:
       r["total_over_single_seed"] = r["updates_per_s_total"] / single["updates_per_s_total"]
   if dev.platform != "cpu":
