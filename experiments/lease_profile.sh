@@ -9,5 +9,6 @@ out=/tmp/aq/prof
 mkdir -p "$out"
 run() { name=$1; shift; python3 -m experiments.profile_step --out_dir="$out/$name" "$@"; }
 run f32 --keep_trace --cases=gcql:1,gcql:20 --updates=200
+run pallas --cases=gcql:1,gcql:1:pallas,gcql:20:pallas,gcql:20 --updates=200
 run f32_more --cases=gcql:1:base,gcql:20:base,gcql:20:always,redq:1 --updates=200
-run bf16 --dtype=bfloat16 --cases=gcql:20,gcql:1 --updates=200
+run bf16 --dtype=bfloat16 --cases=gcql:20,gcql:1,gcql:20:pallas --updates=200
