@@ -86,7 +86,6 @@ class Tiles:
   fwd_warps: int = 4
   bwd_warps: int = 8
 
-
   @classmethod
   def from_spec(cls, spec: str) -> "Tiles":
     """'default', or fields to change from the defaults as name=value pairs joined by '/'
@@ -95,12 +94,12 @@ class Tiles:
     return cls(**{name: int(value) for name, value in pairs})
 
 
-_tiles_in_use = [Tiles()]
-
 # Software pipelining depth of both kernels' row loops, whose only loads are a tile of rows and
 # of dq (the weights are loaded before the loop). 1 compiles without spills at the defaults;
 # 2 spills ~200-350 bytes in the bf16 forward, 3 adds ~8-16 KiB of shared memory (Triton 3.9).
 NUM_STAGES = 1
+
+_tiles_in_use = [Tiles()]  # the innermost `using_tiles` block's, last
 
 
 @contextlib.contextmanager
