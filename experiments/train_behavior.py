@@ -121,14 +121,14 @@ class RecordingBackend:
 
   def init_collectors(self, num_seeds, seed):
     c = self.inner.init_collectors(num_seeds, seed)
-    c.envs = [self._wrapper(e) for e in c.envs]
+    c.envs.envs = [self._wrapper(e) for e in c.envs.envs]
     return c
 
   def collect(self, policy, params, collectors, num_steps):
     from adaptive_q.data.behavior import LogProbPolicy
     recorder = LogProbPolicy(policy)
     transitions, collectors, info = self.inner.collect(recorder, params, collectors, num_steps)
-    env = collectors.envs[0]  # seed 0 (the behaviour run has one seed)
+    env = collectors.envs.envs[0]  # seed 0 (the behaviour run has one seed)
     chunk = {k: transitions[k][0].copy() for k in ("observations", "actions", "rewards",
                                                    "next_observations")}
     chunk["terminals"] = transitions["terminals"][0] != 0

@@ -4,12 +4,19 @@ This is the CPU default and the reference the MJX backend is checked against. Pe
 makes one batched `policy.act_numpy` call for all envs (collection: one env per seed;
 evaluation: S*E envs). Episode ends auto-reset the env; the stored next_observation is the true
 final observation. Everything is deterministic given the seeds.
+
+The envs themselves live in env groups with one interface: `LocalEnvs` steps them one after
+another in this process (the default, num_workers=0); `adaptive_q.envs.pool.PooledEnvs`
+(num_workers=W) has W worker processes step a fixed contiguous shard each, every worker
+running `LocalEnvs` on its shard. The policy, its RNG and every array the backend returns stay
+in this process, so the pooled backend returns exactly what the sequential one does.
 """
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
-from typing import Any
+from typing import Any, Callable
 
 import gymnasium
 import jax
@@ -49,15 +56,6 @@ def make_gym_env(name: str, d4rl_v2: bool = False,
   return D4RLv2(env, cfg.healthy_reward) if d4rl_v2 else env
 
 
-@dataclasses.dataclass
-class HostCollectors:
-  """Mutable collector state: one live env per seed (episodes continue across calls)."""
-  envs: list[gymnasium.Env]
-  obs: np.ndarray  # [S, obs_dim] float64, the current observation of each env
-  episode_return: np.ndarray  # [S], return so far of each env's current episode
-  rng: np.random.Generator  # the policy's sampling noise
-
-
 def env_seeds(seed: int, n: int) -> list[int]:
   """`n` independent reset seeds derived from `seed`."""
   return [int(s) for s in np.random.SeedSequence(seed).generate_state(n)]
@@ -79,48 +77,126 @@ def _physics(env) -> np.ndarray:
   return state
 
 
+class LocalEnvs:
+  """A group of envs stepped one after another in this process: the sequential backend's
+  collectors (auto_reset) and evaluation envs, and each pool worker's shard of them. Envs are
+  made on demand and kept; a reset with n seeds makes the group its first n envs (a reset with a
+  seed fixes an env's whole state, so a reused env behaves as a fresh one)."""
+
+  def __init__(self, make: Callable[[], gymnasium.Env], auto_reset: bool, envs=()):
+    self.make, self.auto_reset, self.envs, self.size = make, auto_reset, list(envs), 0
+
+  def reset(self, seeds) -> np.ndarray:
+    """Resets env i with seeds[i]; returns the observations [n, obs_dim] (float64)."""
+    while len(self.envs) < len(seeds):
+      self.envs.append(self.make())
+    self.size = len(seeds)
+    return np.stack([env.reset(seed=int(s))[0] for env, s in zip(self.envs, seeds)])
+
+  def step(self, actions: np.ndarray, active: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Steps each active env (mask [n]) with its row of `actions` [k, act_dim] (one per active
+    env, in order) -> (next_obs [k, obs_dim], rewards [k], terminated [k], truncated [k],
+    obs [k, obs_dim]): next_obs is the step's own observation, obs the one to act on next (the
+    reset observation after an episode end when auto_reset, else next_obs)."""
+    next_obs, rewards, terminated, truncated, obs = [], [], [], [], []
+    for i, action in zip(np.flatnonzero(active), actions):
+      env = self.envs[i]
+      o, reward, term, trunc, _ = env.step(action)
+      for out, value in zip((next_obs, rewards, terminated, truncated), (o, reward, term, trunc)):
+        out.append(value)
+      if self.auto_reset and (term or trunc):
+        o, _ = env.reset()
+      obs.append(o)
+    return (np.stack(next_obs), np.array(rewards, np.float64), np.array(terminated, bool),
+            np.array(truncated, bool), np.stack(obs))
+
+  def states(self) -> tuple[np.ndarray, list, list]:
+    """Each env's full MuJoCo integration state (mj_getState) [n, k], its RNG state and its
+    TimeLimit counter."""
+    envs = self.envs[:self.size]
+    return (np.stack([_physics(env) for env in envs]),
+            [env.unwrapped.np_random.bit_generator.state for env in envs],
+            [_time_limit(env)._elapsed_steps for env in envs])
+
+  def set_states(self, physics: np.ndarray, rngs: list, elapsed: list) -> None:
+    """The inverse of `states`."""
+    for env, state, rng, steps in zip(self.envs[:self.size], physics, rngs, elapsed):
+      u = env.unwrapped
+      mujoco.mj_setState(u.model, u.data, np.ascontiguousarray(state, np.float64), _PHYSICS)
+      u.np_random.bit_generator.state = rng
+      _time_limit(env)._elapsed_steps = int(steps)
+
+
+@dataclasses.dataclass
+class HostCollectors:
+  """Mutable collector state: one live env per seed (episodes continue across calls)."""
+  envs: Any  # the group of collector envs: LocalEnvs, or a pool's PooledEnvs
+  obs: np.ndarray  # [S, obs_dim] float64, the current observation of each env
+  episode_return: np.ndarray  # [S], return so far of each env's current episode
+  rng: np.random.Generator  # the policy's sampling noise
+
+
 class GymnasiumBackend:
-  """EnvBackend over `gymnasium.make('<Task>-v5')` envs."""
+  """EnvBackend over `gymnasium.make('<Task>-v5')` envs; `num_workers` > 0 steps them in that
+  many worker processes (adaptive_q/envs/pool.py) with the same results. close() (or garbage
+  collection, or interpreter exit) stops the workers."""
   kind = "gymnasium"
 
-  def __init__(self, name: str, d4rl_v2: bool = False, reset_noise_scale: float | None = None):
-    self._make = lambda: make_gym_env(name, d4rl_v2, reset_noise_scale)
+  def __init__(self, name: str, d4rl_v2: bool = False, reset_noise_scale: float | None = None,
+               num_workers: int = 0):
+    if num_workers < 0:
+      raise ValueError(f"num_workers={num_workers} must be >= 0 (0: step the envs in this process)")
+    env_args = (name, d4rl_v2, reset_noise_scale)
+    self._make = functools.partial(make_gym_env, *env_args)
     probe = self._make()
     self.spec = EnvSpec(name, obs_dim=probe.observation_space.shape[0],
                         act_dim=probe.action_space.shape[0],
                         max_episode_steps=probe.spec.max_episode_steps)
-    self._eval_envs: list[gymnasium.Env] = [probe]
+    self._state_size = mujoco.mj_stateSize(probe.unwrapped.model, _PHYSICS)
+    self.num_workers = num_workers
+    self._pool = None
+    if num_workers:
+      from adaptive_q.envs.pool import EnvPool
+      self._pool = EnvPool(env_args, num_workers)
+    self._eval_envs = self._pool.group("eval") if self._pool else LocalEnvs(self._make, False, [probe])
+
+  def close(self) -> None:
+    """Stops the worker processes (if any); the backend cannot step envs afterwards."""
+    if self._pool is not None:
+      self._pool.close()
+
+  def __enter__(self):
+    return self
+
+  def __exit__(self, *exc):
+    self.close()
 
   def init_collectors(self, num_seeds: int, seed: int) -> HostCollectors:
-    """One env per seed, reset with seeds derived from `seed`."""
+    """One env per seed, reset with seeds derived from `seed`. A pooled backend holds one set
+    of collectors: a second call replaces the first."""
     seeds = env_seeds(seed, num_seeds + 1)
-    envs = [self._make() for _ in range(num_seeds)]
-    obs = np.stack([env.reset(seed=s)[0] for env, s in zip(envs, seeds)])
+    envs = self._pool.group("collect") if self._pool else LocalEnvs(self._make, True)
+    obs = envs.reset(seeds[:num_seeds])
     return HostCollectors(envs, obs, np.zeros(num_seeds), np.random.default_rng(seeds[-1]))
 
   def save_collectors(self, c: HostCollectors) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """Each env's last obs, episode return and full MuJoCo integration state (mj_getState), and
     the RNG states and TimeLimit counters (JSON-able meta)."""
+    physics, env_rngs, elapsed = c.envs.states()
     arrays = {"collectors/obs": c.obs.copy(), "collectors/episode_return": c.episode_return.copy(),
-              "collectors/physics": np.stack([_physics(env) for env in c.envs])}
-    meta = {"policy_rng": c.rng.bit_generator.state,
-            "env_rngs": [env.unwrapped.np_random.bit_generator.state for env in c.envs],
-            "elapsed_steps": [_time_limit(env)._elapsed_steps for env in c.envs]}
+              "collectors/physics": physics}
+    meta = {"policy_rng": c.rng.bit_generator.state, "env_rngs": env_rngs,
+            "elapsed_steps": elapsed}
     return arrays, meta
 
   def restore_collectors(self, c: HostCollectors, arrays, meta, source: str) -> HostCollectors:
     """Fresh collectors `c` set to `save_collectors`' state; ValueError when the physics state
     does not fit this env's model."""
-    for env, state, rng, steps in zip(c.envs, arrays["collectors/physics"], meta["env_rngs"],
-                                      meta["elapsed_steps"]):
-      u = env.unwrapped
-      size = mujoco.mj_stateSize(u.model, _PHYSICS)
-      if state.shape != (size,):
-        raise ValueError(f"collector physics state has {state.shape[0]} values, this env's model "
-                         f"has {size} (another MuJoCo version or env XML?)")
-      mujoco.mj_setState(u.model, u.data, state, _PHYSICS)
-      u.np_random.bit_generator.state = rng
-      _time_limit(env)._elapsed_steps = steps
+    physics = np.asarray(arrays["collectors/physics"])
+    if physics.shape[1:] != (self._state_size,):
+      raise ValueError(f"collector physics state has {physics.shape[-1]} values, this env's "
+                       f"model has {self._state_size} (another MuJoCo version or env XML?)")
+    c.envs.set_states(physics, meta["env_rngs"], meta["elapsed_steps"])
     c.obs[:] = arrays["collectors/obs"]
     c.episode_return[:] = arrays["collectors/episode_return"]
     c.rng.bit_generator.state = meta["policy_rng"]
@@ -130,48 +206,45 @@ class GymnasiumBackend:
               ) -> tuple[dict[str, np.ndarray], HostCollectors, dict[str, Any]]:
     """Steps every seed's env `num_steps` times with stochastic actions (see base.py)."""
     c = collectors
-    num_seeds = len(c.envs)
+    num_seeds = len(c.obs)
     out = {k: np.zeros((num_seeds, num_steps, self.spec.obs_dim), np.float32)
            for k in ("observations", "next_observations")}
     out["actions"] = np.zeros((num_seeds, num_steps, self.spec.act_dim), np.float32)
     for k in ("rewards", "terminals", "timeouts"):
       out[k] = np.zeros((num_seeds, num_steps), np.float32)
     episode_returns: list[list[float]] = [[] for _ in range(num_seeds)]
+    everyone = np.ones(num_seeds, bool)
     for t in range(num_steps):
       actions = policy.act_numpy(params, c.obs[:, None].astype(np.float32), c.rng, False)[:, 0]
       out["observations"][:, t] = c.obs
       out["actions"][:, t] = actions
-      for s, env in enumerate(c.envs):
-        obs, reward, terminated, truncated, _ = env.step(actions[s])
-        out["rewards"][s, t] = reward
-        out["next_observations"][s, t] = obs
-        out["terminals"][s, t] = terminated
-        out["timeouts"][s, t] = truncated and not terminated
-        c.episode_return[s] += reward
-        if terminated or truncated:
-          episode_returns[s].append(float(c.episode_return[s]))
-          c.episode_return[s] = 0.0
-          obs, _ = env.reset()
-        c.obs[s] = obs
+      next_obs, rewards, terminated, truncated, obs = c.envs.step(actions, everyone)
+      out["rewards"][:, t] = rewards
+      out["next_observations"][:, t] = next_obs
+      out["terminals"][:, t] = terminated
+      out["timeouts"][:, t] = truncated & ~terminated
+      c.episode_return += rewards
+      for s in np.flatnonzero(terminated | truncated):
+        episode_returns[s].append(float(c.episode_return[s]))
+        c.episode_return[s] = 0.0
+      c.obs[:] = obs
     return out, c, {"episode_returns": episode_returns}
 
   def evaluate(self, policy: Policy, params: Any, num_episodes: int, seed: int) -> np.ndarray:
     """`num_episodes` deterministic episodes per seed, all S*E envs in lockstep -> [S, E]."""
     num_seeds = _leading_dim(params)
     n = num_seeds * num_episodes
-    while len(self._eval_envs) < n:
-      self._eval_envs.append(self._make())
-    envs = self._eval_envs[:n]
-    obs = np.stack([env.reset(seed=s)[0] for env, s in zip(envs, env_seeds(seed, n))])
+    obs = self._eval_envs.reset(env_seeds(seed, n))
     returns, running = np.zeros(n), np.ones(n, bool)
     rng = np.random.default_rng(seed)
     while running.any():
       batch = obs.reshape(num_seeds, num_episodes, -1).astype(np.float32)
       actions = policy.act_numpy(params, batch, rng, True).reshape(n, -1)
-      for i in np.flatnonzero(running):
-        obs[i], reward, terminated, truncated, _ = envs[i].step(actions[i])
-        returns[i] += reward
-        running[i] = not (terminated or truncated)
+      live = np.flatnonzero(running)
+      next_obs, rewards, terminated, truncated, _ = self._eval_envs.step(actions[live], running)
+      obs[live] = next_obs
+      returns[live] += rewards
+      running[live] = ~(terminated | truncated)
     return returns.reshape(num_seeds, num_episodes)
 
 
