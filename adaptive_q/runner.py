@@ -54,7 +54,7 @@ class RunPaused(RunInterrupted):
 
 # What the command line reports as a one-line error (others keep their traceback).
 RUN_ERRORS = (data.DatasetError, ResultsExist, WorkdirError, CheckpointError, TrainingDiverged,
-              RunInterrupted)
+              RunInterrupted, envs.EnvWorkerError)
 
 
 def default_backend() -> str:
@@ -94,12 +94,15 @@ def _checksum(path: str) -> str:
 
 
 def check_run_args(config: config_lib.Config, env_backend: str, dataset_mode: str, precision: str,
-                   checkpoint_every: int) -> None:
+                   checkpoint_every: int, env_workers: int = 0) -> None:
   """Rejects run arguments (config values are config.validate's) before heavy work."""
+  backend = default_backend() if env_backend == "auto" else env_backend
   checks = [
       (checkpoint_every >= 1, f"checkpoint_every={checkpoint_every} must be >= 1"),
       (env_backend in ("auto",) + tuple(envs.BACKENDS),
        f"env_backend={env_backend!r} must be one of auto, {', '.join(envs.BACKENDS)}"),
+      (env_workers == 0 or (env_workers > 0 and backend == "gymnasium"),
+       f"env_workers={env_workers} must be 0, or > 0 with the gymnasium env backend"),
       (dataset_mode in data.d4rl.MODES, f"dataset_mode={dataset_mode!r} must be one of "
                                         f"{', '.join(data.d4rl.MODES)}"),
       (precision in PRECISIONS, f"precision={precision!r} must be one of {', '.join(PRECISIONS)}"),
@@ -150,7 +153,7 @@ def run(config: config_lib.Config, workdir: str, profile: str = "paper", env_bac
         dataset_path: Optional[str] = None, dataset_mode: str = "d4rl", precision: str = "default",
         overwrite: bool = False, progress: bool = True, resume: bool = True,
         checkpoint_every: int = 1, num_devices: Optional[int] = None,
-        deadline: Optional[float] = None) -> dict:
+        deadline: Optional[float] = None, env_workers: int = 0) -> dict:
   """Runs Algorithm 1 for `config` and writes config.json, metrics.jsonl, checkpoints/ and
   summary.json. A workdir with checkpoints of an unfinished run is resumed (`resume`, refused
   when the configuration or dataset differ); one with this run finished returns its summary
@@ -162,8 +165,10 @@ def run(config: config_lib.Config, workdir: str, profile: str = "paper", env_bac
   to <workdir>/process_<p>.
 
   `deadline` (a time.time() value): stop with a checkpoint and RunPaused at the first iteration
-  boundary from which the next iteration (timed like the last one) would end after it."""
-  check_run_args(config, env_backend, dataset_mode, precision, checkpoint_every)
+  boundary from which the next iteration (timed like the last one) would end after it.
+  `env_workers` > 0 steps the gymnasium envs in that many processes (the same results, so a run
+  may resume with another count)."""
+  check_run_args(config, env_backend, dataset_mode, precision, checkpoint_every, env_workers)
   sharding.initialize_distributed()
   layout = sharding.make_layout(config.num_seeds, num_devices)
   if layout.process_count > 1:
@@ -182,6 +187,7 @@ def run(config: config_lib.Config, workdir: str, profile: str = "paper", env_bac
     dataset, path = load_dataset(config, dataset_path, dataset_mode, progress)
     backend = default_backend() if env_backend == "auto" else env_backend
     info = {"config": config_lib.to_dict(config), "profile": profile, "env_backend": backend,
+            "env_workers": env_workers,
             "dataset": {"path": path and os.path.abspath(path), "mode": dataset_mode,
                         "rows": int(len(dataset["rewards"])), "sha256": path and _checksum(path)},
             "precision": precision, "commit": git_commit(),
@@ -197,9 +203,10 @@ def run(config: config_lib.Config, workdir: str, profile: str = "paper", env_bac
       ckpt = checkpoints.load_latest(warn=lambda msg: print(msg, file=sys.stderr, flush=True))
       sharding.same_on_every_process(ckpt.iteration, "the checkpoint iteration to resume from")
       resumed = {"iteration": ckpt.iteration, "commit": info["commit"], "at": info["started"],
-                 "devices": layout.num_devices}
+                 "devices": layout.num_devices, "env_workers": env_workers}
       info = {**saved, "resumes": saved.get("resumes", []) + [resumed]}
-    env = envs.make(config.env_name, backend=backend)
+    env = envs.make(config.env_name, backend=backend,
+                    **({"num_workers": env_workers} if env_workers else {}))
     trainer = Trainer(config, env, dataset, lambda r: data.normalized_score(config.env_name, r),
                       layout)
     written = []

@@ -36,6 +36,8 @@ flags.DEFINE_integer("checkpoint_every", 1, "Checkpoint every this many iteratio
                      "end, and on SIGTERM / SIGINT).", lower_bound=1)
 flags.DEFINE_enum("env_backend", "auto", ("auto", "gymnasium", "mjx"),
                   "auto: the measured-faster backend (gymnasium for now, see BUILD.md).")
+flags.DEFINE_integer("env_workers", 0, "Processes that step the gymnasium envs (collection and "
+                     "evaluation); 0: the main process. Same results at any count.", lower_bound=0)
 flags.DEFINE_string("dataset_path", None, "A D4RL HDF5 file or Minari dataset dir instead of ours.")
 flags.DEFINE_enum("dataset_mode", "d4rl", ("d4rl", "exact"),
                   "d4rl: qlearning_dataset semantics; exact: stored next_observations.")
@@ -158,7 +160,7 @@ def main(argv):
   from adaptive_q import runner  # heavy imports after flag validation
   try:
     runner.check_run_args(config, FLAGS.env_backend, FLAGS.dataset_mode, FLAGS.precision,
-                          FLAGS.checkpoint_every)
+                          FLAGS.checkpoint_every, FLAGS.env_workers)
     sharding.make_layout(config.num_seeds, FLAGS.num_devices)
   except ValueError as e:
     fail(str(e))
@@ -168,7 +170,7 @@ def main(argv):
                          precision=FLAGS.precision, overwrite=FLAGS.overwrite,
                          progress=FLAGS.progress, resume=FLAGS.resume,
                          checkpoint_every=FLAGS.checkpoint_every, num_devices=FLAGS.num_devices,
-                         deadline=deadline())
+                         deadline=deadline(), env_workers=FLAGS.env_workers)
   except runner.RUN_ERRORS as e:
     print(f"{type(e).__name__}: {e}", file=sys.stderr)
     sys.exit(getattr(e, "exit_code", 1))

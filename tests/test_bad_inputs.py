@@ -205,6 +205,9 @@ def test_run_arguments_are_checked_before_any_work(tmp_path):
     runner.run(config, str(tmp_path / "run"), checkpoint_every=0)
   with pytest.raises(ValueError, match="env_backend='cuda' must be one of auto, gymnasium, mjx"):
     runner.run(config, str(tmp_path / "run"), env_backend="cuda")
+  with pytest.raises(ValueError, match="env_workers=2 must be 0, or > 0 with the gymnasium env "
+                                       "backend"):
+    runner.run(config, str(tmp_path / "run"), env_backend="mjx", env_workers=2)
   assert not (tmp_path / "run").exists()
 
 

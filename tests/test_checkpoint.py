@@ -191,6 +191,18 @@ def test_a_run_of_the_flat_config_layout_resumes(tiny_dataset, reference, tmp_pa
   assert run_inprocess(finished, tiny_dataset) == json.load(open(f"{reference}/summary.json"))
 
 
+def test_a_run_resumes_with_env_workers_to_the_same_result(tiny_dataset, reference, tmp_path):
+  """env_workers is not part of a run's identity: resumed from LAST - 1 with two env worker
+  processes (collection, evaluation, the collectors restored into them), the run ends as the
+  uninterrupted sequential one, records, parameters and collector state alike."""
+  workdir = unfinished_copy(reference, tmp_path)
+  shutil.rmtree(f"{workdir}/checkpoints/iter_{LAST:06d}")
+  run_inprocess(workdir, tiny_dataset, env_workers=2)
+  assert_same_as_reference(workdir, reference)
+  saved = json.load(open(f"{workdir}/config.json"))
+  assert saved["env_workers"] == 0 and saved["resumes"][-1]["env_workers"] == 2
+
+
 def test_resume_refuses_another_config_or_dataset(tiny_dataset, reference, tmp_path):
   workdir = unfinished_copy(reference, tmp_path)
   with pytest.raises(ConfigMismatch, match=r"config\.schedule\.t_offline: 100 in config\.json, "

@@ -2,6 +2,7 @@
 
   env = make('hopper')                     # GymnasiumBackend (CPU default, the reference)
   env = make('hopper', backend='mjx')      # MJXBackend (jitted lax.scan on any JAX device)
+  env = make('hopper', num_workers=4)      # GymnasiumBackend stepping its envs in 4 processes
   collectors = env.init_collectors(num_seeds, seed)
   transitions, collectors, info = env.collect(policy, params, collectors, num_steps)
   returns = env.evaluate(policy, params, num_episodes, seed)   # [S, E]
@@ -13,7 +14,7 @@ from __future__ import annotations
 
 import importlib
 
-from adaptive_q.envs.base import TRANSITION_KEYS, EnvBackend, EnvSpec, Policy
+from adaptive_q.envs.base import TRANSITION_KEYS, EnvBackend, EnvSpec, EnvWorkerError, Policy
 from adaptive_q.envs.tasks import ENVS, env_task
 
 ENV_SPECS = {name: row.spec for name, row in ENVS.items()}
@@ -30,7 +31,8 @@ def __getattr__(name: str):
 
 def make(name: str, backend: str = "gymnasium", **kwargs) -> EnvBackend:
   """The backend `backend` for env `name`; kwargs go to the backend's constructor
-  (both take d4rl_v2 and reset_noise_scale; mjx also iterations and ls_iterations)."""
+  (both take d4rl_v2 and reset_noise_scale; gymnasium also num_workers, mjx iterations and
+  ls_iterations)."""
   env_task(name)
   if backend not in BACKENDS:
     raise ValueError(f"unknown env backend {backend!r}; valid backends: {sorted(BACKENDS)}")
@@ -38,4 +40,5 @@ def make(name: str, backend: str = "gymnasium", **kwargs) -> EnvBackend:
 
 
 __all__ = ["ENV_SPECS", "BACKENDS", "TRANSITION_KEYS", "EnvBackend", "EnvSpec", "EnvState",
+           "EnvWorkerError",
            "GymnasiumBackend", "MJXBackend", "MJXEnv", "Policy", "make", "rollout"]

@@ -20,6 +20,10 @@ import numpy as np
 TRANSITION_KEYS = ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")
 
 
+class EnvWorkerError(RuntimeError):
+  """A process that steps a backend's envs died or failed; the backend cannot continue."""
+
+
 @dataclasses.dataclass(frozen=True)
 class EnvSpec:
   name: str  # 'hopper' | 'walker2d' | 'halfcheetah'
