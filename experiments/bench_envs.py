@@ -2,7 +2,8 @@
 
   python -m experiments.bench_envs --out=FILE.json [--envs=hopper,...] [--batches=1,16]
       [--solvers=default,4/8,1/4] [--parts=mjx,fidelity,backends,native]
-      [--backends=mjx,gymnasium] [--scan_steps=200] [--quick]
+      [--backends=mjx,gymnasium,pool] [--backend_seeds=1,5] [--workers=2,4,8]
+      [--scan_steps=200] [--quick]
 
 Per env, on whatever device JAX has:
 - mjx: env steps/s of `MJXEnv` at each batch size (uniform random actions, auto-reset, one
@@ -12,9 +13,12 @@ Per env, on whatever device JAX has:
 - fidelity: for each solver setting, max and median |d qvel| of one MJX step from each of 200
   states of a C MuJoCo trajectory (Gymnasium's solver, random actions), i.e. one-step error
   resynced to C MuJoCo (open-loop errors are dominated by chaos: see tests/test_envs.py);
-- backends: wall time of one 1000-step collection chunk for 1 and 5 seeds and of a
-  10-episode x 5-seed evaluation, for MJXBackend (4 / 8) and GymnasiumBackend, with a
-  2x256 MLP tanh policy (random weights); compile time is reported separately;
+- backends: at each pack size S of --backend_seeds, wall time of one 1000-step collection
+  chunk (S envs) and of a 10-episode-per-seed evaluation (S*10 envs), timed on the second call,
+  for MJXBackend (4 / 8; its compile time reported separately), GymnasiumBackend (sequential)
+  and "pool<W>", GymnasiumBackend(num_workers=W) for each W of --workers (its start time,
+  worker start-up and first reset, reported separately), with a 2x256 MLP tanh policy (random
+  weights);
 - native: C MuJoCo env steps/s on one thread, with an mj_step loop and with mujoco.rollout.
 
 XLA flags: on a GPU host (/dev/nvidia0 exists) `--xla_gpu_triton_gemm_any=true` is appended
@@ -33,6 +37,7 @@ import argparse  # noqa: E402
 import dataclasses  # noqa: E402
 import functools  # noqa: E402
 import json  # noqa: E402
+import sys  # noqa: E402
 import time  # noqa: E402
 
 import jax  # noqa: E402
@@ -46,6 +51,7 @@ from adaptive_q.envs.mjx_backend import autoreset_step, reset_batch, uniform_act
 from adaptive_q.envs.mjx_env import MJXEnv, load_model  # noqa: E402
 from adaptive_q.envs.tasks import ENVS  # noqa: E402
 from adaptive_q.networks import numpy_mlp  # noqa: E402
+from adaptive_q.runner import git_commit  # noqa: E402
 
 SOLVERS = {"default": (100, 50), "4/8": (4, 8), "1/4": (1, 4)}
 
@@ -147,31 +153,49 @@ def _timed(fn) -> float:
   return time.perf_counter() - start
 
 
-def bench_backends(name: str, backends: list[str], eval_seeds: int = 5,
-                   eval_episodes: int = 10) -> dict:
-  """Wall time of 1000-step collection chunks (1 and 5 seeds) and of an evaluation."""
+def backend_makers(name: str, backends: list[str], workers: list[int]) -> dict:
+  """{label: constructor} of the backends to time: mjx, gymnasium, pool<W> for each W."""
+  makers = {"mjx": lambda: MJXBackend(name), "gymnasium": lambda: GymnasiumBackend(name)}
+  unknown = set(backends) - set(makers) - {"pool"}
+  if unknown:
+    raise ValueError(f"unknown --backends {sorted(unknown)}; choose from mjx, gymnasium, pool")
+  out = {label: makers[label] for label in backends if label != "pool"}
+  if "pool" in backends:
+    out.update({f"pool{w}": functools.partial(GymnasiumBackend, name, num_workers=w)
+                for w in workers})
+  return out
+
+
+def bench_backends(name: str, backends: list[str], seeds: list[int], workers: list[int],
+                   eval_episodes: int = 10, collect_steps: int = 1000) -> dict:
+  """Wall time of a collection chunk and of an evaluation at each pack size, per backend."""
   out = {}
-  for label in backends:
-    backend = {"mjx": MJXBackend, "gymnasium": GymnasiumBackend}[label](name)
+  for label, make in backend_makers(name, backends, workers).items():
+    start = time.perf_counter()
+    backend = make()
+    if label.startswith("pool"):  # worker start-up, and the envs' first creation and reset
+      backend.init_collectors(max(seeds), 0)
+      out[f"{label}_start_s"] = time.perf_counter() - start
     policy, spec = MLPPolicy(), backend.spec
-    for num_seeds in (1, 5):
+    for num_seeds in seeds:
       params = mlp_params(spec.obs_dim, spec.act_dim, num_seeds)
       collectors = backend.init_collectors(num_seeds, 0)
-      first = _timed(lambda: backend.collect(policy, params, collectors, 1000))
-      second = _timed(lambda: backend.collect(policy, params, collectors, 1000))
+      first = _timed(lambda: backend.collect(policy, params, collectors, collect_steps))
+      second = _timed(lambda: backend.collect(policy, params, collectors, collect_steps))
       out[f"{label}_collect_S{num_seeds}_s"] = second
-      out[f"{label}_collect_S{num_seeds}_steps_per_s"] = num_seeds * 1000 / second
+      out[f"{label}_collect_S{num_seeds}_steps_per_s"] = num_seeds * collect_steps / second
       if label == "mjx":
         out[f"mjx_collect_S{num_seeds}_compile_s"] = first - second
-    params = mlp_params(spec.obs_dim, spec.act_dim, eval_seeds)
-    first = _timed(lambda: backend.evaluate(policy, params, eval_episodes, 0))
-    second = _timed(lambda: backend.evaluate(policy, params, eval_episodes, 0))
-    out[f"{label}_eval_{eval_seeds}x{eval_episodes}_s"] = second
-    if label == "mjx":
-      out[f"mjx_eval_{eval_seeds}x{eval_episodes}_compile_s"] = first - second
-    else:  # env steps actually taken (each eval env's TimeLimit counter)
-      steps = sum(env._elapsed_steps for env in backend._eval_envs[:eval_seeds * eval_episodes])
-      out[f"gymnasium_eval_{eval_seeds}x{eval_episodes}_steps_per_s"] = steps / second
+      first = _timed(lambda: backend.evaluate(policy, params, eval_episodes, 0))
+      second = _timed(lambda: backend.evaluate(policy, params, eval_episodes, 0))
+      key = f"{label}_eval_S{num_seeds}x{eval_episodes}"
+      out[f"{key}_s"] = second
+      if label == "mjx":
+        out[f"{key}_compile_s"] = first - second
+      else:  # env steps actually taken (each eval env's TimeLimit counter)
+        out[f"{key}_steps_per_s"] = sum(backend._eval_envs.states()[2]) / second
+    if label.startswith("pool"):
+      backend.close()
   return out
 
 
@@ -197,6 +221,10 @@ def bench_native(name: str, num_steps: int) -> dict:
   return {"mj_step_steps_per_s": num_steps / loop_s, "rollout_steps_per_s": num_steps / rollout_s}
 
 
+def _ints(text: str) -> list[int]:
+  return [int(v) for v in text.split(",")]
+
+
 def parse_args(argv=None) -> argparse.Namespace:
   parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
   parser.add_argument("--out", required=True, help="JSON output path")
@@ -204,7 +232,11 @@ def parse_args(argv=None) -> argparse.Namespace:
   parser.add_argument("--batches", default="1,16,256,4096")
   parser.add_argument("--solvers", default=",".join(SOLVERS))
   parser.add_argument("--parts", default="mjx,fidelity,backends,native")
-  parser.add_argument("--backends", default="mjx,gymnasium", help="for --parts=backends")
+  parser.add_argument("--backends", default="mjx,gymnasium,pool", help="for --parts=backends")
+  parser.add_argument("--backend_seeds", default="1,5",
+                      help="pack sizes S (learners) for --parts=backends")
+  parser.add_argument("--workers", default="2,4,8",
+                      help="worker processes of each timed pool (--backends=...,pool)")
   parser.add_argument("--scan_steps", type=int, default=200, help="steps per timed MJX scan")
   parser.add_argument("--native_steps", type=int, default=5000)
   parser.add_argument("--quick", action="store_true",
@@ -217,9 +249,13 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 
 def main(argv=None):
+  argv = sys.argv[1:] if argv is None else argv
   args = parse_args(argv)
   parts = set(args.parts.split(","))
-  results = {"device": str(jax.devices()[0]), "backend": jax.default_backend(),
+  results = {"command": " ".join(["python -m experiments.bench_envs", *argv]),
+             "commit": git_commit(), "date": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+             "cpus": os.cpu_count(), "loadavg_1_5_15min": os.getloadavg(),
+             "device": str(jax.devices()[0]), "backend": jax.default_backend(),
              "xla_flags": os.environ.get("XLA_FLAGS", ""), "jax": jax.__version__,
              "mujoco": mujoco.__version__, "args": vars(args), "envs": {}}
   rows = []
@@ -236,7 +272,8 @@ def main(argv=None):
         rows.append((name, f"fidelity {solver}", f"max|dqvel| {r['max_dqvel']:.1e}",
                      f"median {r['median_dqvel']:.1e}"))
     if "backends" in parts:
-      res["backends"] = bench_backends(name, args.backends.split(","))
+      res["backends"] = bench_backends(name, args.backends.split(","), _ints(args.backend_seeds),
+                                       _ints(args.workers))
       rows += [(name, k, f"{v:.3g}", "") for k, v in res["backends"].items()]
     if "native" in parts:
       res["native"] = bench_native(name, args.native_steps)
