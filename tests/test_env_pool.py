@@ -55,7 +55,7 @@ def collect_both(backends, collectors, params, policy, num_steps):
 
 
 def assert_same_state(backends, collectors):
-  (want, want_meta), (got, got_meta) = [b.save_collectors(c) for b, c in zip(backends, collectors)]
+  (want, want_meta), (got, got_meta) = (b.save_collectors(c) for b, c in zip(backends, collectors))
   assert sorted(got) == sorted(want) and got_meta == want_meta
   for k in want:
     np.testing.assert_array_equal(got[k], want[k], err_msg=k)
@@ -68,8 +68,8 @@ def test_pool_collects_and_evaluates_as_the_sequential_backend(hopper):
   collectors = [b.init_collectors(NUM_SEEDS, 7) for b in backends]
   np.testing.assert_array_equal(collectors[0].obs, collectors[1].obs)
   ended = 0
-  for policy, num_steps in ((UniformPolicy(sequential.spec.act_dim), 100), (NoisyLinearPolicy(), 150),
-                            (NoisyLinearPolicy(), 150)):  # the last call continues the episodes
+  uniform, noisy = UniformPolicy(sequential.spec.act_dim), NoisyLinearPolicy()
+  for policy, num_steps in ((uniform, 100), (noisy, 150), (noisy, 150)):  # episodes continue
     tr, info = collect_both(backends, collectors, params, policy, num_steps)
     ended += sum(map(len, info["episode_returns"]))
   assert ended >= 3 * NUM_SEEDS
@@ -78,13 +78,12 @@ def test_pool_collects_and_evaluates_as_the_sequential_backend(hopper):
   meta = {**meta, "elapsed_steps": [999] * NUM_SEEDS}
   for b, c in zip(backends, collectors):
     b.restore_collectors(c, arrays, meta, "test")
-  tr, _ = collect_both(backends, collectors, params, NoisyLinearPolicy(), 20)
+  tr, _ = collect_both(backends, collectors, params, noisy, 20)
   assert tr["timeouts"][:, 0].sum() >= 1 and tr["timeouts"][:, 1:].sum() == 0
   assert_same_state(backends, collectors)
   for num_episodes, seed in ((3, 5), (2, 6)):  # 9 and then 6 evaluation envs over the workers
-    want = sequential.evaluate(NoisyLinearPolicy(), params, num_episodes, seed)
-    np.testing.assert_array_equal(pooled.evaluate(NoisyLinearPolicy(), params, num_episodes, seed),
-                                  want)
+    want = sequential.evaluate(noisy, params, num_episodes, seed)
+    np.testing.assert_array_equal(pooled.evaluate(noisy, params, num_episodes, seed), want)
 
 
 def test_a_pool_checkpoint_restores_into_a_fresh_pool(hopper, tmp_path):

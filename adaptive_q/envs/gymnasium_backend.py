@@ -158,7 +158,8 @@ class GymnasiumBackend:
     if num_workers:
       from adaptive_q.envs.pool import EnvPool
       self._pool = EnvPool(env_args, num_workers)
-    self._eval_envs = self._pool.group("eval") if self._pool else LocalEnvs(self._make, False, [probe])
+    self._eval_envs = (self._pool.group("eval") if self._pool
+                       else LocalEnvs(self._make, False, [probe]))
 
   def close(self) -> None:
     """Stops the worker processes (if any); the backend cannot step envs afterwards."""

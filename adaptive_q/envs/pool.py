@@ -61,7 +61,8 @@ def decode_step(msg: bytes) -> tuple[str, np.ndarray, np.ndarray]:
 def pack_steps(steps: tuple[np.ndarray, ...]) -> bytes:
   """LocalEnvs.step's (next_obs, rewards, terminated, truncated, obs) as float64 rows."""
   next_obs, rewards, terminated, truncated, obs = steps
-  return np.column_stack([next_obs, obs, rewards, terminated, truncated]).astype(np.float64).tobytes()
+  rows = np.column_stack([next_obs, obs, rewards, terminated, truncated])
+  return rows.astype(np.float64).tobytes()
 
 
 def unpack_steps(buf: bytes, k: int) -> tuple[np.ndarray, ...]:
@@ -173,7 +174,7 @@ class EnvPool:
     proc = self.procs[w]
     proc.join(1.0)
     self._broken = (f"env worker {w} (pid {proc.pid}) died (exit code {proc.exitcode}), and "
-                    f"its envs with it; make a new backend (a run resumes from its checkpoint)")
+                    "its envs with it; make a new backend (a run resumes from its checkpoint)")
     raise EnvWorkerError(self._broken)
 
 
