@@ -54,7 +54,7 @@ class RunPaused(RunInterrupted):
 
 # What the command line reports as a one-line error (others keep their traceback).
 RUN_ERRORS = (data.DatasetError, ResultsExist, WorkdirError, CheckpointError, TrainingDiverged,
-              RunInterrupted)
+              RunInterrupted, envs.EnvWorkerError)
 
 
 def default_backend() -> str:
@@ -94,12 +94,15 @@ def _checksum(path: str) -> str:
 
 
 def check_run_args(config: config_lib.Config, env_backend: str, dataset_mode: str, precision: str,
-                   checkpoint_every: int) -> None:
+                   checkpoint_every: int, env_workers: int = 0) -> None:
   """Rejects run arguments (config values are config.validate's) before heavy work."""
+  backend = default_backend() if env_backend == "auto" else env_backend
   checks = [
       (checkpoint_every >= 1, f"checkpoint_every={checkpoint_every} must be >= 1"),
       (env_backend in ("auto",) + tuple(envs.BACKENDS),
        f"env_backend={env_backend!r} must be one of auto, {', '.join(envs.BACKENDS)}"),
+      (env_workers == 0 or (env_workers > 0 and backend == "gymnasium"),
+       f"env_workers={env_workers} must be 0, or > 0 with the gymnasium env backend"),
       (dataset_mode in data.d4rl.MODES, f"dataset_mode={dataset_mode!r} must be one of "
                                         f"{', '.join(data.d4rl.MODES)}"),
       (precision in PRECISIONS, f"precision={precision!r} must be one of {', '.join(PRECISIONS)}"),
@@ -150,7 +153,7 @@ def run(config: config_lib.Config, workdir: str, profile: str = "paper", env_bac
         dataset_path: Optional[str] = None, dataset_mode: str = "d4rl", precision: str = "default",
         overwrite: bool = False, progress: bool = True, resume: bool = True,
         checkpoint_every: int = 1, num_devices: Optional[int] = None,
-        deadline: Optional[float] = None) -> dict:
+        deadline: Optional[float] = None, env_workers: int = 0) -> dict:
   """Runs Algorithm 1 for `config` and writes config.json, metrics.jsonl, checkpoints/ and
   summary.json. A workdir with checkpoints of an unfinished run is resumed (`resume`, refused
   when the configuration or dataset differ); one with this run finished returns its summary
@@ -162,11 +165,13 @@ def run(config: config_lib.Config, workdir: str, profile: str = "paper", env_bac
   processes (jax.distributed), process p writes the run of its seeds to <workdir>/process_<p>.
 
   `deadline` (a time.time() value): stop with a checkpoint and RunPaused at the first iteration
-  boundary from which the next iteration (timed like the last one) would end after it."""
+  boundary from which the next iteration (timed like the last one) would end after it.
+  `env_workers` > 0 steps the gymnasium envs in that many processes (the same results, so a run
+  may resume with another count)."""
   return run_packed([config], [workdir], [dataset_path], profile=profile, env_backend=env_backend,
                     dataset_mode=dataset_mode, precision=precision, overwrite=overwrite,
                     progress=progress, resume=resume, checkpoint_every=checkpoint_every,
-                    num_devices=num_devices, deadline=deadline)[0]
+                    num_devices=num_devices, deadline=deadline, env_workers=env_workers)[0]
 
 
 def run_packed(configs: Sequence[config_lib.Config], workdirs: Sequence[str],
@@ -174,7 +179,7 @@ def run_packed(configs: Sequence[config_lib.Config], workdirs: Sequence[str],
                env_backend: str = "auto", dataset_mode: str = "d4rl", precision: str = "default",
                overwrite: bool = False, progress: bool = True, resume: bool = True,
                checkpoint_every: int = 1, num_devices: Optional[int] = None,
-               deadline: Optional[float] = None) -> list[dict]:
+               deadline: Optional[float] = None, env_workers: int = 0) -> list[dict]:
   """`run` for several runs of one env and method (config.check_packable: they differ in task,
   seed and num_seeds only) whose learners share one compiled program, each on its own dataset
   (`dataset_paths[r]`, None: its task's; a file named by several runs is stored once). Run r
@@ -184,15 +189,19 @@ def run_packed(configs: Sequence[config_lib.Config], workdirs: Sequence[str],
   Finished runs are not run again (their summary is returned, as `run` does); the others resume
   together from the newest checkpoint iteration they all hold, or start fresh when none holds a
   checkpoint (CheckpointError when they hold none in common: run them one by one, each resumes
-  alone). One process (jax.distributed runs take one run); the other arguments are `run`'s."""
+  alone). One process (jax.distributed runs take one run), and env_workers 0 (a worker pool holds
+  one run's collector envs); the other arguments are `run`'s."""
   for config in configs:
-    check_run_args(config, env_backend, dataset_mode, precision, checkpoint_every)
+    check_run_args(config, env_backend, dataset_mode, precision, checkpoint_every, env_workers)
   dataset_paths = list(dataset_paths or [None] * len(configs))
   if not len(configs) == len(workdirs) == len(dataset_paths) >= 1:
     raise ValueError(f"run_packed takes one workdir and dataset path per config: {len(configs)} "
                      f"configs, {len(workdirs)} workdirs, {len(dataset_paths)} dataset paths")
   if len({os.path.abspath(w) for w in workdirs}) < len(workdirs):
     raise ValueError(f"packed runs need distinct workdirs, got {list(workdirs)}")
+  if env_workers and len(configs) > 1:
+    raise ValueError(f"env_workers={env_workers}: a worker pool holds the collector envs of one "
+                     "run; pack runs with env_workers=0, or run them one by one")
   config_lib.check_packable(configs)
   sharding.initialize_distributed()
   layout = sharding.make_layout(sum(c.num_seeds for c in configs), num_devices)
@@ -217,14 +226,15 @@ def run_packed(configs: Sequence[config_lib.Config], workdirs: Sequence[str],
     backend = default_backend() if env_backend == "auto" else env_backend
     datasets, infos = _datasets_and_infos(configs, dataset_paths, dataset_mode, progress,
                                           dict(profile=profile, env_backend=backend,
-                                               precision=precision))
+                                               env_workers=env_workers, precision=precision))
     summaries = [_finished_summary(r, i) if r.finished else None for r, i in zip(records, infos)]
     todo = [k for k, s in enumerate(summaries) if s is None]
     if todo:
       pick = lambda xs: [xs[k] for k in todo]
       layout = sharding.make_layout(sum(configs[k].num_seeds for k in todo), num_devices)
       done = _run_together(pick(configs), pick(records), pick(checkpoints), pick(infos),
-                           pick(datasets), layout, backend, checkpoint_every, progress, deadline)
+                           pick(datasets), layout, backend, env_workers, checkpoint_every,
+                           progress, deadline)
       for k, summary in zip(todo, done):
         summaries[k] = summary
   return summaries
@@ -242,7 +252,7 @@ def _datasets_and_infos(configs, dataset_paths, dataset_mode, progress, run_info
     dataset, path, checksum = loaded[key]
     datasets.append(dataset)
     infos.append({"config": config_lib.to_dict(config), "profile": run_info["profile"],
-                  "env_backend": run_info["env_backend"],
+                  "env_backend": run_info["env_backend"], "env_workers": run_info["env_workers"],
                   "dataset": {"path": path and os.path.abspath(path), "mode": dataset_mode,
                               "rows": int(len(dataset["rewards"])), "sha256": checksum},
                   "precision": run_info["precision"], "commit": git_commit(),
@@ -252,7 +262,7 @@ def _datasets_and_infos(configs, dataset_paths, dataset_mode, progress, run_info
   return datasets, infos
 
 
-def _run_together(configs, records, checkpoints, infos, datasets, layout, backend,
+def _run_together(configs, records, checkpoints, infos, datasets, layout, backend, env_workers,
                   checkpoint_every, progress, deadline) -> list[dict]:
   """The unfinished runs in one program, from their common checkpoint (or fresh); summaries."""
   pack = _pack_info(configs)
@@ -264,10 +274,12 @@ def _run_together(configs, records, checkpoints, infos, datasets, layout, backen
     for k, ckpt in enumerate(ckpts):
       saved = _saved_config(records[k])
       resumed = {"iteration": ckpt.iteration, "commit": infos[k]["commit"],
-                 "at": infos[k]["started"], "devices": layout.num_devices, **pack[k]}
+                 "at": infos[k]["started"], "devices": layout.num_devices,
+                 "env_workers": env_workers, **pack[k]}
       infos[k] = {**saved, "resumes": saved.get("resumes", []) + [resumed]}
   env_name = configs[0].env_name
-  env = envs.make(env_name, backend=backend)
+  env = envs.make(env_name, backend=backend,
+                  **({"num_workers": env_workers} if env_workers else {}))
   trainer = Trainer(configs, env, datasets, lambda r: data.normalized_score(env_name, r), layout)
   written = [[] for _ in configs]
   if ckpts is not None:

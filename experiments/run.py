@@ -44,6 +44,8 @@ flags.DEFINE_integer("checkpoint_every", 1, "Checkpoint every this many iteratio
                      "end, and on SIGTERM / SIGINT).", lower_bound=1)
 flags.DEFINE_enum("env_backend", "auto", ("auto", "gymnasium", "mjx"),
                   "auto: the measured-faster backend (gymnasium for now, see BUILD.md).")
+flags.DEFINE_integer("env_workers", 0, "Processes that step the gymnasium envs (collection and "
+                     "evaluation); 0: the main process. Same results at any count.", lower_bound=0)
 flags.DEFINE_multi_string("dataset_path", None, "A D4RL HDF5 file or Minari dataset dir instead of "
                           "ours; with several --config tasks once per task, in their order ('' "
                           "keeps that task's own).")
@@ -207,7 +209,7 @@ def main(argv):
   try:
     for config in configs:
       runner.check_run_args(config, FLAGS.env_backend, FLAGS.dataset_mode, FLAGS.precision,
-                            FLAGS.checkpoint_every)
+                            FLAGS.checkpoint_every, FLAGS.env_workers)
     sharding.make_layout(sum(c.num_seeds for c in configs), FLAGS.num_devices)
   except ValueError as e:
     fail(str(e))
@@ -216,7 +218,7 @@ def main(argv):
         configs, dirs, paths, profile=FLAGS.profile, env_backend=FLAGS.env_backend,
         dataset_mode=FLAGS.dataset_mode, precision=FLAGS.precision, overwrite=FLAGS.overwrite,
         progress=FLAGS.progress, resume=FLAGS.resume, checkpoint_every=FLAGS.checkpoint_every,
-        num_devices=FLAGS.num_devices, deadline=deadline())
+        num_devices=FLAGS.num_devices, deadline=deadline(), env_workers=FLAGS.env_workers)
   except runner.RUN_ERRORS as e:
     print(f"{type(e).__name__}: {e}", file=sys.stderr)
     sys.exit(getattr(e, "exit_code", 1))

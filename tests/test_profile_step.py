@@ -22,15 +22,25 @@ def test_kernel_kinds():
   assert kind_of("Memcpy DtoH") == "copy"
 
 
-def test_one_case_on_the_cpu(tmp_path):
-  out = subprocess.run([sys.executable, "-m", "experiments.profile_step", "--cases=gcql:1",
+def test_one_case_and_its_pallas_variant_on_the_cpu(tmp_path):
+  out = subprocess.run([sys.executable, "-m", "experiments.profile_step", "--cases=gcql:1,gcql:1:pallas",
                         "--updates=2", "--repeats=1", "--dataset_size=500", "--profile=quick",
                         f"--out_dir={tmp_path}"], cwd=REPO, capture_output=True, text=True,
                        timeout=300)
   assert out.returncode == 0, out.stderr[-2000:]
-  case = json.load(open(tmp_path / "profile.json"))["cases"][0]
+  case, fused = json.load(open(tmp_path / "profile.json"))["cases"]
+  assert (fused["case"], fused["cql_kernel"], case["cql_kernel"]) == ("gcql:1:pallas", "pallas", "xla")
   assert case["case"] == "gcql:1" and case["updates_per_call"] == 2 and case["wall_us_per_update"] > 0
   assert abs(case["updates_per_s_total"] - 1e6 / case["wall_us_per_update"]) < 1  # one learner
   assert any(p["name"].startswith("/host") for p in case["planes"])  # the trace was read
   with gzip.open(tmp_path / "hlo_gcql_1.txt.gz", "rt") as f:
     assert "ENTRY" in f.read()
+
+
+def test_kernel_resources_writes_each_kernels_triton_ir(tmp_path):
+  """experiments.kernel_resources' first step (the second needs the triton package)."""
+  from experiments import kernel_resources
+  kernel_resources.lower(str(tmp_path), ["default"])
+  cases = json.load(open(tmp_path / "cases.json"))
+  assert len(cases) == 8 and cases["w23_bfloat16_default_bwd"]["warps"] == 8
+  assert all('"tt.dot"' in (tmp_path / f"{name}.ttir").read_text() for name in cases)
