@@ -204,6 +204,9 @@ def test_what_cannot_be_packed_is_refused():
   with pytest.raises(ValueError, match="differ in agent.cql_alpha: 10.0 vs 5.0"):
     check_packable([config("hopper_random"), other])
   check_packable([config("hopper_random", seed=0, num_seeds=1), config("hopper_medium")])
+  with pytest.raises(ValueError, match="a worker pool holds the collector envs of one run"):
+    runner.run_packed([config(t) for t in TASKS], ["/nowhere/a", "/nowhere/b"],
+                      env_backend="gymnasium", env_workers=2)
   cli = lambda *a: subprocess.run([sys.executable, "-m", "experiments.run", *a], cwd=REPO,
                                   capture_output=True, text=True, timeout=120)
   out = cli("--config=hopper_random,hopper_medium", "--workdir=/tmp/one_dir")
