@@ -64,12 +64,12 @@ def metrics(workdir):
     return [{k: v for k, v in json.loads(line).items() if k != "wall_time"} for line in f]
 
 
-def start_and_signal(workdir, dataset, signum, after_records):
-  """Starts the CLI and sends `signum` once `after_records` records are in metrics.jsonl."""
-  proc = subprocess.Popen(cli_args(workdir, dataset), cwd=REPO, stdout=subprocess.PIPE,
-                          stderr=subprocess.PIPE, text=True)
-  path = os.path.join(workdir, "metrics.jsonl")
-  deadline = time.time() + 120
+def signal_after_records(args, path, signum, after_records, env=None, wait_s=120):
+  """Starts `args` (an experiments.run command line) and sends `signum` once the metrics.jsonl
+  at `path` holds `after_records` records -> (returncode, stderr)."""
+  proc = subprocess.Popen(args, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                          text=True)
+  deadline = time.time() + wait_s
   while time.time() < deadline and proc.poll() is None:
     if os.path.exists(path) and sum(1 for _ in open(path)) >= after_records:
       break
@@ -78,6 +78,12 @@ def start_and_signal(workdir, dataset, signum, after_records):
   proc.send_signal(signum)
   _, err = proc.communicate(timeout=120)
   return proc.returncode, err
+
+
+def start_and_signal(workdir, dataset, signum, after_records):
+  """Starts the CLI and sends `signum` once `after_records` records are in metrics.jsonl."""
+  return signal_after_records(cli_args(workdir, dataset), os.path.join(workdir, "metrics.jsonl"),
+                              signum, after_records)
 
 
 def assert_same_as_reference(workdir, reference):

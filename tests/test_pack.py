@@ -20,7 +20,6 @@ import shutil
 import signal
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
@@ -29,6 +28,7 @@ from adaptive_q import runner
 from adaptive_q.checkpoint import Checkpointer, CheckpointError
 from adaptive_q.config import check_packable, make_config
 from adaptive_q.data import generate_random, write_d4rl
+from tests.test_checkpoint import signal_after_records
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TINY = {"agent": dict(hidden_dims=(32, 32), cql_num_actions=4),
@@ -141,16 +141,8 @@ def cli_args(workdirs, datasets):
 def test_killed_packed_cli_run_resumes_bit_exactly(datasets, packed, tmp_path):
   template = str(tmp_path / "{task}")
   last = str(tmp_path / TASKS[-1] / "metrics.jsonl")
-  proc = subprocess.Popen(cli_args(template, datasets), cwd=REPO, stdout=subprocess.DEVNULL,
-                          stderr=subprocess.DEVNULL)
-  deadline = time.time() + 240
-  while time.time() < deadline and proc.poll() is None:
-    if os.path.exists(last) and sum(1 for _ in open(last)) >= 2:
-      break
-    time.sleep(0.01)
-  assert proc.poll() is None, "the run ended before it could be killed"
-  proc.send_signal(signal.SIGKILL)
-  proc.wait()
+  rc, _ = signal_after_records(cli_args(template, datasets), last, signal.SIGKILL, 2, wait_s=240)
+  assert rc == -signal.SIGKILL
   assert not any(os.path.exists(tmp_path / t / "summary.json") for t in TASKS)
   out = subprocess.run(cli_args(template, datasets), cwd=REPO, capture_output=True, text=True,
                        timeout=300)

@@ -20,7 +20,6 @@ import signal
 import socket
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
@@ -29,6 +28,7 @@ from adaptive_q import runner
 from adaptive_q.checkpoint import Checkpointer
 from adaptive_q.config import make_config
 from adaptive_q.data import generate_random, write_d4rl
+from tests.test_checkpoint import signal_after_records
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SEEDS, DEVICES, LAST = 4, 4, 6  # online_steps / t_online = 6: records 0..6
@@ -157,16 +157,9 @@ def test_num_seeds_must_be_a_multiple_of_the_devices(tiny_dataset, tmp_path):
 def test_sigkilled_sharded_run_resumes_bit_exactly(tiny_dataset, sharded, tmp_path):
   workdir = str(tmp_path / "run")
   args = [sys.executable, "-m", "experiments.run", *flag_args(workdir, tiny_dataset)]
-  proc = subprocess.Popen(args, cwd=REPO, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                          text=True)
-  path, deadline = os.path.join(workdir, "metrics.jsonl"), time.time() + 180
-  while time.time() < deadline and proc.poll() is None:
-    if os.path.exists(path) and sum(1 for _ in open(path)) >= 2:
-      break
-    time.sleep(0.01)
-  assert proc.poll() is None, "the run ended before it could be killed"
-  proc.send_signal(signal.SIGKILL)
-  proc.communicate(timeout=60)
+  rc, _ = signal_after_records(args, os.path.join(workdir, "metrics.jsonl"), signal.SIGKILL, 2,
+                               env=ENV, wait_s=180)
+  assert rc == -signal.SIGKILL
   assert not os.path.exists(f"{workdir}/summary.json") and len(metrics(workdir)) < LAST + 1
   out = cli("experiments.run", *flag_args(workdir, tiny_dataset))
   assert out.returncode == 0, out.stderr
