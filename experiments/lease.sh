@@ -10,6 +10,9 @@
 #   bash experiments/lease.sh poll SECONDS    wait up to SECONDS, then copy results to $OUT
 # Carry build (the acbed50 step, experiments/baseline.sh) and .whl (BUILD.md "Running on a GPU").
 # CAMPAIGN_MIN (default 15): minutes the campaign stage may use.
+# The campaign's runs live in $J/results (outside the repo copy, which every call re-sends):
+# a committed experiments/results/table1_random is copied there first (carry it to resume
+# its checkpoints).
 set -u
 J=/tmp/aq
 export PYTHONPATH=/tmp/site:${PYTHONPATH:-} PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false \
@@ -21,7 +24,9 @@ if [ "$1" = start ]; then
   for t in hopper_random walker2d_random halfcheetah_random; do
     bash experiments/device.sh start data_$t python3 -m experiments.make_datasets --task=$t
   done
-  mkdir -p $J/bench
+  mkdir -p $J/bench $J/results
+  [ -d experiments/results/table1_random ] && [ ! -d $J/results/table1_random ] && \
+    cp -r experiments/results/table1_random $J/results/
   bash experiments/device.sh start chain bash -c "'bash experiments/lease_profile.sh > $J/prof.log 2>&1;
     python3 -m experiments.bench --algos=gcql --seeds=1,5,20,25 --dtypes=float32,bfloat16 \
       --cql_kernels=xla,pallas --capacity_variants=default --updates=500 --repeats=2 \
@@ -29,8 +34,8 @@ if [ "$1" = start ]; then
     python3 -m experiments.bench_envs --parts=backends --envs=halfcheetah --backend_seeds=5,25 \
       --workers=4,8,15 --out=$J/bench/bench_envs.json > $J/bench/bench_envs.log 2>&1;
     for t in hopper_random walker2d_random halfcheetah_random; do while [ ! -f $J/data_\$t/rc ]; do sleep 2; done; done;
-    python3 -m experiments.campaign run --campaign=table1_random --budget_min=\${CAMPAIGN_MIN:-15} \
-      --minutes=\${CAMPAIGN_MIN:-15}'"
+    python3 -m experiments.campaign run --campaign=table1_random --results_root=$J/results \
+      --budget_min=\${CAMPAIGN_MIN:-15} --minutes=\${CAMPAIGN_MIN:-15}'"
 fi
 end=$(( $(date +%s) + $2 ))
 while [ "$(date +%s)" -lt "$end" ] && [ ! -f $J/chain/rc ]; do sleep 5; done
@@ -38,6 +43,6 @@ for d in $J/*/; do [ -f "$d/log" ] && { echo "== $(basename $d) rc=$(cat $d/rc 2
 grep -h "wall\|upd/s" $J/prof.log 2>/dev/null | tail -20
 tar -C $J -czf "$OUT/measured.tgz" --exclude='*.xplane.pb.gz' prof prof.log bench 2>/dev/null
 tar -C $J -czf "$OUT/traces.tgz" $(cd $J && find prof -name '*.xplane.pb.gz' 2>/dev/null) 2>/dev/null
-[ -d experiments/results/table1_random ] && python3 -m experiments.campaign pack --campaign=table1_random \
-  --logs=$J --out="$OUT/table1_random.tgz" --max_checkpoint_mib=14
+[ -d $J/results/table1_random ] && python3 -m experiments.campaign pack --campaign=table1_random \
+  --results_root=$J/results --logs=$J --out="$OUT/table1_random.tgz" --max_checkpoint_mib=14
 ls -la "$OUT"
