@@ -13,7 +13,9 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import json
+import os
 import platform
+import sys
 import time
 
 import jax
@@ -179,39 +181,60 @@ def main(argv):
     variants = itertools.product(FLAGS.dtypes, kernel_variants()) if algo == "gcql" else [
         ("float32", ("xla", None))]
     for dtype, (kernel, tiles) in variants:
-      cfg = make_config("hopper_random", algo, FLAGS.profile,
-                        overrides={"agent": {"compute_dtype": dtype, "cql_kernel": kernel}})
       for s in seeds:
         named = {"default": None, "plain": (0, s), "exact": tuple(range(s + 1))}
         capacities = [named[v] for v in FLAGS.capacity_variants] if algo == "gcql" and s > 1 else [None]
         for caps in capacities:
-          with fused_mlp.using_tiles(fused_mlp.Tiles.from_spec(tiles or "default")):
-            r = time_fused(cfg, s, rows, caps)
-          r.update(algo=algo, compute_dtype=dtype, cql_kernel=kernel, pallas_tiles=tiles)
+          tag = dict(algo=algo, compute_dtype=dtype, cql_kernel=kernel, pallas_tiles=tiles)
+          try:
+            with fused_mlp.using_tiles(fused_mlp.Tiles.from_spec(tiles or "default")):
+              r = time_fused(make_config("hopper_random", algo, FLAGS.profile, overrides={
+                  "agent": {"compute_dtype": dtype, "cql_kernel": kernel}}), s, rows, caps)
+          except Exception as e:  # pylint: disable=broad-except
+            # one case that fails (a kernel the card's compiler refuses, memory) costs only its row
+            out["fused"].append({"num_seeds": s, "error": f"{type(e).__name__}: {e}"[:2000], **tag})
+            print(f"{algo:5s} {dtype:8s} {kernel:6s} {tiles or '':12s} S={s}: FAILED "
+                  f"{type(e).__name__}: {str(e).splitlines()[0][:200] if str(e) else ''}", flush=True)
+            _write(out)
+            continue
+          r.update(tag)
           out["fused"].append(r)
           print(f"{algo:5s} {dtype:8s} {kernel:6s} {tiles or '':12s} S={s} caps={r['capacities']}: "
                 f"{r['updates_per_s_total']:9.0f} upd/s total, {r['updates_per_s_per_seed']:8.0f}/seed, "
                 f"compile {r['compile_s']:.0f}s, {r['model_flops_per_s'] / 1e12:.1f} TFLOP/s (model)",
                 flush=True)
+          _write(out)  # after every case: a machine taken back keeps what was measured
   if FLAGS.naive_updates:
     out["naive"] = time_naive(base, rows)
-    fused1 = next(r for r in out["fused"] if r["algo"] == "gcql" and r["num_seeds"] == 1)
-    out["fused_over_naive"] = fused1["updates_per_s_total"] / out["naive"]["updates_per_s_total"]
+    fused1 = next((r for r in out["fused"] if r["algo"] == "gcql" and r["num_seeds"] == 1
+                   and "error" not in r), None)
+    if fused1:
+      out["fused_over_naive"] = fused1["updates_per_s_total"] / out["naive"]["updates_per_s_total"]
     print(f"naive gcql S=1: {out['naive']['updates_per_s_total']:.0f} upd/s; "
-          f"fused/naive = {out['fused_over_naive']:.1f}x", flush=True)
-  singles = {(r["algo"], r["cql_kernel"], r["pallas_tiles"]): r for r in out["fused"]
+          f"fused/naive = {out.get('fused_over_naive', float('nan')):.1f}x", flush=True)
+  timed = [r for r in out["fused"] if "error" not in r]
+  singles = {(r["algo"], r["cql_kernel"], r["pallas_tiles"]): r for r in timed
              if r["num_seeds"] == 1 and r["compute_dtype"] == "float32"}
-  for r in out["fused"]:
+  for r in timed:
     single = singles.get((r["algo"], r["cql_kernel"], r["pallas_tiles"]))
     if r["num_seeds"] > 1 and single:
       r["total_over_single_seed"] = r["updates_per_s_total"] / single["updates_per_s_total"]
   if dev.platform != "cpu":
     out["matmul_flops_per_s"] = {d: matmul_rate(getattr(jnp, d)) for d in ("float32", "bfloat16")}
     out["peak_bytes_in_use"] = dev.memory_stats().get("peak_bytes_in_use")
-  if FLAGS.out:
-    with open(FLAGS.out, "w") as f:
-      json.dump(out, f, indent=2)
+  _write(out)
   print(json.dumps({k: v for k, v in out.items() if k not in ("fused", "agent")}, indent=1))
+  failed = [r for r in out["fused"] if "error" in r]
+  if failed:
+    print(f"{len(failed)} of {len(out['fused'])} cases failed (their rows say why)", flush=True)
+    sys.exit(1)
+
+
+def _write(out):
+  if FLAGS.out:
+    with open(FLAGS.out + ".tmp", "w") as f:
+      json.dump(out, f, indent=2)
+    os.replace(FLAGS.out + ".tmp", FLAGS.out)
 
 
 if __name__ == "__main__":

@@ -22,6 +22,7 @@ import glob
 import gzip
 import json
 import os
+import sys
 import tempfile
 import time
 
@@ -113,13 +114,31 @@ def main(argv):
   out = {"device_kind": dev.device_kind, "jax": jax.__version__, "date": time.strftime("%Y-%m-%d"),
          "xla_flags": os.environ.get("XLA_FLAGS", ""), "cases": []}
   for case in FLAGS.cases:
-    r = profile_case(case, rows)
+    try:
+      r = profile_case(case, rows)
+    except Exception as e:  # pylint: disable=broad-except
+      # a case that fails (a kernel the card's compiler refuses) costs only its own row
+      out["cases"].append({"case": case, "error": f"{type(e).__name__}: {e}"[:2000]})
+      print(f"{case:18s} FAILED {type(e).__name__}: {str(e).splitlines()[0][:200] if str(e) else ''}",
+            flush=True)
+      _write(out)
+      continue
     out["cases"].append(r)
     g = r.get("gpu") or {}
     print(f"{case:18s} wall {r['wall_us_per_update']:8.1f} us/upd  busy {g.get('busy_us_per_update', 0):8.1f}  "
           f"kernels/upd {g.get('kernels_per_update', 0):6.1f}  {r['updates_per_s_total']:8.0f} upd/s", flush=True)
-    with open(os.path.join(FLAGS.out_dir, "profile.json"), "w") as f:
-      json.dump(out, f, indent=1)
+    _write(out)
+  failed = [r["case"] for r in out["cases"] if "error" in r]
+  if failed:
+    print(f"failed: {','.join(failed)} (profile.json says why)", flush=True)
+    sys.exit(1)
+
+
+def _write(out):
+  path = os.path.join(FLAGS.out_dir, "profile.json")
+  with open(path + ".tmp", "w") as f:
+    json.dump(out, f, indent=1)
+  os.replace(path + ".tmp", path)
 
 
 if __name__ == "__main__":

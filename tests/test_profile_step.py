@@ -23,18 +23,33 @@ def test_kernel_kinds():
 
 
 def test_one_case_and_its_pallas_variant_on_the_cpu(tmp_path):
-  out = subprocess.run([sys.executable, "-m", "experiments.profile_step", "--cases=gcql:1,gcql:1:pallas",
+  """cql:1 fails (not the GCQL family): its row records why, the cases after it still run."""
+  out = subprocess.run([sys.executable, "-m", "experiments.profile_step", "--cases=cql:1,gcql:1,gcql:1:pallas",
                         "--updates=2", "--repeats=1", "--dataset_size=500", "--profile=quick",
                         f"--out_dir={tmp_path}"], cwd=REPO, capture_output=True, text=True,
                        timeout=300)
-  assert out.returncode == 0, out.stderr[-2000:]
-  case, fused = json.load(open(tmp_path / "profile.json"))["cases"]
+  assert out.returncode == 1, out.stderr[-2000:]
+  failed, case, fused = json.load(open(tmp_path / "profile.json"))["cases"]
+  assert failed["case"] == "cql:1" and "GCQL learner family" in failed["error"]
+  assert "failed: cql:1" in out.stdout
   assert (fused["case"], fused["cql_kernel"], case["cql_kernel"]) == ("gcql:1:pallas", "pallas", "xla")
   assert case["case"] == "gcql:1" and case["updates_per_call"] == 2 and case["wall_us_per_update"] > 0
   assert abs(case["updates_per_s_total"] - 1e6 / case["wall_us_per_update"]) < 1  # one learner
   assert any(p["name"].startswith("/host") for p in case["planes"])  # the trace was read
   with gzip.open(tmp_path / "hlo_gcql_1.txt.gz", "rt") as f:
     assert "ENTRY" in f.read()
+
+
+def test_bench_records_a_failed_case_and_writes_its_json(tmp_path):
+  """A case refused before compiling (an unknown cql_kernel) is a row with its error, exit 1."""
+  path = tmp_path / "bench.json"
+  out = subprocess.run([sys.executable, "-m", "experiments.bench", "--algos=gcql", "--seeds=1",
+                        "--cql_kernels=nokernel", "--naive_updates=0", "--profile=quick",
+                        "--dataset_size=500", f"--out={path}"], cwd=REPO, capture_output=True,
+                       text=True, timeout=300)
+  assert out.returncode == 1, out.stderr[-2000:]
+  (row,) = json.load(open(path))["fused"]
+  assert row["cql_kernel"] == "nokernel" and row["num_seeds"] == 1 and "nokernel" in row["error"]
 
 
 def test_kernel_resources_writes_each_kernels_triton_ir(tmp_path):
