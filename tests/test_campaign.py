@@ -14,8 +14,10 @@ import pytest
 
 from adaptive_q import runner
 from adaptive_q.data import generate_random, write_d4rl
-from experiments import campaign as cl
-from experiments import campaign_archive, campaign_jobs
+from experiments.campaign import archive as campaign_archive
+from experiments.campaign import grid
+from experiments.campaign import jobs as campaign_jobs
+from experiments.campaign import plan as planner
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TINY = dict(hidden_dims=[32, 32], batch_size=32, t_initial=50, t_online=100, t_offline=50,
@@ -27,7 +29,8 @@ TINY = dict(hidden_dims=[32, 32], batch_size=32, t_initial=50, t_online=100, t_o
 RATES = ["--bench=", "--updates_per_s=gcql:1=10", "--updates_per_s=gcql:2=16",
          "--updates_per_s=redq:1=10", "--updates_per_s=redq:2=16", "--startup_s=1",
          "--efficiency=1", "--dataset_s=0"]
-MODEL = cl.TimeModel({(a, "float32"): {1: 10.0, 2: 16.0} for a in ("gcql", "redq")}, 1.0, 1.0, 0.0)
+MODEL = grid.TimeModel({(a, "float32"): {1: 10.0, 2: 16.0} for a in ("gcql", "redq")}, 1.0, 1.0,
+                       0.0)
 
 
 def write_campaign(path, tasks=("hopper_random", "hopper_medium"), algos=("gcql", "redq"), seeds=2,
@@ -58,33 +61,33 @@ def cli(env, *args, timeout=300):
 
 
 def test_plan_packs_seeds_within_the_budget(setup, tmp_path):
-  campaign = cl.load_campaign(setup[0])
+  campaign = grid.load_campaign(setup[0])
   every = {(t, a, s) for t in campaign.tasks for a in campaign.algos for s in (0, 1)}
   for budget, seeds, estimate in ((21, 2, 19.75), (18, 1, 16.0)):
-    jobs = cl.plan(campaign, str(tmp_path), budget, MODEL)
+    jobs = planner.plan(campaign, str(tmp_path), budget, MODEL)
     assert len(jobs) == 8 // seeds and {j.num_seeds for j in jobs} == {seeds}
     assert all(j.estimate_s == pytest.approx(estimate) and not j.split for j in jobs)
     assert sorted((t, j.algo, j.seed + k) for j in jobs for t in j.tasks
                   for k in range(j.num_seeds)) == sorted(every)
-  jobs = cl.plan(campaign, str(tmp_path), 12, MODEL)  # one learner (16 s) does not fit: split
+  jobs = planner.plan(campaign, str(tmp_path), 12, MODEL)  # one learner (16 s) does not fit: split
   assert [(j.num_seeds, j.split, j.leases) for j in jobs] == [(2, True, 2)] * 4  # 18.75 s / 11 s
-  assert "runs across ~2 leases" in cl.describe(campaign, str(tmp_path), jobs, MODEL, 12)
-  jobs = cl.plan(campaign, str(tmp_path), 7, MODEL)  # 2 seeds reach no checkpoint (7.25 s): 1
+  assert "runs across ~2 leases" in planner.describe(campaign, str(tmp_path), jobs, MODEL, 12)
+  jobs = planner.plan(campaign, str(tmp_path), 7, MODEL)  # 2 seeds reach no checkpoint (7.25 s): 1
   assert [(j.num_seeds, j.split, j.leases) for j in jobs] == [(1, True, 3)] * 8  # 15 s / 6 s
-  with pytest.raises(cl.CampaignError, match="too small.*first checkpoint"):
-    cl.plan(campaign, str(tmp_path), 5, MODEL)  # 1 s + 50 updates x 0.1 s > 5 s
+  with pytest.raises(grid.CampaignError, match="too small.*first checkpoint"):
+    planner.plan(campaign, str(tmp_path), 5, MODEL)  # 1 s + 50 updates x 0.1 s > 5 s
 
-  paper = cl.load_campaign("table1_random")
-  model = cl.TimeModel.from_flags(os.path.join(REPO, cl.DEFAULT_BENCH), [], 0.75, 90, 150)
+  paper = grid.load_campaign("table1_random")
+  model = grid.TimeModel.from_flags(os.path.join(REPO, grid.DEFAULT_BENCH), [], 0.75, 90, 150)
   assert model.step_s("gcql", "float32", 5) == (pytest.approx(5 / 2967, rel=1e-4), "table")  # slower of 2
   assert model.step_s("gcql", "bfloat16", 1)[0] == pytest.approx(1 / 3040, rel=1e-3)
   assert model.step_s("td3bc", "float32", 1) == (pytest.approx(2 / 2282, rel=1e-3), "fallback")
-  jobs = cl.plan(paper, str(tmp_path), 20 * 60, model)
+  jobs = planner.plan(paper, str(tmp_path), 20 * 60, model)
   assert len({(t, j.algo, j.seed + k) for j in jobs for t in j.tasks for k in range(j.num_seeds)}) == 45
   assert sum(j.num_seeds for j in jobs) == 45 and not any(j.split for j in jobs)
   assert all(j.estimate_s + 150 <= 20 * 60 for j in jobs)
   assert [j.num_seeds for j in jobs[:10]] == [1] * 5 + [2, 2, 1] + [3, 2]  # gcql, cql, redq
-  jobs = cl.plan(paper, str(tmp_path), 10 * 60, model)  # one gcql learner needs 11.2 min: pack 5
+  jobs = planner.plan(paper, str(tmp_path), 10 * 60, model)  # one gcql learner needs 11.2 min: pack 5
   # 1M updates x 5 / 2967 s / 0.75 = 2247 s over leases of 600 - 90 - 150 s: 7
   assert jobs[0].split and jobs[0].num_seeds == 5 and jobs[0].leases == 7
 
@@ -105,6 +108,16 @@ def test_cli_rejects_bad_campaigns_in_one_line(setup, tmp_path):
     assert message in out.stderr and len(out.stderr.strip().splitlines()) == 1
 
 
+def test_help_lists_the_flags(setup):
+  """--help (not only --helpfull) names the tool's flags with their defaults (absl's --help
+  exits with status 1)."""
+  out = cli(setup[1], "--help")
+  for line in ("--campaign: A name in experiments/campaigns/", "--budget_min: GPU-minutes",
+               "(default: '20.0')", "--max_checkpoint_mib", "--archive: collect"):
+    assert line in out.stdout, out.stdout
+  assert "python -m experiments.campaign plan" in out.stdout  # the usage
+
+
 def test_max_minutes_stops_at_a_boundary_with_exit_75(setup, tmp_path, monkeypatch):
   env, workdir = setup[1], str(tmp_path / "run")
   dataset = os.path.join(env["ADAPTIVE_Q_DATA"], "hopper_random_tiny.hdf5")
@@ -116,7 +129,7 @@ def test_max_minutes_stops_at_a_boundary_with_exit_75(setup, tmp_path, monkeypat
   assert out.returncode == 75 and "RunPaused:" in out.stderr, out.stderr
   assert os.listdir(f"{workdir}/checkpoints") == ["iter_000000"]
   assert not os.path.exists(f"{workdir}/summary.json")
-  config = cl.Campaign("t", (), (), (0,), "quick", TINY).config("hopper_random", "gcql", 0, 2)
+  config = grid.Campaign("t", (), (), (0,), "quick", TINY).config("hopper_random", "gcql", 0, 2)
   monkeypatch.setenv("ADAPTIVE_Q_DATA", env["ADAPTIVE_Q_DATA"])
   summary = runner.run(config, workdir, profile="quick", env_backend="gymnasium", progress=False,
                        dataset_path=dataset)
@@ -159,8 +172,8 @@ def test_campaign_run_kill_resume_pack_collect_report(setup, tmp_path, monkeypat
   job_pid = int(open(f"{second}/.lock").read())
   time.sleep(1)
   assert not _running(job_pid)  # the job died with the campaign
-  campaign = cl.load_campaign(spec)
-  states = cl.cell_states(campaign, root)
+  campaign = grid.load_campaign(spec)
+  states = grid.cell_states(campaign, root)
   assert [list(states.values()).count(k) for k in ("done", "partial", "pending")] == [2, 2, 4]
   assert not os.path.exists(f"{second}/summary.json")
   done_bytes = open(f"{first}/summary.json", "rb").read()
@@ -191,7 +204,7 @@ def test_campaign_run_kill_resume_pack_collect_report(setup, tmp_path, monkeypat
 
   # Too little time for the next job (the resumed one, 1 s + 100 updates x 0.125 s): stop
   # before it, exit 75, nothing started.
-  jobs = cl.plan(campaign, root, 21, MODEL)
+  jobs = planner.plan(campaign, root, 21, MODEL)
   assert [(j.workdir, j.resume, j.updates_left) for j in jobs[:2]] == [
       (second, True, 100), (f"{root}/tiny/hopper_medium/gcql/s0-1", False, 150)]
   monkeypatch.setenv("ADAPTIVE_Q_DATA", env["ADAPTIVE_Q_DATA"])
@@ -207,8 +220,8 @@ def test_campaign_run_kill_resume_pack_collect_report(setup, tmp_path, monkeypat
   assert open(f"{first}/summary.json", "rb").read() == done_bytes
   assert os.stat(f"{first}/summary.json").st_mtime_ns == done_mtime
   assert [r["iteration"] for r in json.load(open(f"{second}/config.json"))["resumes"]] == [0]
-  assert set(cl.cell_states(campaign, root).values()) == {"done"}
-  assert cl.plan(campaign, root, 21, MODEL) == []
+  assert set(grid.cell_states(campaign, root).values()) == {"done"}
+  assert planner.plan(campaign, root, 21, MODEL) == []
 
   # Collect again: the rest is added, the resumed run replaces its unfinished copy, the finished
   # run is unchanged; a finished run that differs here is refused, not overwritten.
@@ -270,13 +283,13 @@ def test_plan_packs_tasks_of_one_env_within_the_budget(setup, tmp_path):
   learners: 0.175 s a step, 1 s + 150 x 0.175 = 27.25 s; 6: 34.75 s), in near-equal packs;
   unfinished run directories at one checkpoint resume in one job; pack_tasks=False: one task
   per job."""
-  data = os.path.dirname(cl.load_campaign(setup[0]).datasets["hopper_random"])
+  data = os.path.dirname(grid.load_campaign(setup[0]).datasets["hopper_random"])
   tasks = ("hopper_random", "hopper_medium", "hopper_expert")
   spec = write_campaign(tmp_path / "three.py", tasks=tasks, algos=("gcql",),
                         datasets={t: f"{data}/hopper_random_tiny.hdf5" for t in tasks})
-  campaign = cl.load_campaign(spec)
+  campaign = grid.load_campaign(spec)
   root = str(tmp_path / "results")
-  jobs = cl.plan(campaign, root, 30, MODEL)
+  jobs = planner.plan(campaign, root, 30, MODEL)
   assert [(j.tasks, j.num_seeds, j.learners) for j in jobs] == [(tasks[:2], 2, 4), (tasks[2:], 2, 2)]
   assert jobs[0].estimate_s == pytest.approx(MODEL.seconds("gcql", "float32", 4, 150))
   assert jobs[0].workdir == f"{root}/three/{{task}}/gcql/s0-1"
@@ -285,17 +298,17 @@ def test_plan_packs_tasks_of_one_env_within_the_budget(setup, tmp_path):
   assert "--config=hopper_random,hopper_medium" in argv and f"--workdir={jobs[0].workdir}" in argv
   assert [a for a in argv if a.startswith("--dataset_path=")] == [
       f"--dataset_path={campaign.datasets[t]}" for t in tasks[:2]]
-  assert [j.tasks for j in cl.plan(campaign, root, 40, MODEL)] == [tasks]
+  assert [j.tasks for j in planner.plan(campaign, root, 40, MODEL)] == [tasks]
   single = dataclasses.replace(campaign, pack_tasks=False)
-  assert [j.tasks for j in cl.plan(single, root, 40, MODEL)] == [(t,) for t in tasks]
+  assert [j.tasks for j in planner.plan(single, root, 40, MODEL)] == [(t,) for t in tasks]
 
   for t in tasks[:2]:
     fake_unfinished_run(f"{root}/three/{t}/gcql/s0-1", (0, 1), 100)
-  resume, rest = cl.plan(campaign, root, 30, MODEL)
+  resume, rest = planner.plan(campaign, root, 30, MODEL)
   assert (resume.tasks, resume.resume, resume.updates_left) == (tasks[:2], True, 50)
   assert resume.workdirs == [f"{root}/three/{t}/gcql/s0-1" for t in tasks[:2]]
   assert rest.tasks == tasks[2:] and not rest.resume
-  assert "hopper_random+hopper_medium/gcql/s0-1 (resume)" in cl.describe(campaign, root, [resume],
+  assert "hopper_random+hopper_medium/gcql/s0-1 (resume)" in planner.describe(campaign, root, [resume],
                                                                           MODEL, 30)
 
 
@@ -314,13 +327,13 @@ def test_packed_campaign_job_killed_resumes_per_cell(setup, tmp_path):
   _wait_for(f"{runs[1]}/checkpoints/iter_000000/meta.json")
   os.killpg(proc.pid, signal.SIGKILL)
   proc.wait()
-  campaign = cl.load_campaign(spec)
-  assert list(cl.cell_states(campaign, root).values()) == ["partial", "partial"]
-  job, = cl.plan(campaign, root, 21, MODEL)
+  campaign = grid.load_campaign(spec)
+  assert list(grid.cell_states(campaign, root).values()) == ["partial", "partial"]
+  job, = planner.plan(campaign, root, 21, MODEL)
   assert job.resume and job.tasks == ("hopper_random", "hopper_medium")
   out = cli(env, "run", *common)
   assert out.returncode == 0 and out.stdout.count("rc=0") == 1, out.stdout + out.stderr
-  assert list(cl.cell_states(campaign, root).values()) == ["done", "done"]
+  assert list(grid.cell_states(campaign, root).values()) == ["done", "done"]
   for run in runs:
     assert len(json.load(open(f"{run}/config.json"))["resumes"]) == 1
     assert "hopper_medium gcql x1: max normalized" in open(f"{run}/log.txt").read()

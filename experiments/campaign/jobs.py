@@ -1,4 +1,4 @@
-"""Runs a campaign's planned jobs (experiments/campaign.py): in order as local subprocesses
+"""Runs a campaign's planned jobs (experiments/campaign/plan.py): in order as local subprocesses
 within a time budget (`campaign run`), or as a submitit job array (`campaign submit`)."""
 from __future__ import annotations
 
@@ -12,7 +12,9 @@ import sys
 import time
 from typing import Optional
 
-from experiments.campaign import PAUSED, Campaign, CampaignError, Job, TimeModel, campaign_dir
+from experiments.campaign.grid import Campaign, CampaignError, Job, TimeModel, campaign_dir
+
+PAUSED = 75  # exit status: stopped with jobs left (experiments.run --max_minutes uses it too)
 
 
 def _missing_datasets(campaign: Campaign, job: Job) -> int:
@@ -58,7 +60,8 @@ def _log(path: str, **entry) -> None:
     f.write(json.dumps({"at": time.strftime("%Y-%m-%dT%H:%M:%S%z"), **entry}) + "\n")
 
 
-def execute(campaign: Campaign, root: str, jobs: list[Job], model: TimeModel, minutes: float) -> int:
+def execute(campaign: Campaign, root: str, jobs: list[Job], model: TimeModel,
+            minutes: float) -> int:
   """Runs `jobs` in order as subprocesses, each with --max_minutes of the time left, stopping
   before one that would not fit. Exit status: 0 all done, 75 stopped with jobs left, 1 a job
   failed (the others still ran), 128 + signal when stopped by SIGTERM / SIGINT (forwarded to the

@@ -1,0 +1,89 @@
+"""The campaign tool's command line: its flags and main, run by `python -m experiments.campaign`
+(experiments/campaign/__main__.py holds the usage)."""
+from __future__ import annotations
+
+import json
+import sys
+
+from absl import app, flags
+
+from experiments.campaign import archive, jobs, plan
+from experiments.campaign.grid import (DEFAULT_BENCH, CampaignError, TimeModel, campaign_dir,
+                                       load_campaign, status_text)
+
+FLAGS = flags.FLAGS
+
+
+def define_flags():
+  """The command line's flags (defined only when run as a program: experiments.report has
+  --campaign and --out too)."""
+  flags.DEFINE_string("campaign", None, "A name in experiments/campaigns/ or a path to a .py file.")
+  flags.DEFINE_string("results_root", "experiments/results", "Campaign folders go here.")
+  flags.DEFINE_float("budget_min", 20.0, "GPU-minutes one job may take (a lease's usable time).")
+  flags.DEFINE_float("minutes", None, "run: stop before a job that would not fit this many minutes "
+                     "(default --budget_min).")
+  flags.DEFINE_string("bench", DEFAULT_BENCH, "Throughput table (experiments.bench output); '' "
+                      "for none.")
+  flags.DEFINE_multi_string("updates_per_s", [], "ALGO:S=RATE: updates/s of all S seeds together "
+                            "(float32), overriding the table (repeatable).")
+  flags.DEFINE_float("efficiency", 0.75, "Run throughput / bench throughput (0.77 measured: the "
+                     "short protocol's 455 vs 593 steps/s; env steps and evaluation).")
+  flags.DEFINE_float("startup_s", 90.0, "Seconds per process before training: imports, dataset "
+                     "load, compilation (about 65 measured for the short protocol).")
+  flags.DEFINE_float("dataset_s", 150.0, "Seconds to build a missing 1M-row dataset (README).")
+  flags.DEFINE_enum("executor", "local", ("local", "slurm"), "submit: submitit executor.")
+  flags.DEFINE_string("slurm_partition", None, "submit --executor=slurm: the partition.")
+  flags.DEFINE_string("out", None, "pack: the archive to write.")
+  flags.DEFINE_string("logs", None, "pack: a folder of job logs to include (device.sh's /tmp/aq).")
+  flags.DEFINE_float("max_checkpoint_mib", 8.0, "pack: include an unfinished run's newest "
+                     "checkpoint only when it is at most this big.")
+  flags.DEFINE_string("archive", None, "collect: an archive written by pack.")
+
+
+
+COMMANDS = ("plan", "run", "status", "submit", "pack", "collect")
+
+
+def main(argv):
+  """One command of COMMANDS with the flags; a CampaignError is one line and exit status 1."""
+  if len(argv) != 2 or argv[1] not in COMMANDS:
+    raise app.UsageError(f"give one command: {', '.join(COMMANDS)}")
+  command = argv[1]
+  try:
+    if command == "collect":
+      if not FLAGS.archive:
+        raise CampaignError("collect needs --archive=PATH (written by `campaign pack`)")
+      sys.exit(archive.collect_main(FLAGS.archive, FLAGS.results_root))
+    if not FLAGS.campaign:
+      raise CampaignError("--campaign is required: a name in experiments/campaigns/ or a .py file")
+    campaign = load_campaign(FLAGS.campaign)
+    if command == "status":
+      print(status_text(campaign, FLAGS.results_root))
+      return
+    if command == "pack":
+      if not FLAGS.out:
+        raise CampaignError("pack needs --out=PATH.tgz")
+      archive.pack(campaign_dir(campaign, FLAGS.results_root), FLAGS.out, FLAGS.logs,
+                   FLAGS.max_checkpoint_mib)
+      return
+    if FLAGS.budget_min <= 0:
+      raise CampaignError(f"--budget_min={FLAGS.budget_min:g} must be > 0")
+    try:
+      model = TimeModel.from_flags(FLAGS.bench, FLAGS.updates_per_s, FLAGS.efficiency,
+                                   FLAGS.startup_s, FLAGS.dataset_s)
+    except (OSError, KeyError, json.JSONDecodeError) as e:
+      raise CampaignError(f"cannot read the throughput table --bench={FLAGS.bench} ({e}); pass "
+                          "another, or --bench='' for the fallback") from None
+    planned = plan.plan(campaign, FLAGS.results_root, FLAGS.budget_min * 60, model)
+    if command == "plan":
+      print(plan.describe(campaign, FLAGS.results_root, planned, model, FLAGS.budget_min * 60))
+    elif command == "run":
+      minutes = FLAGS.budget_min if FLAGS.minutes is None else FLAGS.minutes
+      sys.exit(jobs.execute(campaign, FLAGS.results_root, planned, model, minutes))
+    else:
+      sys.exit(jobs.submit(campaign, FLAGS.results_root, planned, FLAGS.executor,
+                           FLAGS.budget_min, FLAGS.slurm_partition))
+  except CampaignError as e:
+    print(f"CampaignError: {e}", file=sys.stderr)
+    sys.exit(1)
+
