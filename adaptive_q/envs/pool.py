@@ -33,7 +33,7 @@ import weakref
 import numpy as np
 
 from adaptive_q.envs.base import EnvWorkerError
-from adaptive_q.envs.gymnasium_backend import LocalEnvs, make_gym_env
+from adaptive_q.envs.local_envs import LocalEnvs, make_gym_env
 
 GROUPS = {"collect": True, "eval": False}  # group -> auto_reset
 _HEADER = struct.Struct("<c8sI")  # group initial, action dtype (np.dtype.str), shard size
