@@ -30,6 +30,7 @@ import json
 import math
 import os
 import sys
+import typing
 from typing import Optional
 
 from absl import app, flags
@@ -95,16 +96,84 @@ class Campaign:
                                   config_lib.flag_overrides(values))
 
 
+def _read_campaign_file(path: str) -> dict:
+  """get_config() of the campaign file `path`; CampaignError naming the file when it does not
+  import, defines no get_config, or get_config() raises or returns no dict."""
+  module_spec = importlib.util.spec_from_file_location(f"_campaign_{os.getpid()}", path)
+  module = importlib.util.module_from_spec(module_spec)
+  try:
+    module_spec.loader.exec_module(module)
+  except SyntaxError as e:
+    raise CampaignError(f"{path}: SyntaxError at line {e.lineno}: {e.msg}") from None
+  except Exception as e:  # the file's own code: any error it raises is the file's mistake
+    raise CampaignError(f"{path}: importing it raised {type(e).__name__}: {e}") from None
+  if not callable(getattr(module, "get_config", None)):
+    raise CampaignError(f"{path}: defines no get_config() (it must return a dict of tasks, algos, "
+                        "seeds, profile, overrides)")
+  try:
+    raw = module.get_config()
+  except Exception as e:
+    raise CampaignError(f"{path}: get_config() raised {type(e).__name__}: {e}") from None
+  if not isinstance(raw, dict):
+    raise CampaignError(f"{path}: get_config() returned {type(raw).__name__}, not a dict of tasks, "
+                        "algos, seeds, profile, overrides")
+  for key in ("overrides", "datasets"):
+    if not isinstance(raw.get(key, {}), dict):
+      raise CampaignError(f"{path}: {key}={raw[key]!r} must be a dict")
+  for key in ("tasks", "algos"):
+    if not isinstance(raw.get(key, ()), (list, tuple)):
+      raise CampaignError(f"{path}: {key}={raw[key]!r} must be a list")
+  return raw
+
+
+def _override_error(name: str, value) -> Optional[str]:
+  """Why `value` cannot be override `name` (a config field's type, or a run flag's), or None."""
+  if name in _FIELDS:
+    flag = _FIELDS[name]
+    kind = typing.get_type_hints(flag.section)[flag.field.name]
+  else:
+    kind = int if name == "checkpoint_every" else str
+  number = lambda v: isinstance(v, (int, float)) and not isinstance(v, bool)
+  checks = {bool: (lambda v: isinstance(v, bool), "True or False"),
+            int: (lambda v: isinstance(v, int) and not isinstance(v, bool), "an integer"),
+            float: (number, "a number"),
+            Optional[float]: (lambda v: v is None or number(v), "a number or None"),
+            str: (lambda v: isinstance(v, str), "a string")}
+  ok, what = checks.get(kind, (lambda v: isinstance(v, (list, tuple)) and all(
+      isinstance(x, int) and not isinstance(x, bool) for x in v), "a list of integers"))
+  return None if ok(value) else f"overrides: {name}={value!r} must be {what}"
+
+
+def _dataset_error(task: str, path: str) -> Optional[str]:
+  """Why the D4RL file or Minari folder `path` cannot be `task`'s dataset (its observation and
+  action widths are another env's, or it cannot be read), or None; reads shapes only."""
+  from adaptive_q import envs
+  from adaptive_q.data import d4rl, minari
+  try:
+    if os.path.isdir(path):
+      with d4rl.open_hdf5(minari._data_dir(path, None) / minari.MAIN_FILE) as f:
+        shapes = f["episode_0/observations"].shape, f["episode_0/actions"].shape
+    else:
+      with d4rl.open_hdf5(path) as f:
+        shapes = f["observations"].shape, f["actions"].shape
+  except (d4rl.DatasetError, KeyError) as e:
+    return f"{path} cannot be read as a dataset ({e})"
+  env = _env(task)
+  spec = envs.ENV_SPECS[env]
+  widths = tuple(shape[-1] for shape in shapes)
+  if widths != (spec.obs_dim, spec.act_dim):
+    return (f"{path} holds observations of {widths[0]} and actions of {widths[1]} numbers, "
+            f"{env}'s are {spec.obs_dim} and {spec.act_dim} (the dataset of another env?)")
+  return None
+
+
 def load_campaign(spec: str) -> Campaign:
   """The campaign named `spec` (or in file `spec`), checked: every (task, algo) builds a config."""
   path = spec if spec.endswith(".py") else os.path.join(CAMPAIGN_DIR, f"{spec}.py")
   if not os.path.isfile(path):
     known = sorted(f[:-3] for f in os.listdir(CAMPAIGN_DIR) if f.endswith(".py"))
     raise CampaignError(f"no campaign {spec!r} ({path} does not exist); known: {', '.join(known)}")
-  module_spec = importlib.util.spec_from_file_location(f"_campaign_{os.getpid()}", path)
-  module = importlib.util.module_from_spec(module_spec)
-  module_spec.loader.exec_module(module)
-  raw = dict(module.get_config())
+  raw = _read_campaign_file(path)
   unknown = set(raw) - {"tasks", "algos", "seeds", "profile", "overrides", "datasets",
                         "pack_tasks"}
   if unknown:
@@ -125,12 +194,20 @@ def load_campaign(spec: str) -> Campaign:
   for task, file in c.datasets.items():
     checks.append((task in c.tasks, f"datasets: {task!r} is not one of the campaign's tasks"))
     checks.append((os.path.exists(file), f"datasets: {task}: {file} does not exist"))
-  for name in c.overrides:
-    checks.append((name in _FIELDS or name in RUN_FLAGS, f"overrides: {name!r} is not a config "
-                   f"field nor one of {', '.join(RUN_FLAGS)}"))
+  for name, value in c.overrides.items():
+    if name in _FIELDS or name in RUN_FLAGS:
+      error = _override_error(name, value)
+      checks.append((error is None, error))
+    else:
+      checks.append((False, f"overrides: {name!r} is not a config field nor one of "
+                            f"{', '.join(RUN_FLAGS)}"))
   for ok, msg in checks:
     if not ok:
       raise CampaignError(f"{path}: {msg}")
+  for task, file in c.datasets.items():
+    error = _dataset_error(task, file)
+    if error:
+      raise CampaignError(f"{path}: datasets: {task}: {error}")
   for task in c.tasks:
     for algo in c.algos:
       try:
@@ -149,6 +226,27 @@ def load_campaign(spec: str) -> Campaign:
   return c
 
 
+def _read_bench(path: str) -> dict:
+  """{(algo, dtype): {S: updates/s of all S seeds}} of a bench table (the slower of duplicate
+  entries); CampaignError naming the file when it cannot be read or is not such a table."""
+  points = {}
+  try:
+    with open(path) as f:
+      bench = json.load(f)
+    for run in bench["runs"]:
+      for r in run["fused"]:
+        key, seeds = (str(r["algo"]), str(r["compute_dtype"])), int(r["num_seeds"])
+        rate = float(r["updates_per_s_total"])
+        if not (seeds >= 1 and rate > 0):
+          raise ValueError(f"num_seeds={seeds}, updates_per_s_total={rate} must be >= 1 and > 0")
+        points.setdefault(key, {})[seeds] = min(rate, points.get(key, {}).get(seeds, math.inf))
+  except (OSError, ValueError, KeyError, TypeError) as e:  # ValueError: also not JSON or UTF-8
+    raise CampaignError(f"cannot read the throughput table --bench={path} ({type(e).__name__}: "
+                        f"{e}); pass an experiments.bench output, or --bench='' for the "
+                        "fallback") from None
+  return points
+
+
 class TimeModel:
   """How long a job takes: startup plus updates at the measured speed of an S-seed program
   ((algo, dtype, S) points of a bench table), plus building a missing dataset."""
@@ -160,15 +258,7 @@ class TimeModel:
   @classmethod
   def from_flags(cls, path: str, overrides: list[str], efficiency: float, startup_s: float,
                  dataset_s: float):
-    points = {}
-    if path:
-      with open(path) as f:
-        bench = json.load(f)
-      for run in bench["runs"]:
-        for r in run["fused"]:
-          key = (r["algo"], r["compute_dtype"])
-          rate = min(r["updates_per_s_total"], points.get(key, {}).get(r["num_seeds"], math.inf))
-          points.setdefault(key, {})[r["num_seeds"]] = rate
+    points = _read_bench(path) if path else {}
     for spec in overrides:
       try:
         head, rate = spec.split("=")
@@ -556,12 +646,8 @@ def main(argv):
       return
     if FLAGS.budget_min <= 0:
       raise CampaignError(f"--budget_min={FLAGS.budget_min:g} must be > 0")
-    try:
-      model = TimeModel.from_flags(FLAGS.bench, FLAGS.updates_per_s, FLAGS.efficiency,
-                                   FLAGS.startup_s, FLAGS.dataset_s)
-    except (OSError, KeyError, json.JSONDecodeError) as e:
-      raise CampaignError(f"cannot read the throughput table --bench={FLAGS.bench} ({e}); pass "
-                          "another, or --bench='' for the fallback") from None
+    model = TimeModel.from_flags(FLAGS.bench, FLAGS.updates_per_s, FLAGS.efficiency,
+                                 FLAGS.startup_s, FLAGS.dataset_s)
     jobs = plan(campaign, FLAGS.results_root, FLAGS.budget_min * 60, model)
     if command == "plan":
       print(describe(campaign, FLAGS.results_root, jobs, model, FLAGS.budget_min * 60))

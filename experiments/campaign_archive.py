@@ -9,6 +9,7 @@ directory, the newest checkpoint of an unfinished run when it is small, and logs
 from __future__ import annotations
 
 import glob
+import gzip
 import hashlib
 import io
 import json
@@ -18,12 +19,15 @@ import subprocess
 import tarfile
 import tempfile
 import time
+import zlib
 
 from adaptive_q.runner import git_commit
+from experiments.campaign import CampaignError
 
 RUN_FILES = ("config.json", "metrics.jsonl", "log.txt", "summary.json")  # summary.json last
 MAX_ARCHIVE_BYTES = 15 * 2 ** 20  # one $OUT file holds at most 16 MiB
 MAX_LOG_BYTES = 2 ** 20
+MANIFEST_KEYS = ("campaign", "packed_at", "host", "card", "commit", "runs", "campaign_log")
 
 
 def run_dirs(campaign_dir: str) -> list[str]:
@@ -56,10 +60,24 @@ def _card() -> str:
     return "unknown (no nvidia-smi)"
 
 
+def _check_pack_paths(campaign_dir: str, out: str) -> None:
+  """CampaignError unless the campaign folder and the folder of the archive `out` exist."""
+  root, name = os.path.split(campaign_dir)
+  if not os.path.isdir(campaign_dir):
+    raise CampaignError(f"pack: {campaign_dir} does not exist (no run of campaign {name} under "
+                       f"--results_root={root}); check --results_root")
+  folder = os.path.dirname(os.path.abspath(out))
+  if not os.path.isdir(folder):
+    raise CampaignError(f"pack --out={out}: the folder {folder} does not exist; create it or pass "
+                       "another --out")
+
+
 def pack(campaign_dir: str, out: str, logs: str | None = None, max_checkpoint_mib: float = 8.0,
          checkpoints: bool = True) -> list[str]:
   """Writes the archive `out`; returns its member names. Drops the checkpoints when the archive
-  would exceed MAX_ARCHIVE_BYTES."""
+  would exceed MAX_ARCHIVE_BYTES. CampaignError when there is no campaign folder or no folder
+  for `out`."""
+  _check_pack_paths(campaign_dir, out)
   parent, name = os.path.split(os.path.abspath(campaign_dir))
   members, states = [], {}
   for run in run_dirs(campaign_dir):
@@ -117,18 +135,48 @@ def _same(a: str, b: str) -> bool:
   return all(read(a, f) == read(b, f) for f in ("summary.json", "metrics.jsonl"))
 
 
+def _unpack(archive: str, tmp: str) -> dict:
+  """Extracts `archive` into `tmp`; its manifest, checked: every run it lists is there.
+  CampaignError for a missing, truncated, corrupt, non-tar or incomplete archive."""
+  try:
+    if not os.path.isfile(archive):
+      raise ValueError("no such file")
+    with gzip.open(archive) as f:  # the whole stream: a truncated or corrupt one fails here
+      while f.read(2 ** 20):
+        pass
+    with tarfile.open(archive, "r:gz") as tar:
+      tar.extractall(tmp, filter="data")
+    if not os.path.isfile(os.path.join(tmp, "manifest.json")):
+      raise ValueError("it holds no manifest.json")
+    with open(os.path.join(tmp, "manifest.json")) as f:
+      manifest = json.load(f)
+    missing = [k for k in MANIFEST_KEYS if k not in manifest]
+    if missing:
+      raise ValueError(f"its manifest lacks {', '.join(missing)}")
+    name = manifest["campaign"]
+    if not isinstance(name, str) or name in ("", ".", "..") or os.sep in name:
+      raise ValueError(f"its manifest names campaign {name!r}")
+    for rel, state in manifest["runs"].items():
+      files = ("config.json", "summary.json") if state == "done" else ("config.json",)
+      if not all(os.path.isfile(os.path.join(tmp, rel, f)) for f in files):
+        raise ValueError(f"its manifest lists {rel}, which it does not hold")
+  except (OSError, EOFError, ValueError, TypeError, AttributeError, zlib.error,
+          tarfile.TarError) as e:
+    raise CampaignError(f"{archive} is damaged or incomplete ({e}); copy it again from the "
+                       "device (nothing was collected)") from None
+  return manifest
+
+
 def collect(archive: str, results_root: str) -> dict[str, list[str]]:
   """Unpacks `archive` into <results_root>/<campaign>/; when that adds or updates a run, appends
   an entry (archive, device's card / commit / date / commands) to its provenance.json.
-  Returns {added, updated, unchanged, kept, refused}: a finished run here is left alone (refused
-  when the archive's differs), an unfinished one is replaced by the archive's unless it has more
-  records here (kept)."""
+  Returns {added, updated, unchanged, kept, refused}: a finished run here is left alone (kept
+  when the archive's is unfinished, refused when it is finished and differs), an unfinished one
+  is replaced by the archive's unless it has more records here (kept). CampaignError, with
+  nothing written, for an archive that is damaged or incomplete."""
   out = {k: [] for k in ("added", "updated", "unchanged", "kept", "refused")}
   with tempfile.TemporaryDirectory() as tmp:
-    with tarfile.open(archive) as tar:
-      tar.extractall(tmp, filter="data")
-    with open(os.path.join(tmp, "manifest.json")) as f:
-      manifest = json.load(f)
+    manifest = _unpack(archive, tmp)
     name = manifest["campaign"]
     dest_campaign = os.path.join(results_root, name)
     for run in run_dirs(os.path.join(tmp, name)):
@@ -136,7 +184,7 @@ def collect(archive: str, results_root: str) -> dict[str, list[str]]:
       dest = os.path.join(dest_campaign, rel)
       done = os.path.isfile(os.path.join(run, "summary.json"))
       if os.path.isfile(os.path.join(dest, "summary.json")):
-        out["unchanged" if done and _same(run, dest) else "refused"].append(rel)
+        out["kept" if not done else "unchanged" if _same(run, dest) else "refused"].append(rel)
         continue
       if not done and _records(os.path.join(dest, "metrics.jsonl")) > _records(
           os.path.join(run, "metrics.jsonl")):

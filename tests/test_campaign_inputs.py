@@ -8,6 +8,7 @@ import hashlib
 import io
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -199,7 +200,7 @@ def test_campaign_file_and_flag_mistakes_in_one_line(tmp_path, data):
     with pytest.raises(cl.CampaignError) as e:
       cl.load_campaign(spec)
     assert str(e.value).startswith(f"{spec}: ") and message in str(e.value), (name, e.value)
-    assert "\n" not in str(e.value) and "_campaign_" not in str(e.value)
+    assert "\n" not in str(e.value) and not re.search(r"_campaign_\d", str(e.value))
   line = one_line(cli("plan", f"--campaign={tmp_path / 'syntax.py'}"))
   assert line.startswith(f"CampaignError: {tmp_path / 'syntax.py'}: SyntaxError")
 
