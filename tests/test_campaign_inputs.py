@@ -240,7 +240,8 @@ def test_run_with_nothing_left_says_so(tmp_path, data):
     fake_run(f"{tmp_path}/tiny/{task}/gcql/s0", records=3, done=True)
   out = cli("run", f"--campaign={spec}", f"--results_root={tmp_path}", *RATES)
   assert out.returncode == 0, out.stderr
-  assert out.stdout.strip() == "campaign tiny: nothing left to run (2 cells: 2 done)"
+  assert out.stdout.strip() == ("campaign tiny: nothing left to run (2 cells: 2 done, 0 partial, "
+                                "0 pending)")
   assert not os.path.exists(f"{tmp_path}/tiny/campaign_log.jsonl")
 
 

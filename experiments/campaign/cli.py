@@ -8,7 +8,8 @@ from absl import app, flags
 
 from experiments.campaign import archive, jobs, plan
 from experiments.campaign.grid import (DEFAULT_BENCH, CampaignError, TimeModel, campaign_dir,
-                                       load_campaign, status_text)
+                                       cell_states, count_text, damage_text, load_campaign, scan,
+                                       status_text)
 
 FLAGS = flags.FLAGS
 
@@ -72,12 +73,22 @@ def main(argv):
     planned = plan.plan(campaign, FLAGS.results_root, FLAGS.budget_min * 60, model)
     if command == "plan":
       print(plan.describe(campaign, FLAGS.results_root, planned, model, FLAGS.budget_min * 60))
+      return
+    if not planned:
+      states = list(cell_states(campaign, FLAGS.results_root).values())
+      print(f"campaign {campaign.name}: nothing left to run ({len(states)} cells: "
+            f"{count_text(states)})")
+      rc = 0
     elif command == "run":
       minutes = FLAGS.budget_min if FLAGS.minutes is None else FLAGS.minutes
-      sys.exit(jobs.execute(campaign, FLAGS.results_root, planned, model, minutes))
+      rc = jobs.execute(campaign, FLAGS.results_root, planned, model, minutes)
     else:
-      sys.exit(jobs.submit(campaign, FLAGS.results_root, planned, FLAGS.executor,
-                           FLAGS.budget_min, FLAGS.slurm_partition))
+      rc = jobs.submit(campaign, FLAGS.results_root, planned, FLAGS.executor, FLAGS.budget_min,
+                       FLAGS.slurm_partition)
+    damage = damage_text(scan(campaign, FLAGS.results_root))
+    if rc == 0 and damage:  # the rest is done: those cells need a hand
+      raise CampaignError(damage)
+    sys.exit(rc)
   except CampaignError as e:
     print(f"CampaignError: {e}", file=sys.stderr)
     sys.exit(1)

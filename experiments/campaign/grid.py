@@ -17,6 +17,7 @@ import importlib.util
 import json
 import math
 import os
+import re
 import typing
 from typing import Optional
 
@@ -267,6 +268,7 @@ class RunDir:
   evaluations: int
   total_evaluations: int
   updates_done: int    # in its newest checkpoint
+  damaged: str = ""    # why its config.json cannot be read (its seeds: from its name)
 
 
 def campaign_dir(campaign: Campaign, root: str) -> str:
@@ -285,17 +287,38 @@ def scan(campaign: Campaign, root: str) -> list[RunDir]:
       base = os.path.join(campaign_dir(campaign, root), task, algo)
       for name in sorted(os.listdir(base)) if os.path.isdir(base) else ():
         path = os.path.join(base, name)
-        if not os.path.isfile(os.path.join(path, "config.json")):
-          continue
-        with open(os.path.join(path, "config.json")) as f:
-          config = json.load(f)["config"]
-        s = config["schedule"]
-        out.append(RunDir(path, task, algo,
-                          tuple(range(config["seed"], config["seed"] + config["num_seeds"])),
-                          os.path.isfile(os.path.join(path, "summary.json")),
-                          len(_records(os.path.join(path, "metrics.jsonl"))),
-                          s["online_steps"] // s["t_online"] + 1, _checkpoint_updates(path)))
+        if os.path.isfile(os.path.join(path, "config.json")):
+          out.append(_run_dir(path, task, algo))
   return out
+
+
+def _run_dir(path: str, task: str, algo: str) -> RunDir:
+  """The run directory `path` as found; a config.json that cannot be read (torn, not the
+  runner's) makes it damaged, holding the seeds its name s<a>[-<b>] says."""
+  try:
+    with open(os.path.join(path, "config.json")) as f:
+      config = json.load(f)["config"]
+    s, seed = config["schedule"], int(config["seed"])
+    seeds = tuple(range(seed, seed + int(config["num_seeds"])))
+    total = s["online_steps"] // s["t_online"] + 1
+  except (OSError, ValueError, KeyError, TypeError) as e:  # ValueError: also not JSON
+    named = re.fullmatch(r"s(\d+)(?:-(\d+))?", os.path.basename(path))
+    seeds = tuple(range(int(named[1]), int(named[2] or named[1]) + 1)) if named else ()
+    return RunDir(path, task, algo, seeds, False, 0, 0, 0, f"{type(e).__name__}: {e}")
+  return RunDir(path, task, algo, seeds, os.path.isfile(os.path.join(path, "summary.json")),
+                len(_records(os.path.join(path, "metrics.jsonl"))), total,
+                _checkpoint_updates(path))
+
+
+def damage_text(runs: list[RunDir]) -> str:
+  """One line naming each damaged run directory's config.json and the fix, or ''."""
+  damaged = [r for r in runs if r.damaged]
+  if not damaged:
+    return ""
+  return ("damaged: " + "; ".join(f"{os.path.join(r.path, 'config.json')} cannot be read "
+                                  f"({r.damaged})" for r in damaged)
+          + ". Its cells are not planned: copy the run directory again, or move it away to rerun "
+          "them")
 
 
 def _checkpoint_updates(run: str) -> int:
@@ -324,12 +347,12 @@ def _records(path: str) -> list[dict]:
 
 
 def cells(campaign: Campaign, runs: list[RunDir]) -> dict:
-  """{(task, algo, seed): the RunDir holding it}; finished runs claim their cells first, then an
-  unfinished one that overlaps no claimed cell."""
+  """{(task, algo, seed): the RunDir holding it}; finished runs claim their cells first, then
+  damaged ones the cells left, then an unfinished one that overlaps no claimed cell."""
   claimed = {}
-  for run in sorted(runs, key=lambda r: not r.done):
+  for run in sorted(runs, key=lambda r: (not r.done, not r.damaged)):
     keys = [(run.task, run.algo, s) for s in run.seeds if s in campaign.seeds]
-    if keys and (run.done or not any(k in claimed for k in keys)):
+    if keys and (run.done or run.damaged or not any(k in claimed for k in keys)):
       for k in keys:
         claimed.setdefault(k, run)
   return claimed
@@ -379,27 +402,47 @@ def _flag_text(value) -> str:
 
 
 
+def dataset_builds(campaign: Campaign, tasks, algo: str) -> list[str]:
+  """The tasks among `tasks` whose dataset a job of `algo` builds on a machine that lacks it:
+  those that train on one the campaign does not name."""
+  return [t for t in tasks if t not in campaign.datasets
+          and campaign.config(t, algo).replay.use_dataset]
+
+
+STATES = ("done", "partial", "pending", "damaged")
+
+
 def cell_states(campaign: Campaign, root: str) -> dict:
-  """{(task, algo, seed): 'done' | 'partial' | 'pending'}."""
+  """{(task, algo, seed): one of STATES}."""
   claimed = cells(campaign, scan(campaign, root))
   return {(t, a, s): "pending" if (t, a, s) not in claimed else
+          "damaged" if claimed[(t, a, s)].damaged else
           "done" if claimed[(t, a, s)].done else "partial"
           for t in campaign.tasks for a in campaign.algos for s in campaign.seeds}
 
 
+def count_text(states: list[str]) -> str:
+  """'3 done, 1 partial, 2 pending' (and 'k damaged' when there are any)."""
+  return ", ".join(f"{states.count(k)} {k}" for k in STATES
+                   if k != "damaged" or k in states)
+
+
 def status_text(campaign: Campaign, root: str) -> str:
-  """One table: a row per (task, algo), a column per seed: done, evaluations k/N, or pending."""
-  claimed = cells(campaign, scan(campaign, root))
+  """One table: a row per (task, algo), a column per seed: done, evaluations k/N, pending or
+  damaged; then the damaged run directories, if any."""
+  runs = scan(campaign, root)
+  claimed = cells(campaign, runs)
   states = list(cell_states(campaign, root).values())
   lines = [f"campaign {campaign.name} ({campaign_dir(campaign, root)}): {len(states)} cells, "
-           + ", ".join(f"{states.count(k)} {k}" for k in ("done", "partial", "pending")),
+           + count_text(states),
            f"{'task':<28}{'algo':<12}" + "".join(f"{'s' + str(s):>9}" for s in campaign.seeds)]
   for t in campaign.tasks:
     for a in campaign.algos:
       row = []
       for s in campaign.seeds:
         r = claimed.get((t, a, s))
-        row.append("pending" if r is None else "done" if r.done else
-                   f"{r.evaluations}/{r.total_evaluations}")
+        row.append("pending" if r is None else "damaged" if r.damaged else "done" if r.done
+                   else f"{r.evaluations}/{r.total_evaluations}")
       lines.append(f"{t:<28}{a:<12}" + "".join(f"{c:>9}" for c in row))
-  return "\n".join(lines)
+  damage = damage_text(runs)
+  return "\n".join(lines + ([damage] if damage else []))

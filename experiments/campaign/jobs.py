@@ -12,7 +12,8 @@ import sys
 import time
 from typing import Optional
 
-from experiments.campaign.grid import Campaign, CampaignError, Job, TimeModel, campaign_dir
+from experiments.campaign.grid import (Campaign, CampaignError, Job, TimeModel, campaign_dir,
+                                       dataset_builds)
 
 PAUSED = 75  # exit status: stopped with jobs left (experiments.run --max_minutes uses it too)
 
@@ -20,8 +21,8 @@ PAUSED = 75  # exit status: stopped with jobs left (experiments.run --max_minute
 def _missing_datasets(campaign: Campaign, job: Job) -> int:
   """How many of the job's tasks' datasets this machine would have to build first."""
   from adaptive_q.data import registry
-  return sum(campaign.config(t, job.algo).replay.use_dataset and t not in campaign.datasets
-             and not registry.dataset_path(t).exists() for t in job.tasks)
+  return sum(not registry.dataset_path(t).exists()
+             for t in dataset_builds(campaign, job.tasks, job.algo))
 
 
 def _die_with_parent():
@@ -84,9 +85,9 @@ def execute(campaign: Campaign, root: str, jobs: list[Job], model: TimeModel,
       need = ((job.segment_s if job.split else job.estimate_s)
               + model.dataset_s * _missing_datasets(campaign, job))
       if need > left or received:
-        print(f"stopping before {job.workdir}: it needs ~{need / 60:.1f} min and "
+        print(f"stopping before {', '.join(job.workdirs)}: it needs ~{need / 60:.1f} min and "
               f"{max(left, 0) / 60:.1f} are left; rerun to continue", flush=True)
-        _log(log, event="stop", before=job.workdir, need_s=round(need), left_s=round(left))
+        _log(log, event="stop", before=job.workdirs, need_s=round(need), left_s=round(left))
         return 128 + received[0] if received else PAUSED
       argv = job.argv(campaign, sys.executable) + [f"--max_minutes={left / 60:.3f}"]
       print(f"[{i}/{len(jobs)}] python {' '.join(argv[1:])}", flush=True)
@@ -96,14 +97,14 @@ def execute(campaign: Campaign, root: str, jobs: list[Job], model: TimeModel,
       rc = _tee(child[0], logs)
       child[0] = None
       rc = 128 - rc if rc < 0 else rc
-      _log(log, event="job", workdir=job.workdir, command=shlex.join(["python"] + argv[1:]), rc=rc,
-           seconds=round(time.time() - t0, 1))
+      _log(log, event="job", workdirs=job.workdirs, command=shlex.join(["python"] + argv[1:]),
+           rc=rc, seconds=round(time.time() - t0, 1))
       print(f"  rc={rc} after {time.time() - t0:.0f} s: {_last_line(job.workdirs[-1])}",
             flush=True)
       if rc == PAUSED or rc >= 128:
         return rc
       if rc != 0:
-        failed.append(job.workdir)
+        failed += job.workdirs
   finally:
     for s, h in previous.items():
       signal.signal(s, h)
@@ -143,10 +144,10 @@ def submit(campaign: Campaign, root: str, jobs: list[Job], executor: str, budget
   handles = ex.map_array(run_command, argvs, [os.getcwd()] * len(jobs),
                          [[os.path.join(w, "log.txt") for w in j.workdirs] for j in jobs])
   for job, handle in zip(jobs, handles):
-    print(f"submitted {handle.job_id}: {job.workdir}", flush=True)
+    print(f"submitted {handle.job_id}: {', '.join(job.workdirs)}", flush=True)
   if executor != "local":
     return 0
   rcs = [h.result() for h in handles]
   for job, rc in zip(jobs, rcs):
-    print(f"  rc={rc}: {job.workdir}")
+    print(f"  rc={rc}: {', '.join(job.workdirs)}")
   return 0 if all(rc == 0 for rc in rcs) else PAUSED if all(rc in (0, PAUSED) for rc in rcs) else 1

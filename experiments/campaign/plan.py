@@ -16,7 +16,8 @@ from typing import Optional
 
 from adaptive_q import config as config_lib
 from experiments.campaign.grid import (Campaign, CampaignError, Job, RunDir, TimeModel,
-                                       campaign_dir, cell_states, cells, run_name, scan)
+                                       campaign_dir, cell_states, cells, count_text, damage_text,
+                                       dataset_builds, run_name, scan)
 
 
 def _env(task: str) -> str:
@@ -31,7 +32,7 @@ def plan(campaign: Campaign, root: str, budget_s: float, model: TimeModel) -> li
   becomes one job of as many pending seeds as reach their first checkpoint within `budget_s`,
   continued across leases; CampaignError when one seed does not."""
   claimed = cells(campaign, scan(campaign, root))
-  unfinished = {id(r): r for r in claimed.values() if not r.done}.values()
+  unfinished = {id(r): r for r in claimed.values() if not (r.done or r.damaged)}.values()
   groups = {}  # unfinished runs that can resume together: one env, algo, seeds and checkpoint
   for r in unfinished:
     key = (_env(r.task) if campaign.pack_tasks else r.task, r.algo, os.path.basename(r.path),
@@ -109,12 +110,11 @@ def _pending_jobs(campaign, root, model, budget_s, tasks, algo, group) -> list[J
 def _job(campaign, root, model, budget_s, tasks, algo, seed, n,
          runs: Optional[list[RunDir]] = None) -> Job:
   """The job of `tasks` x seeds seed..seed+n-1 (`runs`: their unfinished run directories, one
-  per task), timed for all its learners; datasets count dataset_s each unless the campaign
-  names their files."""
+  per task), timed for all its learners; dataset_s for each dataset it builds (dataset_builds)."""
   s = campaign.config(tasks[0], algo, seed, n).schedule
   dtype = campaign.config(tasks[0], algo).agent.compute_dtype
   learners = len(tasks) * n
-  builds = model.dataset_s * sum(t not in campaign.datasets for t in tasks)
+  builds = model.dataset_s * len(dataset_builds(campaign, tasks, algo))
   updates = s.t_initial + s.online_steps // s.t_online * s.t_offline
   done = runs[0].updates_done if runs else 0
   first = s.t_offline if done else max(s.t_initial, s.t_offline)
@@ -154,8 +154,7 @@ def describe(campaign: Campaign, root: str, jobs: list[Job], model: TimeModel,
   states = list(cell_states(campaign, root).values())
   lines = [f"campaign {campaign.name}: {len(campaign.tasks)} tasks x {len(campaign.algos)} algos x "
            f"{len(campaign.seeds)} seeds, profile {campaign.profile}, at most {budget_s / 60:g} "
-           f"min per job; cells: " + ", ".join(f"{states.count(k)} {k}" for k in
-                                             ("done", "partial", "pending")),
+           f"min per job; cells: " + count_text(states),
            f"{'#':>3}  {'job':<40}{'learners':>9}{'updates left':>14}{'est min':>9}  throughput"]
   for i, j in enumerate(jobs, 1):
     name = os.path.relpath(j.workdir, campaign_dir(campaign, root)).replace("{task}",
@@ -172,22 +171,27 @@ def describe(campaign: Campaign, root: str, jobs: list[Job], model: TimeModel,
                    "(experiments.run --max_minutes) and resumed by the next; that checkpoint must "
                    "come back from each lease (pack takes it up to --max_checkpoint_mib)")
   total = sum(j.estimate_s for j in jobs) / 60
-  lines.append(f"{len(jobs)} jobs, ~{total:.0f} GPU-min, plus {model.dataset_s / 60:.1f} min for "
-               f"each task's dataset on a machine that lacks it: about "
-               f"{leases_needed(jobs, budget_s, model)} leases of {budget_s / 60:g} min, run in "
-               "order")
+  builds = list(dict.fromkeys(t for j in jobs for t in dataset_builds(campaign, j.tasks, j.algo)))
+  datasets = (f"plus {model.dataset_s / 60:.1f} min for each of {len(builds)} datasets a machine "
+              f"lacks ({', '.join(builds)})" if builds else "no dataset to build")
+  lines.append(f"{len(jobs)} jobs, ~{total:.0f} GPU-min, {datasets}: about "
+               f"{leases_needed(campaign, jobs, budget_s, model)} leases of {budget_s / 60:g} min, "
+               "run in order")
+  damage = damage_text(scan(campaign, root))
+  lines += [damage] if damage else []
   lines += [" ".join(j.argv(campaign)) for j in jobs]
   return "\n".join(lines)
 
 
-def leases_needed(jobs: list[Job], budget_s: float, model: TimeModel) -> int:
+def leases_needed(campaign: Campaign, jobs: list[Job], budget_s: float, model: TimeModel) -> int:
   """Leases `campaign run` takes for `jobs` in order, each a fresh machine (no datasets yet)."""
   n, left, tasks = 0, 0.0, set()
   for j in jobs:
     if j.split:
       n, left = n + j.leases, 0.0
       continue
-    need = lambda: j.estimate_s + model.dataset_s * len(set(j.tasks) - tasks)
+    need = lambda: j.estimate_s + model.dataset_s * len(
+        set(dataset_builds(campaign, j.tasks, j.algo)) - tasks)
     if need() > left:
       n, left, tasks = n + 1, budget_s, set()
     left -= need()
