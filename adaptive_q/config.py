@@ -83,6 +83,9 @@ ALGOS = {
     "gcql_wo": dict(replay=dict(online_prob=0.0)),
     "gcql_wg": dict(replay=dict(weight_online=1.0)),
     "gcql_wc": dict(replay=dict(weight_offline=0.0)),
+    # Appendix C: GCQL without the greedy scheme (W = 1, as gcql_wg) and without the two-level
+    # buffer (every batch from the offline buffer, as gcql_wo): the same draws as gcql_wo.
+    "gcql_wgo": dict(replay=dict(online_prob=0.0, weight_online=1.0)),
     # Baselines (adaptive_q.agents). TD3+BC with one buffer (W = 1), and TD3BCGC (Appendix D)
     # with OORB; its p = 0.1 is the third-party APL re-implementation's (notes/anchors_o2o.md).
     "td3bc": dict(agent=dict(learner="td3bc", num_critics=2, actor_lr=3e-4),

@@ -14,7 +14,7 @@ def test_fifteen_tasks():
 @pytest.mark.parametrize("algo,n,p,w_on,w_off", [
     ("gcql", 5, 0.5, 0.0, 1.0), ("cql", 2, 0.0, 0.0, 1.0), ("redq", 5, 0.0, 0.0, 0.0),
     ("gcql_we", 2, 0.5, 0.0, 1.0), ("gcql_wo", 5, 0.0, 0.0, 1.0), ("gcql_wg", 5, 0.5, 1.0, 1.0),
-    ("gcql_wc", 5, 0.5, 0.0, 0.0)])
+    ("gcql_wc", 5, 0.5, 0.0, 0.0), ("gcql_wgo", 5, 0.0, 1.0, 1.0)])
 def test_method_presets(algo, n, p, w_on, w_off):
   c = make_config("hopper_random", algo)
   assert (c.agent.num_critics, c.replay.online_prob, c.replay.weight_online,
@@ -55,7 +55,7 @@ def test_every_algo_builds():
 
 def test_one_cql_weight_in_cql_code_units():
   """cql_alpha is min_q_weight (the Bellman term has no 1/2): 10 for every method with the penalty."""
-  for algo in ("gcql", "cql", "gcql_we", "gcql_wo", "gcql_wg", "off2on"):
+  for algo in ("gcql", "cql", "gcql_we", "gcql_wo", "gcql_wg", "gcql_wgo", "off2on"):
     assert make_config("hopper_random", algo).agent.cql_alpha == 10.0
 
 

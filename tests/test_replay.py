@@ -1,4 +1,6 @@
 """OORB: FIFO semantics, Algorithm 1's sampling rule, and the device mirror row by row."""
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -110,6 +112,27 @@ def test_device_sampling_rule():
   np.testing.assert_array_equal(np.asarray(w), np.where(src, 0.0, 1.0))
   r = np.asarray(batch["rewards"])  # [draws, seeds, B]
   assert r[src].min() >= 10 and r[src].max() < 30  # the 20 newest online rows
+
+
+def test_gcql_wgo_draws_every_batch_offline_with_w_1():
+  """GCQL_WGO (Appendix C: no greedy scheme, no two-level buffer): once the online buffer is past
+  T_s, gcql_wg draws about half its batches online (W = 1 there too), gcql_wgo none, batch for
+  batch the draws of gcql_wo, all with W = 1."""
+  from adaptive_q.config import make_config
+  small = dict(batch_size=4, online_capacity=20, offline_capacity=1000, t_start=5)
+  dev = DeviceReplay.create(rows(1000, 50), num_seeds=3, max_online=30)
+  dev = dev.add({k: np.stack([v] * 3) for k, v in rows(0, 30).items()})  # 30 > T_s
+  draws = {}
+  for algo in ("gcql_wg", "gcql_wo", "gcql_wgo"):
+    cfg = dataclasses.replace(make_config("hopper_random", algo).replay, **small)
+    sample = jax.jit(lambda key: sample_device(dev, jax.random.split(key, 3), cfg))
+    draws[algo] = jax.vmap(sample)(jax.random.split(jax.random.PRNGKey(2), 500))
+  batch, w, src = draws["gcql_wgo"]
+  assert not np.asarray(src).any() and np.all(np.asarray(w) == 1.0)
+  assert 0.4 < np.asarray(draws["gcql_wg"][2]).mean() < 0.6
+  assert np.all(np.asarray(draws["gcql_wg"][1]) == 1.0)
+  for k in FIELDS:
+    np.testing.assert_array_equal(np.asarray(batch[k]), np.asarray(draws["gcql_wo"][0][k]))
 
 
 def test_packed_datasets_each_learner_samples_its_own():
