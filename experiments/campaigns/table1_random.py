@@ -1,5 +1,7 @@
 """Table 1, random datasets: GCQL, CQL and REDQ on the three random tasks, 5 seeds each, paper
-protocol (100K offline updates, then 90 x {1K env steps, 10K updates})."""
+protocol (100K offline updates, then 90 x {1K env steps, 10K updates}). The first slice of
+table1.py (the same cells, which table1 reads from here): the rows where the paper's method
+differs most from the baselines, so the most telling per GPU-minute."""
 
 
 def get_config():
