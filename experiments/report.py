@@ -10,7 +10,8 @@ pip install -e ".[plot]"), NAME/curves.png (one panel per task: mean and a one-s
 seeds against online steps, like the paper's Figure 4). Runs of the same task and method are told
 apart by their directory names.
 With --campaign, the runs are the finished run directories of an experiments.campaign folder,
-the seeds of one task and method merged into one row and one curve (output: that folder).
+the seeds of one task and column (a method, or a named variant of one: its folder) merged into
+one row and one curve (output: that folder).
 """
 from __future__ import annotations
 
@@ -24,30 +25,16 @@ from typing import Sequence
 import numpy as np
 from absl import app, flags
 
+from experiments.paper import numbers
+
 FLAGS = flags.FLAGS
 flags.DEFINE_list("runs", None, "Run directories.")
 flags.DEFINE_string("out", None, "Output directory (default with --campaign: its folder).")
 flags.DEFINE_string("campaign", None, "A campaign folder (<results_root>/<name>) instead of --runs.")
 
-# The paper's Table 1 (max normalized score over training, mean +- std over 5 seeds, D4RL v0
-# datasets), for the methods we run under the same protocol.
-PAPER_TABLE1 = {
-    "walker2d_random": {"gcql": "53±27", "cql": "16±9", "redq": "19±3"},
-    "hopper_random": {"gcql": "84±40", "cql": "11±1", "redq": "12±17"},
-    "halfcheetah_random": {"gcql": "100±2", "cql": "46±4", "redq": "34±1"},
-    "walker2d_medium": {"gcql": "94±6", "cql": "83±1", "redq": "5±3"},
-    "hopper_medium": {"gcql": "105±1", "cql": "100±1", "redq": "3±1"},
-    "halfcheetah_medium": {"gcql": "66±3", "cql": "42±0", "redq": "46±1"},
-    "walker2d_expert": {"gcql": "117±2", "cql": "113±1", "redq": "6±1"},
-    "hopper_expert": {"gcql": "114±1", "cql": "113±1", "redq": "12±6"},
-    "halfcheetah_expert": {"gcql": "110±0", "cql": "108±1", "redq": "1±0"},
-    "walker2d_medium_expert": {"gcql": "117±4", "cql": "113±1", "redq": "12±3"},
-    "hopper_medium_expert": {"gcql": "115±1", "cql": "114±0", "redq": "40±15"},
-    "halfcheetah_medium_expert": {"gcql": "107±1", "cql": "95±2", "redq": "9±3"},
-    "walker2d_medium_replay": {"gcql": "114±6", "cql": "64±5", "redq": "53±11"},
-    "hopper_medium_replay": {"gcql": "96±9", "cql": "39±4", "redq": "38±9"},
-    "halfcheetah_medium_replay": {"gcql": "59±2", "cql": "50±0", "redq": "50±1"},
-}
+# The methods whose Table 1 entries (experiments/paper/numbers.py) ran under our protocol: AWAC's
+# are from its own paper at 500K online steps.
+SAME_PROTOCOL = ("gcql", "cql", "redq")
 
 
 def load_run(path: str) -> dict:
@@ -81,7 +68,10 @@ def campaign_runs(root: str) -> tuple[list[dict], list[str]]:
   dirs = sorted(os.path.dirname(p)
                 for p in glob.glob(os.path.join(root, "*", "*", "*", "config.json")))
   finished = [d for d in dirs if os.path.isfile(os.path.join(d, "summary.json"))]
-  return merge_runs([load_run(d) for d in finished]), [d for d in dirs if d not in finished]
+  runs = [load_run(d) for d in finished]
+  for run, d in zip(runs, finished):  # a column: its --algo preset, or a variant of one
+    run["algo"] = os.path.basename(os.path.dirname(d))
+  return merge_runs(runs), [d for d in dirs if d not in finished]
 
 
 def labels(runs: list[dict]) -> list[str]:
@@ -96,7 +86,7 @@ def table(runs: list[dict]) -> str:
            "| paper Table 1 (max) |", "|---|---|---|---|---|---|---|"]
   for r, label in zip(runs, labels(runs)):
     best, final = r["scores"].max(0), r["scores"][-1]
-    paper = PAPER_TABLE1.get(r["task"], {}).get(r["algo"], "")
+    paper = numbers.table1_text(r["task"], r["algo"]) if r["algo"] in SAME_PROTOCOL else ""
     lines.append(f"| {r['task']} | {label} | {best.size} | {len(r['steps'])} | "
                  f"{best.mean():.1f} ± {best.std():.1f} | {final.mean():.1f} ± {final.std():.1f} | {paper} |")
   return "\n".join(lines) + "\n"

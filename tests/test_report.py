@@ -49,3 +49,20 @@ def test_report_without_matplotlib_says_so(tmp_path, monkeypatch, capsys):
                                      "installed (pip install -e \".[plot]\")\n")
   assert (out / "report.md").read_text() == text and "curves.png" not in text
   assert not (out / "curves.png").exists()
+
+
+def test_campaign_columns_of_one_preset_are_rows_of_their_own(tmp_path):
+  """A campaign's variants (folders gcql and gcql_p0.3, both --algo=gcql) stay apart: one row
+  each with its own seeds, the paper's Table 1 value only beside the preset's own column."""
+  for column, scores in (("gcql", [[1.0, 3.0], [5.0, 2.0]]), ("gcql_p0.3", [[7.0], [4.0]])):
+    (tmp_path / "hopper_random" / column).mkdir(parents=True)
+    run = tmp_path / "hopper_random" / column / "s0"
+    write_run(run, "hopper_random", "gcql", scores)
+    (run / "summary.json").write_text("{}")
+  runs, unfinished = report.campaign_runs(str(tmp_path))
+  rows = report.table(runs).splitlines()[2:]
+  assert not unfinished and len(rows) == 2
+  assert rows[0].startswith("| hopper_random | gcql | 2 | 2 | 4.0 ± 1.0 |")
+  assert rows[0].endswith("| 84±40 |")
+  assert rows[1].startswith("| hopper_random | gcql_p0.3 | 1 | 2 | 7.0 ± 0.0 |")
+  assert rows[1].endswith("|  |")
