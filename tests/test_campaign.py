@@ -67,7 +67,7 @@ def test_plan_packs_seeds_within_the_budget(setup, tmp_path):
     jobs = planner.plan(campaign, str(tmp_path), budget, MODEL)
     assert len(jobs) == 8 // seeds and {j.num_seeds for j in jobs} == {seeds}
     assert all(j.estimate_s == pytest.approx(estimate) and not j.split for j in jobs)
-    assert sorted((t, j.algo, j.seed + k) for j in jobs for t in j.tasks
+    assert sorted((t, j.column, j.seed + k) for j in jobs for t in j.tasks
                   for k in range(j.num_seeds)) == sorted(every)
   jobs = planner.plan(campaign, str(tmp_path), 12, MODEL)  # one learner (16 s) does not fit: split
   assert [(j.num_seeds, j.split, j.leases) for j in jobs] == [(2, True, 2)] * 4  # 18.75 s / 11 s
@@ -83,7 +83,7 @@ def test_plan_packs_seeds_within_the_budget(setup, tmp_path):
   assert model.step_s("gcql", "bfloat16", 1)[0] == pytest.approx(1 / 3040, rel=1e-3)
   assert model.step_s("td3bc", "float32", 1) == (pytest.approx(2 / 2282, rel=1e-3), "fallback")
   jobs = planner.plan(paper, str(tmp_path), 20 * 60, model)
-  assert len({(t, j.algo, j.seed + k) for j in jobs for t in j.tasks for k in range(j.num_seeds)}) == 45
+  assert len({(t, j.column, j.seed + k) for j in jobs for t in j.tasks for k in range(j.num_seeds)}) == 45
   assert sum(j.num_seeds for j in jobs) == 45 and not any(j.split for j in jobs)
   assert all(j.estimate_s + 150 <= 20 * 60 for j in jobs)
   assert [j.num_seeds for j in jobs[:10]] == [1] * 5 + [2, 2, 1] + [3, 2]  # gcql, cql, redq

@@ -1,13 +1,18 @@
 """A campaign's grid and the data types the planner, the executors and the archive share.
 
 A campaign is experiments/campaigns/<name>.py (or a path to such a file): get_config() returns
-{tasks, algos, seeds, profile, overrides} (optionally datasets, pack_tasks); overrides are
-experiments.run flags for every job. Cell (task, algo, seed) lives in
-<results_root>/<name>/<task>/<algo>/s<first>[-<last>]/, the standard run directory of the run
-that packs seeds first..last (`--seed=first --num_seeds=n`; cell seed first+k is learner k of
-that run). Here: the campaign file (Campaign, load_campaign), the run directories found and the
-cells they hold (scan, cells, cell_states, status_text), a planned job (Job), the time model
-(TimeModel) and CampaignError.
+{tasks, algos, seeds, profile, overrides} (optionally variants, reuse, datasets, pack_tasks);
+overrides are experiments.run flags for every job. Its columns are its algos (--algo presets) and
+its variants ({name: {algo, overrides}}: a preset with overrides of its own over the campaign's).
+Cell (task, column, seed) lives in <results_root>/<name>/<task>/<column>/s<first>[-<last>]/, the
+standard run directory of the run that packs seeds first..last (`--seed=first --num_seeds=n`;
+cell seed first+k is learner k of that run), unless another folder holds it (`homes`): a column
+that reads no dataset runs once per env (at the env's first task), and a cell of a campaign named
+in `reuse` with the same task, column and seed (checked to run the same config) is read from
+that campaign's folder and planned there. Here: the campaign file (Campaign, load_campaign),
+where each cell lives (homes), the run directories found and the cells they hold (scan, cells,
+locate, cell_states, status_text), a planned job (Job), the time model (TimeModel) and
+CampaignError.
 """
 from __future__ import annotations
 
@@ -17,6 +22,7 @@ import importlib.util
 import json
 import math
 import os
+import re
 
 from adaptive_q import config as config_lib
 
@@ -27,6 +33,9 @@ FALLBACK_UPDATES_PER_S = 500.0  # all seeds together, when the table knows nothi
 # experiments.run flags a campaign may override besides the config fields
 RUN_FLAGS = ("env_backend", "dataset_mode", "precision", "checkpoint_every")
 _FIELDS = config_lib.CONFIG_FLAGS  # a campaign's config overrides, by experiments.run's flag names
+KEYS = ("tasks", "algos", "variants", "seeds", "profile", "overrides", "reuse", "datasets",
+        "pack_tasks")
+COLUMN_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")  # a variant's name is a folder name
 
 
 class CampaignError(ValueError):
@@ -43,16 +52,32 @@ class Campaign:
   overrides: dict
   datasets: dict = dataclasses.field(default_factory=dict)  # task -> D4RL HDF5 / Minari path
   pack_tasks: bool = True  # a job may pack several tasks of one env (their runs share a program)
+  variants: dict = dataclasses.field(default_factory=dict)  # column -> (algo, its overrides)
+  sources: tuple = ()      # the campaigns of `reuse`, loaded
 
-  def config(self, task: str, algo: str, seed: int = 0, num_seeds: int = 1):
+  @property
+  def columns(self) -> tuple:
+    """The grid's columns: the algos, then the variants."""
+    return self.algos + tuple(self.variants)
+
+  def algo_of(self, column: str) -> str:
+    """The --algo preset a column runs."""
+    return self.variants[column][0] if column in self.variants else column
+
+  def overrides_of(self, column: str) -> dict:
+    """experiments.run flags of a column's jobs: the campaign's, then the variant's own."""
+    return {**self.overrides, **(self.variants[column][1] if column in self.variants else {})}
+
+  def config(self, task: str, column: str, seed: int = 0, num_seeds: int = 1):
     values = {name: tuple(value) if isinstance(value, list) else value
-              for name, value in self.overrides.items() if name in _FIELDS}
-    return config_lib.make_config(task, algo, self.profile, seed, num_seeds,
+              for name, value in self.overrides_of(column).items() if name in _FIELDS}
+    return config_lib.make_config(task, self.algo_of(column), self.profile, seed, num_seeds,
                                   config_lib.flag_overrides(values))
 
 
-def load_campaign(spec: str) -> Campaign:
-  """The campaign named `spec` (or in file `spec`), checked: every (task, algo) builds a config."""
+def load_campaign(spec: str, _loading: tuple = ()) -> Campaign:
+  """The campaign named `spec` (or in file `spec`), checked: every (task, column) builds a
+  config, and every campaign it reuses runs the cells they share with the same config."""
   path = spec if spec.endswith(".py") else os.path.join(CAMPAIGN_DIR, f"{spec}.py")
   if not os.path.isfile(path):
     known = sorted(f[:-3] for f in os.listdir(CAMPAIGN_DIR) if f.endswith(".py"))
@@ -61,20 +86,21 @@ def load_campaign(spec: str) -> Campaign:
   module = importlib.util.module_from_spec(module_spec)
   module_spec.loader.exec_module(module)
   raw = dict(module.get_config())
-  unknown = set(raw) - {"tasks", "algos", "seeds", "profile", "overrides", "datasets",
-                        "pack_tasks"}
+  unknown = set(raw) - set(KEYS)
   if unknown:
-    raise CampaignError(f"{path}: unknown keys {sorted(unknown)}; use tasks, algos, seeds, "
-                        "profile, overrides, datasets, pack_tasks")
+    raise CampaignError(f"{path}: unknown keys {sorted(unknown)}; use {', '.join(KEYS)}")
   seeds = raw.get("seeds", 1)
   seeds = tuple(range(seeds)) if isinstance(seeds, int) else tuple(seeds)
-  c = Campaign(os.path.basename(path)[:-3], tuple(raw.get("tasks", ())),
+  name = os.path.basename(path)[:-3]
+  variants = _variants(path, raw.get("variants", {}), tuple(raw.get("algos", ())))
+  c = Campaign(name, tuple(raw.get("tasks", ())),
                tuple(raw.get("algos", ())), seeds, raw.get("profile", "paper"),
                dict(raw.get("overrides", {})),
                {t: os.path.abspath(p) for t, p in dict(raw.get("datasets", {})).items()},
-               raw.get("pack_tasks", True))
+               raw.get("pack_tasks", True), variants)
   checks = [(c.tasks, f"tasks: give at least one of {', '.join(config_lib.TASKS)}"),
-            (c.algos, f"algos: give at least one of {', '.join(config_lib.ALGOS)}"),
+            (c.columns, f"algos: give at least one of {', '.join(config_lib.ALGOS)} (or a "
+                        "variant)"),
             (c.seeds and all(isinstance(s, int) and s >= 0 for s in c.seeds)
              and len(set(c.seeds)) == len(c.seeds), f"seeds={seeds!r} must be a count >= 1 or "
              "distinct integers >= 0"),
@@ -82,28 +108,78 @@ def load_campaign(spec: str) -> Campaign:
   for task, file in c.datasets.items():
     checks.append((task in c.tasks, f"datasets: {task!r} is not one of the campaign's tasks"))
     checks.append((os.path.exists(file), f"datasets: {task}: {file} does not exist"))
-  for name in c.overrides:
-    checks.append((name in _FIELDS or name in RUN_FLAGS, f"overrides: {name!r} is not a config "
-                   f"field nor one of {', '.join(RUN_FLAGS)}"))
+  for where, overrides in [("overrides", c.overrides)] + [
+      (f"variants: {v}: overrides", o) for v, (_, o) in c.variants.items()]:
+    for flag in overrides:
+      checks.append((flag in _FIELDS or flag in RUN_FLAGS, f"{where}: {flag!r} is not a config "
+                     f"field nor one of {', '.join(RUN_FLAGS)}"))
   for ok, msg in checks:
     if not ok:
       raise CampaignError(f"{path}: {msg}")
   for task in c.tasks:
-    for algo in c.algos:
+    for column in c.columns:
       try:
-        c.config(task, algo)
+        c.config(task, column)
       except (ValueError, TypeError) as e:
-        raise CampaignError(f"{path}: {task} x {algo}: {e}") from None
-  run_args = {k: c.overrides[k] for k in RUN_FLAGS if k in c.overrides}
-  if run_args:
-    from adaptive_q import runner  # experiments.run's check of these flags
-    args = {"env_backend": "auto", "dataset_mode": "d4rl", "precision": "default",
-            "checkpoint_every": 1, **run_args}
-    try:
-      runner.check_run_args(c.config(c.tasks[0], c.algos[0]), **args)
-    except (ValueError, TypeError) as e:
-      raise CampaignError(f"{path}: overrides: {e}") from None
-  return c
+        raise CampaignError(f"{path}: {task} x {column}: {e}") from None
+  for column in c.columns:
+    _check_run_args(path, c, column)
+  sources = tuple(_reused(path, c, r, _loading + (name,)) for r in raw.get("reuse", ()))
+  return dataclasses.replace(c, sources=sources)
+
+
+def _variants(path: str, raw, algos: tuple) -> dict:
+  """{name: (algo, overrides)} of a campaign file's `variants`, checked."""
+  if not isinstance(raw, dict):
+    raise CampaignError(f"{path}: variants must be a dict {{name: dict(algo=..., overrides="
+                        f"{{...}})}}, got {raw!r}")
+  out = {}
+  for name, v in raw.items():
+    bad = ("is not a folder name (letters, digits, _ . -)" if not isinstance(name, str)
+           or not COLUMN_NAME.fullmatch(name) else "is also one of algos" if name in algos else
+           "must be dict(algo=<preset>, overrides={flag: value})" if not isinstance(v, dict)
+           or set(v) - {"algo", "overrides"} or not isinstance(v.get("overrides", {}), dict) else
+           f"algo {v.get('algo')!r} is not one of {', '.join(config_lib.ALGOS)}"
+           if v.get("algo") not in config_lib.ALGOS else None)
+    if bad:
+      raise CampaignError(f"{path}: variants: {name!r} {bad}")
+    out[name] = (v["algo"], dict(v.get("overrides", {})))
+  return out
+
+
+def _check_run_args(path: str, c: Campaign, column: str) -> None:
+  """experiments.run's check of a column's run flags (env_backend, ...), when it sets any."""
+  run_args = {k: v for k, v in c.overrides_of(column).items() if k in RUN_FLAGS}
+  if not run_args:
+    return
+  from adaptive_q import runner  # experiments.run's check of these flags
+  args = {"env_backend": "auto", "dataset_mode": "d4rl", "precision": "default",
+          "checkpoint_every": 1, **run_args}
+  try:
+    runner.check_run_args(c.config(c.tasks[0], column), **args)
+  except (ValueError, TypeError) as e:
+    where = "overrides" if column not in c.variants else f"variants: {column}: overrides"
+    raise CampaignError(f"{path}: {where}: {e}") from None
+
+
+def _reused(path: str, c: Campaign, spec, loading: tuple) -> Campaign:
+  """The campaign `spec` of c's `reuse`, checked to run every cell both hold with c's config and
+  dataset file."""
+  if not isinstance(spec, str) or os.path.basename(spec).removesuffix(".py") in loading:
+    raise CampaignError(f"{path}: reuse: {spec!r} must name another campaign, not one that "
+                        f"reuses this one ({' -> '.join(loading)})")
+  source = load_campaign(spec, loading)
+  for task in set(c.tasks) & set(source.tasks):
+    for column in set(c.columns) & set(source.columns):
+      ours, theirs = c.config(task, column), source.config(task, column)
+      if ours != theirs or c.datasets.get(task) != source.datasets.get(task):
+        mine, other = config_lib.flag_values(ours), config_lib.flag_values(theirs)
+        differ = ([k for k in ("algo",) if ours.algo != theirs.algo]
+                  + [k for k in mine if mine[k] != other.get(k)] or ["datasets"])
+        raise CampaignError(f"{path}: reuse: {source.name} runs {task} x {column} with another "
+                            f"config ({', '.join(differ)} differ); rename the column or make "
+                            "them equal")
+  return source
 
 
 class TimeModel:
@@ -148,6 +224,10 @@ class TimeModel:
       return 2 * max(_interpolate(p, seeds) for p in self.points.values()), "fallback"
     return seeds / FALLBACK_UPDATES_PER_S, "fallback"
 
+  def measured(self) -> list[str]:
+    """The methods the table (or --updates_per_s) has numbers for."""
+    return sorted({algo for algo, _ in self.points})
+
   def seconds(self, algo: str, dtype: str, seeds: int, updates: int) -> float:
     return self.startup_s + updates * self.step_s(algo, dtype, seeds)[0] / self.efficiency
 
@@ -170,7 +250,7 @@ class RunDir:
   """One run directory of the campaign and how far it got."""
   path: str
   task: str
-  algo: str
+  column: str
   seeds: tuple
   done: bool
   evaluations: int
@@ -187,11 +267,12 @@ def run_name(seed: int, num_seeds: int) -> str:
 
 
 def scan(campaign: Campaign, root: str) -> list[RunDir]:
-  """Run directories (those with a config.json) of the campaign's (task, algo) pairs."""
+  """Run directories (those with a config.json) of the campaign's (task, column) pairs in its
+  own folder."""
   out = []
   for task in campaign.tasks:
-    for algo in campaign.algos:
-      base = os.path.join(campaign_dir(campaign, root), task, algo)
+    for column in campaign.columns:
+      base = os.path.join(campaign_dir(campaign, root), task, column)
       for name in sorted(os.listdir(base)) if os.path.isdir(base) else ():
         path = os.path.join(base, name)
         if not os.path.isfile(os.path.join(path, "config.json")):
@@ -199,7 +280,7 @@ def scan(campaign: Campaign, root: str) -> list[RunDir]:
         with open(os.path.join(path, "config.json")) as f:
           config = json.load(f)["config"]
         s = config["schedule"]
-        out.append(RunDir(path, task, algo,
+        out.append(RunDir(path, task, column,
                           tuple(range(config["seed"], config["seed"] + config["num_seeds"])),
                           os.path.isfile(os.path.join(path, "summary.json")),
                           len(_records(os.path.join(path, "metrics.jsonl"))),
@@ -233,21 +314,82 @@ def _records(path: str) -> list[dict]:
 
 
 def cells(campaign: Campaign, runs: list[RunDir]) -> dict:
-  """{(task, algo, seed): the RunDir holding it}; finished runs claim their cells first, then an
-  unfinished one that overlaps no claimed cell."""
+  """{(task, column, seed): the RunDir holding it}; finished runs claim their cells first, then
+  an unfinished one that overlaps no claimed cell."""
   claimed = {}
   for run in sorted(runs, key=lambda r: not r.done):
-    keys = [(run.task, run.algo, s) for s in run.seeds if s in campaign.seeds]
+    keys = [(run.task, run.column, s) for s in run.seeds if s in campaign.seeds]
     if keys and (run.done or not any(k in claimed for k in keys)):
       for k in keys:
         claimed.setdefault(k, run)
   return claimed
 
 
+@dataclasses.dataclass(frozen=True)
+class Home:
+  """Where a cell's run lives: the folder <root>/<campaign>/<task>/<column>/."""
+  campaign: str
+  task: str
+  column: str
+
+  def __str__(self) -> str:
+    return f"{self.campaign}/{self.task}/{self.column}"
+
+
+def homes(campaign: Campaign) -> dict:
+  """{(task, column, seed): Home} of every cell. A column whose config reads no dataset
+  (use_dataset False) runs once per env, at the env's first task of the campaign; a cell that a
+  reused campaign holds (same task, column and seed; the first such in `reuse`) lives where that
+  campaign keeps it."""
+  theirs = [(source, homes(source)) for source in campaign.sources]
+  out = {}
+  for column in campaign.columns:
+    for task in campaign.tasks:
+      at = task
+      if not campaign.config(task, column).replay.use_dataset:
+        at = next(t for t in campaign.tasks if _env(t) == _env(task))
+      for seed in campaign.seeds:
+        found = next((h[(at, column, seed)] for source, h in theirs
+                      if (at, column, seed) in h), None)
+        out[(task, column, seed)] = found or Home(campaign.name, at, column)
+  return out
+
+
+def own_cells(campaign: Campaign) -> set:
+  """The cells whose run this campaign plans: those living in its folder at their own task."""
+  return {k for k, h in homes(campaign).items() if h == Home(campaign.name, k[0], k[1])}
+
+
+def _env(task: str) -> str:
+  return config_lib.TASKS[task][0]
+
+
+def _family(campaign: Campaign) -> dict:
+  """{name: Campaign} of the campaign and every campaign it reuses, directly or not."""
+  out = {campaign.name: campaign}
+  for source in campaign.sources:
+    out.update(_family(source))
+  return out
+
+
+@dataclasses.dataclass
+class Located:
+  """A cell's home and the run directory there that holds it (None: none yet)."""
+  home: Home
+  run: "RunDir | None"
+
+
+def locate(campaign: Campaign, root: str) -> dict:
+  """{(task, column, seed): Located} of every cell, its run found in its home's folder."""
+  claimed = {name: cells(c, scan(c, root)) for name, c in _family(campaign).items()}
+  return {k: Located(h, claimed[h.campaign].get((h.task, h.column, k[2])))
+          for k, h in homes(campaign).items()}
+
+
 @dataclasses.dataclass
 class Job:
   tasks: tuple         # one task, or several of one env whose runs share one program
-  algo: str
+  column: str          # an --algo preset, or a variant of one
   seed: int
   num_seeds: int       # per task
   workdir: str         # the run directory; with several tasks a template holding {task}
@@ -271,12 +413,12 @@ class Job:
 
   def argv(self, campaign: Campaign, python: str = "python") -> list[str]:
     args = [python, "-m", "experiments.run", f"--config={','.join(self.tasks)}",
-            f"--algo={self.algo}", f"--profile={campaign.profile}",
+            f"--algo={campaign.algo_of(self.column)}", f"--profile={campaign.profile}",
             f"--num_seeds={self.num_seeds}", f"--seed={self.seed}", f"--workdir={self.workdir}",
             "--noprogress"]
     if any(t in campaign.datasets for t in self.tasks):  # '': that task's own dataset
       args += [f"--dataset_path={campaign.datasets.get(t, '')}" for t in self.tasks]
-    for name, value in sorted(campaign.overrides.items()):
+    for name, value in sorted(campaign.overrides_of(self.column).items()):
       args.append(f"--{'' if value else 'no'}{name}" if isinstance(value, bool)
                   else f"--{name}={_flag_text(value)}")
     return args
@@ -289,26 +431,32 @@ def _flag_text(value) -> str:
 
 
 def cell_states(campaign: Campaign, root: str) -> dict:
-  """{(task, algo, seed): 'done' | 'partial' | 'pending'}."""
-  claimed = cells(campaign, scan(campaign, root))
-  return {(t, a, s): "pending" if (t, a, s) not in claimed else
-          "done" if claimed[(t, a, s)].done else "partial"
-          for t in campaign.tasks for a in campaign.algos for s in campaign.seeds}
+  """{(task, column, seed): 'done' | 'partial' | 'pending'}, each cell's state in its home."""
+  return {k: "pending" if c.run is None else "done" if c.run.done else "partial"
+          for k, c in locate(campaign, root).items()}
 
 
 def status_text(campaign: Campaign, root: str) -> str:
-  """One table: a row per (task, algo), a column per seed: done, evaluations k/N, or pending."""
-  claimed = cells(campaign, scan(campaign, root))
+  """One table: a row per (task, column), a column per seed: done, evaluations k/N, or pending;
+  a cell living in another folder (reuse, a column without a dataset) is marked ^."""
+  located = locate(campaign, root)
   states = list(cell_states(campaign, root).values())
   lines = [f"campaign {campaign.name} ({campaign_dir(campaign, root)}): {len(states)} cells, "
            + ", ".join(f"{states.count(k)} {k}" for k in ("done", "partial", "pending")),
-           f"{'task':<28}{'algo':<12}" + "".join(f"{'s' + str(s):>9}" for s in campaign.seeds)]
+           f"{'task':<28}{'algo' if not campaign.variants else 'column':<12}" + "".join(f"{'s' + str(s):>9}" for s in campaign.seeds)]
+  elsewhere = []
   for t in campaign.tasks:
-    for a in campaign.algos:
+    for a in campaign.columns:
       row = []
       for s in campaign.seeds:
-        r = claimed.get((t, a, s))
-        row.append("pending" if r is None else "done" if r.done else
-                   f"{r.evaluations}/{r.total_evaluations}")
+        at = located[(t, a, s)]
+        r = at.run
+        mark = "" if at.home == Home(campaign.name, t, a) else "^"
+        if mark and str(at.home) not in elsewhere:
+          elsewhere.append(str(at.home))
+        row.append(("pending" if r is None else "done" if r.done else
+                    f"{r.evaluations}/{r.total_evaluations}") + mark)
       lines.append(f"{t:<28}{a:<12}" + "".join(f"{c:>9}" for c in row))
+  if elsewhere:
+    lines.append("^ read from " + ", ".join(elsewhere))
   return "\n".join(lines)

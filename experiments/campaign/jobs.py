@@ -20,7 +20,7 @@ PAUSED = 75  # exit status: stopped with jobs left (experiments.run --max_minute
 def _missing_datasets(campaign: Campaign, job: Job) -> int:
   """How many of the job's tasks' datasets this machine would have to build first."""
   from adaptive_q.data import registry
-  return sum(campaign.config(t, job.algo).replay.use_dataset and t not in campaign.datasets
+  return sum(campaign.config(t, job.column).replay.use_dataset and t not in campaign.datasets
              and not registry.dataset_path(t).exists() for t in job.tasks)
 
 

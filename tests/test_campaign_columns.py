@@ -1,0 +1,147 @@
+"""experiments.campaign's columns: named variants (a preset with overrides of its own), cells
+reused from another campaign (read there, planned there), a column without a dataset run once
+per env; and every campaign file of the paper against the paper's grids."""
+import json
+import os
+
+import pytest
+
+from adaptive_q import config as config_lib
+from experiments.campaign import grid
+from experiments.campaign import plan as planner
+
+TINY = dict(hidden_dims=[32, 32], batch_size=32, t_initial=50, t_online=100, t_offline=50,
+            online_steps=200, updates_per_call=50, eval_episodes=1, online_capacity=200,
+            t_start=50, env_backend="gymnasium")
+# 10 updates/s for one seed, 16 for two (0.1 / 0.125 s a step), 1 s startup, 100 s a dataset.
+MODEL = grid.TimeModel({("gcql", "float32"): {1: 10.0, 2: 16.0}}, 1.0, 1.0, 100.0)
+
+
+def write(path, **config):
+  """A campaign file whose get_config() returns `config`."""
+  path.write_text(f"def get_config():\n  return {config!r}\n")
+  return str(path)
+
+
+def fake_run(path, seeds, done=True):
+  """A run directory as a job leaves it: config.json, and summary.json when finished."""
+  os.makedirs(path)
+  json.dump({"config": {"seed": seeds[0], "num_seeds": len(seeds),
+                        "schedule": dict(online_steps=200, t_online=100)}},
+            open(f"{path}/config.json", "w"))
+  if done:
+    open(f"{path}/summary.json", "w").write("{}")
+
+
+def test_variants_are_columns_with_their_folders_flags_and_schedules(tmp_path):
+  spec = write(tmp_path / "var.py", tasks=["hopper_random"], algos=["gcql"], seeds=2,
+               profile="quick", overrides=TINY,
+               variants={"gcql_p0.3": dict(algo="gcql", overrides={"online_prob": 0.3}),
+                         "gcql_o1e2": dict(algo="gcql", overrides={"t_offline": 100})})
+  c = grid.load_campaign(spec)
+  assert c.columns == ("gcql", "gcql_p0.3", "gcql_o1e2")
+  assert [c.config("hopper_random", col).replay.online_prob for col in c.columns] == [
+      0.5, 0.3, 0.5]
+  root = str(tmp_path / "results")
+  jobs = planner.plan(c, root, 200, MODEL)
+  assert [(j.column, j.workdir) for j in jobs] == [
+      (col, f"{root}/var/hopper_random/{col}/s0-1") for col in c.columns]
+  argvs = [j.argv(c) for j in jobs]
+  assert all("--algo=gcql" in a for a in argvs)
+  assert ["--online_prob=0.3" in a for a in argvs] == [False, True, False]
+  assert ["--t_offline=100" in a for a in argvs] == [False, False, True]
+  # 1 s + 150 (or 50 + 2 x 100 = 250) updates x 0.125 s, plus one dataset of 100 s not counted
+  assert [j.estimate_s for j in jobs] == pytest.approx([19.75, 19.75, 32.25])
+  assert [j.updates for j in jobs] == [150, 150, 250]
+  fake_run(f"{root}/var/hopper_random/gcql_p0.3/s0-1", (0, 1))
+  assert [j.column for j in planner.plan(c, root, 200, MODEL)] == ["gcql", "gcql_o1e2"]
+  status = grid.status_text(c, root)
+  assert "gcql_p0.3        done     done" in status and "column" in status.splitlines()[1]
+
+
+@pytest.mark.parametrize("variants,message", [
+    ({"gcql": dict(algo="gcql")}, "variants: 'gcql' is also one of algos"),
+    ({"a/b": dict(algo="gcql")}, "variants: 'a/b' is not a folder name"),
+    ({"v": dict(algo="sac")}, "variants: 'v' algo 'sac' is not one of gcql"),
+    ({"v": dict(algo="gcql", overrides={"nope": 1})},
+     "variants: v: overrides: 'nope' is not a config field"),
+    ({"v": dict(algo="gcql", overrides={"online_prob": 2.0})}, "hopper_random x v: invalid "
+                                                               "config: online_prob=2.0"),
+    ({"v": dict(algo="gcql", overrides={"env_backend": "cuda"})},
+     "variants: v: overrides: invalid run arguments: env_backend='cuda' must be one of auto"),
+    ({"v": dict(algo="gcql", seeds=3)}, "variants: 'v' must be dict(algo=<preset>, overrides="),
+])
+def test_bad_variants_are_named(tmp_path, variants, message):
+  spec = write(tmp_path / "bad.py", tasks=["hopper_random"], algos=["gcql"], profile="quick",
+               variants=variants)
+  with pytest.raises(grid.CampaignError, match="bad.py: " + message.replace("(", r"\(")):
+    grid.load_campaign(spec)
+
+
+def test_reused_cells_are_read_from_their_campaign_and_planned_there(tmp_path):
+  """b reuses a: its gcql cells of seeds a plans (0-1) live in a's folder and are not planned in
+  b, its seed 2 and its variant are b's; a column of the same name with another config, or a
+  circle of reuse, is refused."""
+  common = dict(tasks=["hopper_random"], profile="quick", overrides=TINY)
+  a = write(tmp_path / "a.py", algos=["gcql", "redq"], seeds=2, **common)
+  b = write(tmp_path / "b.py", algos=["gcql"], seeds=3, reuse=[a],
+            variants={"gcql_p0.3": dict(algo="gcql", overrides={"online_prob": 0.3})}, **common)
+  c = grid.load_campaign(b)
+  homes = grid.homes(c)
+  assert [str(homes[("hopper_random", "gcql", s)]) for s in range(3)] == [
+      "a/hopper_random/gcql"] * 2 + ["b/hopper_random/gcql"]
+  assert grid.own_cells(c) == {("hopper_random", "gcql", 2)} | {
+      ("hopper_random", "gcql_p0.3", s) for s in range(3)}
+  root = str(tmp_path / "results")
+  jobs = planner.plan(c, root, 200, MODEL)
+  assert [(j.column, j.seed, j.num_seeds) for j in jobs] == [("gcql", 2, 1), ("gcql_p0.3", 0, 3)]
+  fake_run(f"{root}/a/hopper_random/gcql/s0-1", (0, 1))
+  states = grid.cell_states(c, root)
+  assert [states[("hopper_random", "gcql", s)] for s in range(3)] == ["done", "done", "pending"]
+  assert grid.locate(c, root)[("hopper_random", "gcql", 1)].run.path == (
+      f"{root}/a/hopper_random/gcql/s0-1")
+  assert [(j.column, j.seed) for j in planner.plan(c, root, 200, MODEL)] == [
+      ("gcql", 2), ("gcql_p0.3", 0)]
+  assert "done^" in grid.status_text(c, root) and "^ read from a/hopper_random/gcql" in (
+      grid.status_text(c, root))
+
+  other = write(tmp_path / "other.py", algos=["gcql"], seeds=2, reuse=[a],
+                **dict(common, overrides=dict(TINY, batch_size=64)))
+  with pytest.raises(grid.CampaignError, match=r"other.py: reuse: a runs hopper_random x gcql "
+                     r"with another config \(batch_size differ\)"):
+    grid.load_campaign(other)
+  write(tmp_path / "a.py", algos=["gcql"], seeds=2, reuse=[b], **common)
+  with pytest.raises(grid.CampaignError, match="reuse: .*b.py' must name another campaign, not "
+                                               "one that reuses this one"):
+    grid.load_campaign(b)
+
+
+def test_a_column_without_a_dataset_runs_once_per_env(tmp_path):
+  """redq_online reads no dataset: its hopper_medium cells are its hopper_random run's, planned
+  once, with no dataset build in the estimate."""
+  spec = write(tmp_path / "online.py", tasks=["hopper_random", "hopper_medium", "walker2d_random"],
+               algos=["redq_online"], seeds=1, profile="quick")
+  c = grid.load_campaign(spec)
+  assert str(grid.homes(c)[("hopper_medium", "redq_online", 0)]) == (
+      "online/hopper_random/redq_online")
+  root = str(tmp_path / "results")
+  model = grid.TimeModel({("redq_online", "float32"): {1: 1000.0}}, 1.0, 1.0, 100.0)
+  jobs = planner.plan(c, root, 60, model)
+  assert [j.tasks for j in jobs] == [("hopper_random",), ("walker2d_random",)]
+  s = c.config("hopper_random", "redq_online").schedule
+  updates = s.online_steps // s.t_online * s.t_offline  # t_initial 0: 3 x 4000
+  assert jobs[0].estimate_s == pytest.approx(1 + updates / 1000) and updates == 12_000
+  fake_run(f"{root}/online/hopper_random/redq_online/s0", (0,))
+  states = grid.cell_states(c, root)
+  assert [states[(t, "redq_online", 0)] for t in c.tasks] == ["done", "done", "pending"]
+
+
+def test_an_unmeasured_ablation_is_timed_at_its_measured_preset():
+  """gcql_wo / gcql_we run GCQL's update (same learner, N <= 5, same layers): gcql's speed;
+  redq_online (N = 10) and td3bc (another learner) keep the fallback."""
+  c = grid.Campaign("t", ("hopper_random",), ("gcql_wo", "gcql_we", "redq_online", "td3bc"),
+                    (0,), "paper", {})
+  model = grid.TimeModel({("gcql", "float32"): {1: 10.0}, ("cql", "float32"): {1: 20.0}},
+                         1.0, 0.0, 0.0)
+  assert [planner.rate_algo(c, model, "hopper_random", a) for a in c.columns] == [
+      "gcql", "gcql", "redq_online", "td3bc"]
