@@ -441,9 +441,10 @@ def status_text(campaign: Campaign, root: str) -> str:
   a cell living in another folder (reuse, a column without a dataset) is marked ^."""
   located = locate(campaign, root)
   states = list(cell_states(campaign, root).values())
+  head = "algo" if not campaign.variants else "column"
   lines = [f"campaign {campaign.name} ({campaign_dir(campaign, root)}): {len(states)} cells, "
            + ", ".join(f"{states.count(k)} {k}" for k in ("done", "partial", "pending")),
-           f"{'task':<28}{'algo' if not campaign.variants else 'column':<12}" + "".join(f"{'s' + str(s):>9}" for s in campaign.seeds)]
+           f"{'task':<28}{head:<12}" + "".join(f"{'s' + str(s):>9}" for s in campaign.seeds)]
   elsewhere = []
   for t in campaign.tasks:
     for a in campaign.columns:
