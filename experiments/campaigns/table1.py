@@ -12,8 +12,9 @@ steps, the same schedule), so our AWAC cell and the paper's are different experi
 says so beside them.
 
 The random rows are table1_random's cells (the same tasks, methods, seeds, profile and no
-overrides): `reuse` reads them from that campaign, which runs them first; this campaign does not
-plan them again (it plans AWAC's random cells, which table1_random lacks).
+overrides) and the AWAC column is table1_awac's: `reuse` reads them from those campaigns, which
+plan them (table1_random first in the queue, table1_awac last); this one plans GCQL, CQL and
+REDQ on the other 12 tasks.
 """
 
 ENVS = ("walker2d", "hopper", "halfcheetah")
@@ -27,5 +28,5 @@ def get_config():
       seeds=5,
       profile="paper",
       overrides={},
-      reuse=["table1_random"],
+      reuse=["table1_random", "table1_awac"],
   )
