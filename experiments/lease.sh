@@ -3,7 +3,8 @@
 #   1. the step profile (experiments/lease_profile.sh: XLA, pallas, acbed50 base, bf16)
 #   2. the update benchmark at 1, 5, 20, 25 learners x float32 / bfloat16 x xla / pallas
 #   3. the env benchmark: sequential host, worker pool and MJX at 5 and 25 learners
-#   4. table1_random campaign jobs until the lease's minutes run out
+#   4. jobs of the queue's next campaign (`python -m experiments.paper next`: table1_random first,
+#      then table1, the figures, table1_awac) until the lease's minutes run out
 # Every poll copies what has finished into $OUT (at most 8 files), so a machine taken back
 # loses only the stage in flight.
 #   bash experiments/lease.sh start SECONDS   install the wheels, launch the chain, then poll
@@ -29,7 +30,8 @@ if [ "$1" = start ]; then
     python3 -m experiments.bench_envs --parts=backends --envs=halfcheetah --backend_seeds=5,25 \
       --workers=4,8,15 --out=$J/bench/bench_envs.json > $J/bench/bench_envs.log 2>&1;
     for t in hopper_random walker2d_random halfcheetah_random; do while [ ! -f $J/data_\$t/rc ]; do sleep 2; done; done;
-    python3 -m experiments.campaign run --campaign=table1_random --budget_min=\${CAMPAIGN_MIN:-15} \
+    C=\$(python3 -m experiments.paper next) && echo \$C > $J/campaign_name &&
+    python3 -m experiments.campaign run --campaign=\$C --budget_min=\${CAMPAIGN_MIN:-15} \
       --minutes=\${CAMPAIGN_MIN:-15}'"
 fi
 end=$(( $(date +%s) + $2 ))
@@ -38,6 +40,7 @@ for d in $J/*/; do [ -f "$d/log" ] && { echo "== $(basename $d) rc=$(cat $d/rc 2
 grep -h "wall\|upd/s" $J/prof.log 2>/dev/null | tail -20
 tar -C $J -czf "$OUT/measured.tgz" --exclude='*.xplane.pb.gz' prof prof.log bench 2>/dev/null
 tar -C $J -czf "$OUT/traces.tgz" $(cd $J && find prof -name '*.xplane.pb.gz' 2>/dev/null) 2>/dev/null
-[ -d experiments/results/table1_random ] && python3 -m experiments.campaign pack --campaign=table1_random \
-  --logs=$J --out="$OUT/table1_random.tgz" --max_checkpoint_mib=14
+C=$(cat $J/campaign_name 2>/dev/null)
+[ -n "$C" ] && [ -d "experiments/results/$C" ] && python3 -m experiments.campaign pack --campaign="$C" \
+  --logs=$J --out="$OUT/$C.tgz" --max_checkpoint_mib=14
 ls -la "$OUT"

@@ -244,3 +244,21 @@ def test_two_tiny_campaigns_run_into_the_page(tmp_path):
   assert "Next job: none, every cell is done." in text and all(not e.jobs for e in entries)
   if os.path.isfile(f"{out}/tiny_fig.png"):
     assert os.path.getsize(f"{out}/tiny_fig.png") > 0
+
+
+def test_next_prints_the_campaign_a_lease_runs(tmp_path):
+  """table1_random first; once its 45 cells are done (finished run directories), table1."""
+  root = tmp_path / "results"
+  cli = lambda: subprocess.run([sys.executable, "-m", "experiments.paper", "next",
+                                f"--results_root={root}"], cwd=REPO, capture_output=True,
+                               text=True, timeout=300)
+  assert cli().stdout == "table1_random\n"
+  for task in ("hopper_random", "walker2d_random", "halfcheetah_random"):
+    for algo in ("gcql", "cql", "redq"):
+      run = root / "table1_random" / task / algo / "s0-4"
+      run.mkdir(parents=True)
+      (run / "config.json").write_text(json.dumps({"config": {
+          "seed": 0, "num_seeds": 5, "schedule": {"online_steps": 90_000, "t_online": 1000}}}))
+      (run / "summary.json").write_text("{}")
+  out = cli()
+  assert (out.returncode, out.stdout) == (0, "table1\n"), out.stderr

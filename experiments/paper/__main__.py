@@ -33,14 +33,15 @@ def main(argv):
     except (OSError, KeyError, ValueError) as e:
       raise grid.CampaignError(f"cannot read the throughput table --bench={FLAGS.bench} ({e}); "
                                "pass another, or --bench='' for the fallback") from None
-    entries = queue.build(layout.QUEUE, FLAGS.results_root, FLAGS.budget_min * 60, model)
     if len(argv) == 2:
-      first = queue.next_job(entries)
+      first = queue.next_job(queue.lazy(layout.QUEUE, FLAGS.results_root, FLAGS.budget_min * 60,
+                                        model))
       if first is None:
         print("every cell of the queue is done", file=sys.stderr)
         sys.exit(1)
       print(first[0].campaign.name)
       return
+    entries = queue.build(layout.QUEUE, FLAGS.results_root, FLAGS.budget_min * 60, model)
     page.render(list(layout.PAPER), entries, FLAGS.results_root, FLAGS.out, FLAGS.budget_min,
                 model, FLAGS.bench)
     print(f"wrote {FLAGS.out}/README.md")

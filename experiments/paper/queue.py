@@ -38,9 +38,15 @@ def build(specs, root: str, budget_s: float, model: grid.TimeModel) -> list[Entr
   return [entry(grid.load_campaign(s), root, budget_s, model) for s in specs]
 
 
-def next_job(entries: list[Entry]):
-  """(entry, job) of the first pending job in queue order, or None when all is done."""
+def next_job(entries):
+  """(entry, job) of the first pending job in queue order, or None when all is done; `entries`
+  may be a generator (planned only up to the first campaign with a job)."""
   return next(((e, e.jobs[0]) for e in entries if e.jobs), None)
+
+
+def lazy(specs, root: str, budget_s: float, model: grid.TimeModel):
+  """build's entries one at a time."""
+  return (entry(grid.load_campaign(s), root, budget_s, model) for s in specs)
 
 
 def run_command(e: Entry, budget_min: float) -> str:
