@@ -218,7 +218,8 @@ def test_two_tiny_campaigns_run_into_the_page(tmp_path):
   job, = planner.plan(grid.load_campaign(str(figure)), root, 30, MODEL)
   assert (job.column, job.seed, job.num_seeds) == ("gcql_p0.3", 0, 2)
   assert job.estimate_s == pytest.approx(1 + 150 * 2 / 16)  # 19.75 s
-  assert f"| 1 | hopper_random / gcql_p0.3 / s0-1 | 2 | {job.estimate_s / 60:.1f} |" in text
+  assert f"| 1 | hopper_random / gcql_p0.3 / s0-1 | 2 | {job.estimate_s / 60:.1f} | table |" in (
+      text.splitlines())
   assert "Next job: `python -m experiments.campaign run --campaign=tiny_fig " in text
   assert [(e.count("done"), e.count("pending"), e.reused) for e in entries] == [(2, 0, 0),
                                                                                (0, 2, 2)]

@@ -19,6 +19,7 @@ class Experiment:
   caption: str                 # what the paper shows, in its words
   labels: dict = dataclasses.field(default_factory=dict)  # column -> legend name
   panels: Optional[tuple] = None   # (rows, columns) of the panel grid; default one row
+  by_column: bool = False      # fill the grid column by column (Table 1's order: a row per env)
   table1: bool = False         # Table 1's layout: the paper's numbers beside ours
 
   def label(self, column: str) -> str:
@@ -35,7 +36,8 @@ PAPER = (
                "Performance of policies trained using 90K online interaction steps for GCQL, CQL "
                "and REDQ, and 500K online interaction for AWAC whose results are taken from "
                "Nair et al. (2020); the average over five seeds of the max test score; Figure 4: "
-               "their training curves, a one-std band over seeds.", LABELS, (3, 5), table1=True),
+               "their training curves, a one-std band over seeds.", LABELS, (3, 5), True,
+               table1=True),
     Experiment("fig2", "Figure 2", "fig2",
                "Learning curves on Hopper-medium-replay-v0, five seeds, one-std band: CQL and "
                "REDQ under the offline-online setting (section 4.1).", LABELS),
@@ -63,7 +65,7 @@ PAPER = (
     Experiment("fig10", "Figure 10", "fig10",
                "REDQ-ONLINE learns from scratch without the offline pre-training, while GCQL and "
                "CQL learn from both the offline dataset and online interaction (Appendix F).",
-               LABELS, (3, 5)),
+               LABELS, (3, 5), True),
 )
 
 # The queue: the campaigns in the order leases run them, the most value per GPU-minute first:

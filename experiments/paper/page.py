@@ -84,7 +84,7 @@ def plot(exp: Experiment, campaign: grid.Campaign, cells: dict, path: str) -> bo
     return False
   rows, cols = exp.panels or (1, len(campaign.tasks))
   fig, axes = plt.subplots(rows, cols, figsize=(3.6 * cols, 2.9 * rows), squeeze=False)
-  for i, ax in enumerate(axes.flat):
+  for i, ax in enumerate(axes.T.flat if exp.by_column else axes.flat):
     if i >= len(campaign.tasks):
       ax.axis("off")
       continue
@@ -168,9 +168,19 @@ def queue_markdown(entries: list, budget_min: float, model: grid.TimeModel, benc
   for e in entries:
     if not e.jobs:
       continue
-    lines += [f"### {e.campaign.name}: {len(e.jobs)} jobs, {e.hours:.1f} GPU-h", "",
-              "| # | cells (task / method / seeds) | learners | est. min |", "|---|---|---|---|"]
-    lines += [f"| {k} | {job_text(e, j)} | {j.learners} | {j.estimate_s / 60:.1f} |"
+    lines += [f"### {e.campaign.name}: {len(e.jobs)} jobs, {e.hours:.1f} GPU-h", ""]
+    split = [j for j in e.jobs if j.split]
+    if split:
+      guess = any(j.source == "fallback" for j in split)
+      lines += [f"{len(split)} of these jobs do not fit one {budget_min:g}-minute lease by the "
+                "estimate: each runs across leases, resumed from a checkpoint that has to come "
+                "back and be carried out again (BUILD.md \"Campaigns\")."
+                + (" The bench table does not measure the method (throughput: fallback, a "
+                   "guess); a bench of it on a lease replaces the guess." if guess else ""), ""]
+    lines += ["| # | cells (task / method / seeds) | learners | est. min | throughput |",
+              "|---|---|---|---|---|"]
+    lines += [f"| {k} | {job_text(e, j)} | {j.learners} | {j.estimate_s / 60:.1f}"
+              + (f" (~{j.leases} leases)" if j.split else "") + f" | {j.source} |"
               for k, j in enumerate(e.jobs, 1)]
     lines.append("")
   return "\n".join(lines)
