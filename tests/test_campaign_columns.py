@@ -110,6 +110,11 @@ def test_reused_cells_are_read_from_their_campaign_and_planned_there(tmp_path):
   with pytest.raises(grid.CampaignError, match=r"other.py: reuse: a runs hopper_random x gcql "
                      r"with another config \(batch_size differ\)"):
     grid.load_campaign(other)
+  for reuse, message in (("a", r"reuse='a' must be a list of campaign names"),
+                         (["nope"], r"reuse: no campaign 'nope' \(")):
+    bad = write(tmp_path / "bad.py", algos=["gcql"], reuse=reuse, **common)
+    with pytest.raises(grid.CampaignError, match="bad.py: " + message):
+      grid.load_campaign(bad)
   write(tmp_path / "a.py", algos=["gcql"], seeds=2, reuse=[b], **common)
   with pytest.raises(grid.CampaignError, match="reuse: .*b.py' must name another campaign, not "
                                                "one that reuses this one"):

@@ -124,7 +124,10 @@ def load_campaign(spec: str, _loading: tuple = ()) -> Campaign:
         raise CampaignError(f"{path}: {task} x {column}: {e}") from None
   for column in c.columns:
     _check_run_args(path, c, column)
-  sources = tuple(_reused(path, c, r, _loading + (name,)) for r in raw.get("reuse", ()))
+  reuse = raw.get("reuse", ())
+  if not isinstance(reuse, (list, tuple)):
+    raise CampaignError(f"{path}: reuse={reuse!r} must be a list of campaign names")
+  sources = tuple(_reused(path, c, r, _loading + (name,)) for r in reuse)
   return dataclasses.replace(c, sources=sources)
 
 
@@ -168,7 +171,10 @@ def _reused(path: str, c: Campaign, spec, loading: tuple) -> Campaign:
   if not isinstance(spec, str) or os.path.basename(spec).removesuffix(".py") in loading:
     raise CampaignError(f"{path}: reuse: {spec!r} must name another campaign, not one that "
                         f"reuses this one ({' -> '.join(loading)})")
-  source = load_campaign(spec, loading)
+  try:
+    source = load_campaign(spec, loading)
+  except CampaignError as e:
+    raise CampaignError(f"{path}: reuse: {e}") from None
   for task in set(c.tasks) & set(source.tasks):
     for column in set(c.columns) & set(source.columns):
       ours, theirs = c.config(task, column), source.config(task, column)
