@@ -102,8 +102,8 @@ def test_reused_cells_are_read_from_their_campaign_and_planned_there(tmp_path):
       f"{root}/a/hopper_random/gcql/s0-1")
   assert [(j.column, j.seed) for j in planner.plan(c, root, 200, MODEL)] == [
       ("gcql", 2), ("gcql_p0.3", 0)]
-  assert "done^" in grid.status_text(c, root) and "^ read from a/hopper_random/gcql" in (
-      grid.status_text(c, root))
+  assert "done^" in grid.status_text(c, root)
+  assert grid.status_text(c, root).endswith("\n^ read from a (reuse)")
 
   other = write(tmp_path / "other.py", algos=["gcql"], seeds=2, reuse=[a],
                 **dict(common, overrides=dict(TINY, batch_size=64)))
@@ -139,6 +139,10 @@ def test_a_column_without_a_dataset_runs_once_per_env(tmp_path):
   fake_run(f"{root}/online/hopper_random/redq_online/s0", (0,))
   states = grid.cell_states(c, root)
   assert [states[(t, "redq_online", 0)] for t in c.tasks] == ["done", "done", "pending"]
+  assert grid.status_text(c, root).splitlines()[-3:] == [
+      f"{'hopper_medium':<28}{'redq_online':<12}{'done^':>9}",
+      f"{'walker2d_random':<28}{'redq_online':<12}{'pending':>9}",
+      "^ the run of its env's first task (a column without a dataset)"]
 
 
 def test_an_unmeasured_ablation_is_timed_at_its_measured_preset():

@@ -451,7 +451,7 @@ def status_text(campaign: Campaign, root: str) -> str:
   lines = [f"campaign {campaign.name} ({campaign_dir(campaign, root)}): {len(states)} cells, "
            + ", ".join(f"{states.count(k)} {k}" for k in ("done", "partial", "pending")),
            f"{'task':<28}{head:<12}" + "".join(f"{'s' + str(s):>9}" for s in campaign.seeds)]
-  elsewhere = []
+  elsewhere = {}  # campaign -> marked; this campaign's own: a column without a dataset
   for t in campaign.tasks:
     for a in campaign.columns:
       row = []
@@ -459,11 +459,15 @@ def status_text(campaign: Campaign, root: str) -> str:
         at = located[(t, a, s)]
         r = at.run
         mark = "" if at.home == Home(campaign.name, t, a) else "^"
-        if mark and str(at.home) not in elsewhere:
-          elsewhere.append(str(at.home))
+        if mark:
+          elsewhere[at.home.campaign] = True
         row.append(("pending" if r is None else "done" if r.done else
                     f"{r.evaluations}/{r.total_evaluations}") + mark)
       lines.append(f"{t:<28}{a:<12}" + "".join(f"{c:>9}" for c in row))
+  others = [name for name in elsewhere if name != campaign.name]
   if elsewhere:
-    lines.append("^ read from " + ", ".join(elsewhere))
+    lines.append("^ " + "; ".join(
+        (["read from " + ", ".join(others) + " (reuse)"] if others else [])
+        + (["the run of its env's first task (a column without a dataset)"]
+           if campaign.name in elsewhere else [])))
   return "\n".join(lines)
