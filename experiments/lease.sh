@@ -3,7 +3,8 @@
 #   1. the step profile (experiments/lease_profile.sh: XLA, pallas, acbed50 base, bf16)
 #   2. the update benchmark at 1, 5, 20, 25 learners x float32 / bfloat16 x xla / pallas
 #   3. the env benchmark: sequential host, worker pool and MJX at 5 and 25 learners
-#   4. table1_random campaign jobs until the lease's minutes run out
+#   4. jobs of the queue's next campaign (`python -m experiments.paper next`: table1_random first,
+#      then table1, the figures, table1_awac) until the lease's minutes run out
 # Every poll copies what has finished into $OUT (at most 8 files), so a machine taken back
 # loses only the stage in flight.
 #   bash experiments/lease.sh start SECONDS   install the wheels, launch the chain, then poll
@@ -11,8 +12,8 @@
 # Carry build (the acbed50 step, experiments/baseline.sh) and .whl (BUILD.md "Running on a GPU").
 # CAMPAIGN_MIN (default 15): minutes the campaign stage may use.
 # The campaign's runs live in $J/results (outside the repo copy, which every call re-sends):
-# a committed experiments/results/table1_random is copied there first (carry it to resume
-# its checkpoints).
+# the committed experiments/results/<campaign> of the one `next` names is copied there first
+# (carry it to resume its checkpoints); each poll packs that campaign into $OUT/<campaign>.tgz.
 set -u
 J=/tmp/aq
 export PYTHONPATH=/tmp/site:${PYTHONPATH:-} PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false \
@@ -25,8 +26,6 @@ if [ "$1" = start ]; then
     bash experiments/device.sh start data_$t python3 -m experiments.make_datasets --task=$t
   done
   mkdir -p $J/bench $J/results
-  [ -d experiments/results/table1_random ] && [ ! -d $J/results/table1_random ] && \
-    cp -r experiments/results/table1_random $J/results/
   bash experiments/device.sh start chain bash -c "'bash experiments/lease_profile.sh > $J/prof.log 2>&1;
     python3 -m experiments.bench --algos=gcql --seeds=1,5,20,25 --dtypes=float32,bfloat16 \
       --cql_kernels=xla,pallas --capacity_variants=default --updates=500 --repeats=2 \
@@ -34,7 +33,10 @@ if [ "$1" = start ]; then
     python3 -m experiments.bench_envs --parts=backends --envs=halfcheetah --backend_seeds=5,25 \
       --workers=4,8,15 --out=$J/bench/bench_envs.json > $J/bench/bench_envs.log 2>&1;
     for t in hopper_random walker2d_random halfcheetah_random; do while [ ! -f $J/data_\$t/rc ]; do sleep 2; done; done;
-    python3 -m experiments.campaign run --campaign=table1_random --results_root=$J/results \
+    C=\$(python3 -m experiments.paper next) && echo \$C > $J/campaign_name &&
+    { [ ! -d experiments/results/\$C ] || [ -d $J/results/\$C ] ||
+      cp -r experiments/results/\$C $J/results/; } &&
+    python3 -m experiments.campaign run --campaign=\$C --results_root=$J/results \
       --budget_min=\${CAMPAIGN_MIN:-15} --minutes=\${CAMPAIGN_MIN:-15}'"
 fi
 end=$(( $(date +%s) + $2 ))
@@ -43,6 +45,7 @@ for d in $J/*/; do [ -f "$d/log" ] && { echo "== $(basename $d) rc=$(cat $d/rc 2
 grep -h "wall\|upd/s" $J/prof.log 2>/dev/null | tail -20
 tar -C $J -czf "$OUT/measured.tgz" --exclude='*.xplane.pb.gz' prof prof.log bench 2>/dev/null
 tar -C $J -czf "$OUT/traces.tgz" $(cd $J && find prof -name '*.xplane.pb.gz' 2>/dev/null) 2>/dev/null
-[ -d $J/results/table1_random ] && python3 -m experiments.campaign pack --campaign=table1_random \
-  --results_root=$J/results --logs=$J --out="$OUT/table1_random.tgz" --max_checkpoint_mib=14
+C=$(cat $J/campaign_name 2>/dev/null)
+[ -n "$C" ] && [ -d "$J/results/$C" ] && python3 -m experiments.campaign pack \
+  --campaign="$C" --results_root=$J/results --logs=$J --out="$OUT/$C.tgz" --max_checkpoint_mib=14
 ls -la "$OUT"

@@ -3,7 +3,7 @@ repository (`campaign collect`), with a provenance record; a finished run is nev
 
 An archive holds manifest.json (campaign, host, card, commit, date, the device's campaign log:
 the commands it ran),
-<campaign>/<task>/<algo>/<run>/{config.json, metrics.jsonl, summary.json, log.txt} of every run
+<campaign>/<task>/<column>/<run>/{config.json, metrics.jsonl, summary.json, log.txt} of every run
 directory, the newest checkpoint of an unfinished run when it is small, and logs/<job>.log.
 """
 from __future__ import annotations

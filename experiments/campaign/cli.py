@@ -8,8 +8,8 @@ from absl import app, flags
 
 from experiments.campaign import archive, jobs, plan
 from experiments.campaign.grid import (DEFAULT_BENCH, CampaignError, TimeModel, campaign_dir,
-                                       cell_states, count_text, damage_text, load_campaign, scan,
-                                       status_text)
+                                       cell_states, count_text, damage_text, damaged_runs,
+                                       load_campaign, status_text)
 
 FLAGS = flags.FLAGS
 
@@ -85,7 +85,7 @@ def main(argv):
     else:
       rc = jobs.submit(campaign, FLAGS.results_root, planned, FLAGS.executor, FLAGS.budget_min,
                        FLAGS.slurm_partition)
-    damage = damage_text(scan(campaign, FLAGS.results_root))
+    damage = damage_text(damaged_runs(campaign, FLAGS.results_root))
     if rc == 0 and damage:  # the rest is done: those cells need a hand
       raise CampaignError(damage)
     sys.exit(rc)

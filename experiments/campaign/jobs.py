@@ -22,7 +22,7 @@ def _missing_datasets(campaign: Campaign, job: Job) -> int:
   """How many of the job's tasks' datasets this machine would have to build first."""
   from adaptive_q.data import registry
   return sum(not registry.dataset_path(t).exists()
-             for t in dataset_builds(campaign, job.tasks, job.algo))
+             for t in dataset_builds(campaign, job.tasks, job.column))
 
 
 def _die_with_parent():
