@@ -28,26 +28,29 @@ default says where it comes from (BUILD.md "Hyper-parameters" has every method's
 from __future__ import annotations
 
 import dataclasses
-import math
 from typing import Any, Mapping, Optional
 
-from adaptive_q.agents import LEARNERS, AgentConfig, learner_class, rule_errors
+from adaptive_q.agents import LEARNERS, AgentConfig, learner_class, rule_errors, rule_flag
 from adaptive_q.envs.tasks import ENVS, TASKS
+from adaptive_q.knobs import at_least, knob, show, value_errors
 from adaptive_q.replay import ReplayConfig
 
 
 @dataclasses.dataclass(frozen=True)
 class ScheduleConfig:
   """Algorithm 1's schedule."""
-  t_initial: int = 100_000       # offline updates before any interaction
-  t_online: int = 1_000          # T_on: env steps per iteration
-  t_offline: int = 10_000        # T_off: updates per iteration
-  online_steps: int = 90_000     # interaction budget
-  eval_episodes: int = 10
-  updates_per_call: int = 10_000  # updates fused into one compiled call (a divisor of the above)
-  random_steps: int = 0          # REDQ's start_steps: env steps of uniform actions before the policy
-                                 # acts; no iteration trains until more online steps than this are
-                                 # stored (a multiple of t_online)
+  t_initial: int = knob(100_000, "T_initial: offline updates before any interaction",
+                        at_least(0))
+  t_online: int = knob(1_000, "T_on: env steps per iteration", at_least(1))
+  t_offline: int = knob(10_000, "T_off: updates per iteration", at_least(0))
+  online_steps: int = knob(90_000, "interaction budget: env steps in all (a multiple of "
+                           "t_online)", at_least(0))
+  eval_episodes: int = knob(10, "evaluation episodes per seed after each iteration", at_least(1))
+  updates_per_call: int = knob(10_000, "updates fused into one compiled call (divides t_initial "
+                               "and t_offline; speed only)", at_least(1))
+  random_steps: int = knob(0, "REDQ's start_steps: env steps of uniform actions before the "
+                           "policy acts; no iteration trains until more online steps than this "
+                           "are stored (a multiple of t_online)", at_least(0))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -127,12 +130,6 @@ PROFILE_PRESETS = {"quick": {
     "redq_online": dict(schedule=dict(t_offline=4_000, random_steps=200))}}
 
 SECTIONS = {"agent": AgentConfig, "replay": ReplayConfig, "schedule": ScheduleConfig}
-
-
-def rule_flag(learner: str, field: str) -> str:
-  """The flag (and pre-issue-17 AgentConfig field) of a rule's knob: td3bc, alpha -> td3bc_alpha;
-  a trailing underscore (a Python keyword's escape: awac's lambda_) is dropped."""
-  return f"{learner}_{field.rstrip('_')}"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -243,63 +240,55 @@ def flag_values(config: Config) -> dict[str, object]:
   return out
 
 
+RUN_VALUES = {"seed": at_least(0), "num_seeds": at_least(1)}  # Config's own, beside its sections
+
+# Checks between values: (the values each reads, whether it holds, its message). Each runs only
+# when every value it reads passed its own check (knobs.value_errors), so none assumes another.
+RELATIONS = (
+    (("num_target_critics", "num_critics"), lambda v: v["num_target_critics"] <= v["num_critics"],
+     "num_target_critics={num_target_critics} must be <= num_critics={num_critics}"),
+    (("cql_kernel", "hidden_dims"), lambda v: v["cql_kernel"] != "pallas"
+     or len(v["hidden_dims"]) == 2,
+     "cql_kernel=pallas fuses critics of two hidden layers; hidden_dims={hidden_dims} has a "
+     "different depth: use cql_kernel=xla"),
+    (("t_online", "online_capacity"), lambda v: v["t_online"] <= v["online_capacity"],
+     "t_online={t_online} exceeds online_capacity={online_capacity}: one chunk would overwrite "
+     "itself; raise online_capacity or lower t_online"),
+    (("online_steps", "t_online"), lambda v: v["online_steps"] % v["t_online"] == 0,
+     "online_steps={online_steps} must be a multiple of t_online={t_online}"),
+    (("random_steps", "t_online"), lambda v: v["random_steps"] % v["t_online"] == 0,
+     "random_steps={random_steps} must be a multiple of t_online={t_online}"),
+    (("updates_per_call", "t_initial", "t_offline"),
+     lambda v: v["t_initial"] % v["updates_per_call"] == 0
+     and v["t_offline"] % v["updates_per_call"] == 0,
+     "updates_per_call={updates_per_call} must divide t_initial={t_initial} and "
+     "t_offline={t_offline}"),
+    (("use_dataset", "t_initial"), lambda v: v["use_dataset"] or v["t_initial"] == 0,
+     "use_dataset=False leaves nothing to pre-train on: set t_initial=0 (got {t_initial})"),
+)
+
+
+def _allowed(config: Config) -> dict[str, tuple[Any, Any]]:
+  """(value, knobs.Allowed or None) of every section field (but agent.rule) and of seed and
+  num_seeds, by flag name."""
+  out = {f.name: (getattr(c, f.name), f.metadata.get("allowed"))
+         for c in (config.agent, config.replay, config.schedule)
+         for f in dataclasses.fields(c) if f.name != "rule"}
+  out.update({name: (getattr(config, name), allowed) for name, allowed in RUN_VALUES.items()})
+  return out
+
+
 def validate(config: Config) -> None:
-  """Rejects inconsistent values before any heavy work, naming the flag and the fix."""
-  a, r, s = config.agent, config.replay, config.schedule
-  not_finite = [f"{name}={value}" for name, value in flag_values(config).items()
-                if isinstance(value, float) and not math.isfinite(value)]
-  if not_finite:
-    raise ValueError(f"invalid config: {', '.join(not_finite)} must be finite")
-  checks = [
-      (a.cql_alpha >= 0, f"cql_alpha={a.cql_alpha} must be >= 0 (0 turns the penalty off)"),
-      (0.0 <= r.online_prob <= 1.0, f"online_prob={r.online_prob} must be in [0, 1]"),
-      (a.num_critics >= 1, f"num_critics={a.num_critics} must be >= 1"),
-      (1 <= a.num_target_critics <= a.num_critics,
-       f"num_target_critics={a.num_target_critics} must be in [1, num_critics={a.num_critics}]"),
-      (0.0 < a.discount < 1.0, f"discount={a.discount} must be in (0, 1)"),
-      (0.0 < a.tau <= 1.0, f"tau={a.tau} must be in (0, 1]"),
-      (r.batch_size >= 1, f"batch_size={r.batch_size} must be >= 1"),
-      (a.compute_dtype in ("float32", "bfloat16"),
-       f"compute_dtype={a.compute_dtype!r} must be float32 or bfloat16"),
-      (a.cql_kernel in ("xla", "pallas"), f"cql_kernel={a.cql_kernel!r} must be xla or pallas"),
-      (a.cql_kernel != "pallas" or len(a.hidden_dims) == 2,
-       f"cql_kernel=pallas fuses critics of two hidden layers; hidden_dims={list(a.hidden_dims)} "
-       "has a different depth: use cql_kernel=xla"),
-      (s.t_online <= r.online_capacity,
-       f"t_online={s.t_online} exceeds online_capacity={r.online_capacity}: one chunk would "
-       "overwrite itself; raise online_capacity or lower t_online"),
-      (s.t_online >= 1 and s.online_steps >= 0 and s.online_steps % s.t_online == 0,
-       f"online_steps={s.online_steps} must be a non-negative multiple of t_online={s.t_online}"),
-      (s.updates_per_call >= 1 and s.t_initial % s.updates_per_call == 0
-       and s.t_offline % s.updates_per_call == 0,
-       f"updates_per_call={s.updates_per_call} must divide t_initial={s.t_initial} and "
-       f"t_offline={s.t_offline}"),
-      (s.eval_episodes >= 1, f"eval_episodes={s.eval_episodes} must be >= 1"),
-      (r.use_dataset or s.t_initial == 0,
-       f"use_dataset=False leaves nothing to pre-train on: set t_initial=0 (got {s.t_initial})"),
-      (config.num_seeds >= 1, f"num_seeds={config.num_seeds} must be >= 1"),
-      (config.seed >= 0, f"seed={config.seed} must be >= 0"),
-      (s.t_initial >= 0 and s.t_offline >= 0,
-       f"t_initial={s.t_initial} and t_offline={s.t_offline} must be >= 0"),
-      (r.online_capacity >= 1 and r.offline_capacity >= 1,
-       f"online_capacity={r.online_capacity} and offline_capacity={r.offline_capacity} must be "
-       ">= 1"),
-      (r.t_start >= 0, f"t_start={r.t_start} must be >= 0"),
-      (r.weight_online >= 0 and r.weight_offline >= 0,
-       f"weight_online={r.weight_online} and weight_offline={r.weight_offline} must be >= 0"),
-      (min(a.actor_lr, a.critic_lr, a.alpha_lr) >= 0,
-       f"actor_lr={a.actor_lr}, critic_lr={a.critic_lr} and alpha_lr={a.alpha_lr} must be >= 0"),
-      (a.init_temperature > 0, f"init_temperature={a.init_temperature} must be > 0"),
-      (a.cql_num_actions >= 1 and a.cql_temperature > 0,
-       f"cql_num_actions={a.cql_num_actions} must be >= 1 and cql_temperature="
-       f"{a.cql_temperature} > 0"),
-      (all(h >= 1 for h in a.hidden_dims), f"hidden_dims={list(a.hidden_dims)} must all be >= 1"),
-      (a.log_std_min < 2.0, f"log_std_min={a.log_std_min} must be below the log-std ceiling 2"),
-      (a.policy_update_delay >= 1, f"policy_update_delay={a.policy_update_delay} must be >= 1"),
-      (s.random_steps >= 0 and s.random_steps % s.t_online == 0,
-       f"random_steps={s.random_steps} must be a non-negative multiple of t_online={s.t_online}"),
-  ]
-  errors = [msg for ok, msg in checks if not ok] + rule_errors(a)
+  """Rejects inconsistent values before any heavy work, naming each one and the fix: every
+  value against its own allowed values, then the RELATIONS among those that passed, then the
+  learner's own knobs (agents.rule_errors); all errors in one ValueError."""
+  values = _allowed(config)
+  own = value_errors(values)
+  good = {name: value for name, (value, _) in values.items() if name not in own}
+  related = [message.format(**{n: show(good[n]).strip("'") for n in names})
+             for names, holds, message in RELATIONS
+             if all(n in good for n in names) and not holds(good)]
+  errors = list(own.values()) + related + rule_errors(config.agent)
   if errors:
     raise ValueError("invalid config: " + "; ".join(errors))
 

@@ -3,6 +3,7 @@ checkpoints/ (adaptive_q/checkpoint.py), summary.json, and tensorboard/ when ten
 installed. Finished results are never overwritten unless asked to."""
 from __future__ import annotations
 
+import contextlib
 import fcntl
 import json
 import os
@@ -32,6 +33,7 @@ def _atomic_write(path: str, text: str) -> None:
 class RunRecords:
   def __init__(self, workdir: str):
     self.workdir = workdir
+    self.created = not os.path.isdir(workdir)  # removed again if the run leaves it empty
     _check_writable(workdir)
     self.metrics_path = os.path.join(workdir, "metrics.jsonl")
     self.summary_path = os.path.join(workdir, "summary.json")
@@ -41,22 +43,27 @@ class RunRecords:
     """Whether summary.json holds a finished run."""
     return os.path.exists(self.summary_path)
 
-  def lock(self):
-    """Takes the workdir for this process (released when it exits or the handle is closed);
+  def lock(self) -> "WorkdirLock":
+    """Takes the workdir for this process until the lock is closed (or the process exits);
     raises WorkdirError while another run holds it."""
-    handle = open(os.path.join(self.workdir, ".lock"), "a+")
-    try:
-      fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
-      handle.seek(0)
-      owner = handle.read().strip() or "unknown"
-      handle.close()
-      raise WorkdirError(f"workdir {self.workdir} is in use by another run (pid {owner}); wait for "
-                         "it to finish or stop it, or pass another --workdir") from None
+    path = os.path.join(self.workdir, ".lock")
+    while True:
+      handle = open(path, "a+")
+      try:
+        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+      except BlockingIOError:
+        handle.seek(0)
+        owner = handle.read().strip() or "unknown"
+        handle.close()
+        raise WorkdirError(f"workdir {self.workdir} is in use by another run (pid {owner}); wait "
+                           "for it to finish or stop it, or pass another --workdir") from None
+      if _same_file(handle, path):
+        break
+      handle.close()  # its holder removed it as we opened it: take the new one
     handle.truncate(0)
     handle.write(f"{os.getpid()}\n")
     handle.flush()
-    return handle
+    return WorkdirLock(handle, path, self.workdir if self.created else None)
 
   def write_config(self, config: dict[str, Any]) -> None:
     _atomic_write(os.path.join(self.workdir, "config.json"), json.dumps(config, indent=2) + "\n")
@@ -124,6 +131,40 @@ class TensorBoardEvents:
   def close(self) -> None:
     if self.writer is not None:
       self.writer.close()
+
+
+def _same_file(handle, path: str) -> bool:
+  """Whether the open `handle` is the file `path` names now."""
+  try:
+    return os.path.samestat(os.fstat(handle.fileno()), os.stat(path))
+  except FileNotFoundError:
+    return False
+
+
+class WorkdirLock:
+  """A held workdir lock. Closing it removes `.lock` (a refused run leaves nothing behind), and
+  `created_dir` (the workdir, when this run created it) if that is then empty."""
+
+  def __init__(self, handle, path: str, created_dir: Optional[str]):
+    self.handle, self.path, self.created_dir = handle, path, created_dir
+
+  def close(self) -> None:
+    if self.handle.closed:
+      return
+    with contextlib.suppress(FileNotFoundError):  # removed while held: whoever opened it too
+      os.remove(self.path)                         # finds it gone and retries (`RunRecords.lock`)
+    self.handle.close()
+    if self.created_dir is not None:
+      try:
+        os.rmdir(self.created_dir)
+      except OSError:  # it holds the run's files
+        pass
+
+  def __enter__(self) -> "WorkdirLock":
+    return self
+
+  def __exit__(self, *exc) -> None:
+    self.close()
 
 
 def _check_writable(workdir: str) -> None:

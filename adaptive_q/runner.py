@@ -22,7 +22,7 @@ import jax
 import numpy as np
 
 from adaptive_q import config as config_lib
-from adaptive_q import data, envs, sharding
+from adaptive_q import agents, data, envs, sharding
 from adaptive_q.checkpoint import (Checkpointer, CheckpointError, check_same_run,
                                    config_differences)
 from adaptive_q.loop import Trainer, TrainingDiverged, split_record
@@ -227,6 +227,10 @@ def run_packed(configs: Sequence[config_lib.Config], workdirs: Sequence[str],
     datasets, infos = _datasets_and_infos(configs, dataset_paths, dataset_mode, progress,
                                           dict(profile=profile, env_backend=backend,
                                                env_workers=env_workers, precision=precision))
+    errors = agents.capacity_errors(configs[0].agent, max(len(d["rewards"]) for d in datasets),
+                                    configs[0].schedule.online_steps)
+    if errors:
+      raise ValueError("; ".join(errors))
     summaries = [_finished_summary(r, i) if r.finished else None for r, i in zip(records, infos)]
     todo = [k for k, s in enumerate(summaries) if s is None]
     if todo:

@@ -11,7 +11,8 @@ import pytest
 from adaptive_q import runner
 from adaptive_q.checkpoint import Checkpointer, CheckpointError
 from adaptive_q.config import make_config
-from adaptive_q.data import DatasetError, d4rl_to_minari, generate_random, write_d4rl, write_minari
+from adaptive_q.data import (DatasetError, d4rl_to_minari, generate_random, load_d4rl, write_d4rl,
+                             write_minari)
 from adaptive_q.records import RunRecords, WorkdirError
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -32,11 +33,11 @@ def run(tmp_path, dataset, **kwargs):
 
 
 def refused(tmp_path, dataset, match):
-  """run() raises DatasetError matching `match` and leaves no results behind."""
+  """run() raises DatasetError matching `match` and leaves nothing behind: not even the workdir
+  it created (no config.json, metrics.jsonl, checkpoints/, .lock ...)."""
   with pytest.raises(DatasetError, match=match):
     run(tmp_path, dataset)
-  left = sorted(p.name for p in (tmp_path / "run").iterdir())
-  assert left == [".lock"], left  # no config.json, metrics.jsonl, checkpoints/ ...
+  assert not (tmp_path / "run").exists(), sorted(p.name for p in (tmp_path / "run").iterdir())
 
 
 def write_raw(path, arrays):
@@ -45,6 +46,21 @@ def write_raw(path, arrays):
     for k, v in arrays.items():
       f.create_dataset(k, data=v)
   return str(path)
+
+
+def test_off2on_table_smaller_than_the_data_is_refused_before_writing(tmp_path, hopper_arrays):
+  """--off2on_max_rows below dataset + online rows: refused once the dataset is loaded, before
+  config.json or anything else is written (the table's 10 blocks of 32 hold 320 positions)."""
+  path = write_d4rl(tmp_path / "x.hdf5", hopper_arrays)
+  rows = len(load_d4rl(str(path))["rewards"])
+  config = make_config("hopper_random", "off2on", "quick",
+                       overrides={**QUICK, "agent": {"rule": {"max_rows": 300}}})
+  with pytest.raises(ValueError, match=rf"^dataset \({rows} rows\) plus online rows \(100\) "
+                                       rf"exceed off2on_max_rows=300; raise it to at least "
+                                       rf"{rows + 100}$"):
+    runner.run(config, str(tmp_path / "run"), env_backend="gymnasium", dataset_path=str(path),
+               progress=False)
+  assert not (tmp_path / "run").exists()
 
 
 def test_hdf5_without_a_required_key(tmp_path, hopper_arrays):
@@ -170,7 +186,7 @@ ABSL_HINT = ["Pass --helpshort or --helpfull to see help on flags."]
                              "positive integer", ABSL_HINT),
     ("--eval_episodes=0", "invalid config: eval_episodes=0 must be >= 1", []),
     ("--seed=-1", "invalid config: seed=-1 must be >= 0", []),
-    ("--t_initial=-100", "invalid config: t_initial=-100 and t_offline=200 must be >= 0", []),
+    ("--t_initial=-100", "invalid config: t_initial=-100 must be >= 0", []),
     ("--init_temperature=0", "invalid config: init_temperature=0.0 must be > 0", []),
     ("--init_temperature=inf", "invalid config: init_temperature=inf must be finite", []),
     ("--cql_alpha=nan", "invalid config: cql_alpha=nan must be finite", []),
@@ -183,6 +199,36 @@ def test_out_of_range_flags(flag, line, rest):
   out = cli(flag)
   lines = out.stderr.strip().splitlines()
   assert out.returncode == 1 and lines[0].startswith(line) and lines[1:] == rest, out.stderr[-2000:]
+
+
+@pytest.mark.parametrize("flags, line", [
+    (["--t_online=0"], "t_online=0 must be >= 1"),
+    (["--t_online=-200"], "t_online=-200 must be >= 1"),
+    (["--t_online=0", "--random_steps=-1"],
+     "t_online=0 must be >= 1; random_steps=-1 must be >= 0"),
+    (["--t_online=400"], "online_steps=600 must be a multiple of t_online=400"),
+    (["--random_steps=100"], "random_steps=100 must be a multiple of t_online=200"),
+    (["--updates_per_call=0"], "updates_per_call=0 must be >= 1"),
+    (["--updates_per_call=-100"], "updates_per_call=-100 must be >= 1"),
+    (["--online_steps=-200"], "online_steps=-200 must be >= 0"),
+    (["--t_offline=-1"], "t_offline=-1 must be >= 0"),
+    (["--online_capacity=0"], "online_capacity=0 must be >= 1"),
+    (["--online_capacity=100"], "t_online=200 exceeds online_capacity=100: one chunk would "
+                                "overwrite itself; raise online_capacity or lower t_online"),
+    (["--online_capacity=0", "--t_online=0"], "online_capacity=0 must be >= 1; t_online=0 must "
+                                              "be >= 1"),
+    (["--batch_size=0"], "batch_size=0 must be >= 1"),
+    (["--offline_capacity=0"], "offline_capacity=0 must be >= 1"),
+    (["--t_start=-1"], "t_start=-1 must be >= 0"),
+    (["--online_prob=-0.5"], "online_prob=-0.5 must be in [0, 1]"),
+    (["--num_critics=0"], "num_critics=0 must be >= 1"),
+])
+def test_degenerate_schedule_and_replay_values(flags, line):
+  """Validation is order-proof: a value that breaks another check's premise (t_online=0 under
+  `random_steps % t_online`) is named alone, in one line, exit status 1; every bad value is
+  named."""
+  out = cli(*flags)
+  assert (out.returncode, out.stderr) == (1, f"invalid config: {line}\n"), out.stderr[-2000:]
 
 
 def test_cli_error_is_one_line_without_backend_noise(tmp_path, hopper_arrays):
@@ -249,3 +295,26 @@ def test_workdir_in_use_by_another_run(tmp_path):
     with pytest.raises(WorkdirError, match=f"is in use by another run \\(pid {os.getpid()}\\)"):
       RunRecords(str(tmp_path)).lock()
   RunRecords(str(tmp_path)).lock().close()  # free again once the holder let go
+
+
+def test_a_refused_run_keeps_a_workdir_it_did_not_create(tmp_path):
+  """Releasing the lock removes .lock, and the workdir only when this run created it."""
+  (tmp_path / "mine").mkdir()
+  (tmp_path / "mine" / "notes.txt").write_text("kept\n")
+  for name in ("mine", "fresh"):
+    RunRecords(str(tmp_path / name)).lock().close()
+  assert sorted(p.name for p in tmp_path.iterdir()) == ["mine"]
+  assert [p.name for p in (tmp_path / "mine").iterdir()] == ["notes.txt"]
+
+
+def test_a_lock_removed_by_its_holder_is_not_taken(tmp_path):
+  """A .lock opened just before its holder removed it and let go is no lock (records._same_file):
+  flock on it succeeds, but the run takes the file the path names now."""
+  from adaptive_q import records
+  first = RunRecords(str(tmp_path)).lock()
+  stale = open(tmp_path / ".lock")
+  first.close()
+  (tmp_path / ".lock").write_text("")  # the next run's new file
+  assert not records._same_file(stale, str(tmp_path / ".lock"))
+  assert records._same_file(open(tmp_path / ".lock"), str(tmp_path / ".lock"))
+  stale.close()

@@ -39,7 +39,7 @@ def test_paper_defaults():
     (dict(task="hopper_random", overrides={"agent": {"bogus": 1}}), "unknown AgentConfig field"),
     (dict(task="hopper_random", overrides={"schedule": {"updates_per_call": 3000}}), "must divide"),
     (dict(task="hopper_random", overrides={"schedule": {"random_steps": 1500}}),
-     "random_steps=1500 must be a non-negative multiple of t_online=1000"),
+     "random_steps=1500 must be a multiple of t_online=1000"),
     (dict(task="hopper_random", overrides={"agent": {"policy_update_delay": 0}}),
      "policy_update_delay=0 must be >= 1"),
 ])
@@ -171,6 +171,8 @@ def test_each_learner_holds_its_own_section(algo, section, knobs):
     ("off2on", {"temperature": float("nan")}, "off2on_temperature=nan must be finite"),
     ("off2on", {"init_online_fraction": 1.0},
      r"off2on_init_online_fraction=1.0 must be in \(0, 1\)"),
+    ("off2on", {"ratio_batch_size": 0}, "off2on_ratio_batch_size=0 must be >= 1"),
+    ("off2on", {"max_rows": 0}, "off2on_max_rows=0 must be >= 1"),
     ("cql", {"policy_eval_start": -1}, "cql_policy_eval_start=-1 must be >= 0")])
 def test_bad_knobs_of_a_learner_are_named(algo, rule, match):
   with pytest.raises(ValueError, match=match):

@@ -15,6 +15,7 @@ The public API: `init_fn, update_fn = make_update_fn(config)` (one agent) and
 """
 from __future__ import annotations
 
+import dataclasses
 from typing import Optional
 
 import jax
@@ -27,10 +28,12 @@ from adaptive_q.agents.gcql import GCQLLearner, TrainState
 from adaptive_q.agents.off2on import Off2OnLearner
 from adaptive_q.agents.td3bc import TD3BCLearner
 from adaptive_q.envs.tasks import ENVS
+from adaptive_q.knobs import value_errors
 from adaptive_q.replay import FIELDS
 
-__all__ = ["LEARNERS", "AgentConfig", "Learner", "TrainState", "check_batch", "learner_class",
-           "make_learner", "make_update_fn", "make_update_many_fn", "rule_errors", "seed_keys"]
+__all__ = ["LEARNERS", "AgentConfig", "Learner", "TrainState", "capacity_errors", "check_batch",
+           "learner_class", "make_learner", "make_update_fn", "make_update_many_fn", "rule_errors",
+           "rule_flag", "seed_keys"]
 
 LEARNERS = {"gcql": GCQLLearner, "cql": CQLLearner, "td3bc": TD3BCLearner, "awac": AWACLearner,
             "off2on": Off2OnLearner}
@@ -43,16 +46,32 @@ def learner_class(name: str) -> type:
   return LEARNERS[name]
 
 
+def rule_flag(learner: str, field: str) -> str:
+  """The flag (and pre-issue-17 AgentConfig field) of a rule's knob: td3bc, alpha -> td3bc_alpha;
+  a trailing underscore (a Python keyword's escape: awac's lambda_) is dropped."""
+  return f"{learner}_{field.rstrip('_')}"
+
+
 def rule_errors(config: AgentConfig) -> list[str]:
-  """What is wrong with `config.rule` for `config.learner`: another rule's section, or the
-  section's own invalid values (`errors()`)."""
+  """What is wrong with `config.rule` for `config.learner`: another rule's section, or knobs
+  outside the allowed values their fields declare (adaptive_q.knobs), named by flag."""
   section, rule = learner_class(config.learner).section, config.rule
   if rule is None:
     return []
   if section is None or not isinstance(rule, section):
     wanted = f"its section {section.__name__}" if section else "no section (agent.rule = None)"
     return [f"agent.rule is a {type(rule).__name__}, but learner {config.learner!r} takes {wanted}"]
-  return rule.errors()
+  values = {rule_flag(config.learner, f.name): (getattr(rule, f.name), f.metadata.get("allowed"))
+            for f in dataclasses.fields(rule)}
+  return list(value_errors(values).values())
+
+
+def capacity_errors(config: AgentConfig, dataset_rows: int, online_rows: int) -> list[str]:
+  """What the learner cannot hold of a program whose largest dataset has `dataset_rows` rows
+  and whose learners append `online_rows` each (Off2On's priority table); known once the
+  datasets are loaded, checked before a run writes anything."""
+  check = getattr(config.rule, "capacity_errors", None)
+  return check(dataset_rows, online_rows) if check else []
 
 
 def make_learner(config: AgentConfig, obs_dim: int, act_dim: int, num_seeds: int = 1) -> Learner:

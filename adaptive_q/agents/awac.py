@@ -32,6 +32,7 @@ import optax
 
 from adaptive_q import losses
 from adaptive_q.agents.base import AgentBase, clipped_double_q_target
+from adaptive_q.knobs import above, knob
 from adaptive_q.networks import MLP, numpy_mlp
 
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0  # CORL finetune/awac.py Actor
@@ -41,11 +42,8 @@ LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0  # CORL finetune/awac.py Actor
 class AWACConfig:
   """AWAC's own knobs (`AgentConfig.rule`; flags --awac_lambda, --awac_exp_adv_max), CORL's
   algorithms/finetune/awac.py values."""
-  lambda_: float = 1.0           # awac_lambda: the temperature of exp(A / lambda)
-  exp_adv_max: float = 100.0     # exp_adv_max: clip of exp(A / lambda)
-
-  def errors(self) -> list[str]:
-    return [] if self.lambda_ > 0 else [f"awac_lambda={self.lambda_} must be > 0"]
+  lambda_: float = knob(1.0, "the temperature of exp(A / lambda)", above(0))
+  exp_adv_max: float = knob(100.0, "clip of exp(A / lambda)", above(0))
 
 
 def gaussian_log_prob(mean, log_std, x):

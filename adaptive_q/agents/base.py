@@ -8,8 +8,8 @@ init), so a new rule is one file with its state, `_init_one` and `step`, plus a 
 
 `AgentConfig` holds what the rules share; a rule's own knobs are its section, a small frozen
 dataclass its file declares (`AgentBase.section`, e.g. `td3bc.TD3BCConfig`), held in
-`AgentConfig.rule` (config.json: `config.agent.rule`). Each section lists its invalid values in
-`errors()`.
+`AgentConfig.rule` (config.json: `config.agent.rule`). Each field is an `adaptive_q.knobs.knob`:
+its meaning and the values it allows, which config.validate checks.
 """
 from __future__ import annotations
 
@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import optax
 
 from adaptive_q import losses
+from adaptive_q.knobs import above, at_least, below, each_at_least, interval, knob, one_of
 from adaptive_q.networks import Critic
 from adaptive_q.replay import Sampler, sample_oorb
 
@@ -29,28 +30,39 @@ from adaptive_q.replay import Sampler, sample_oorb
 class AgentConfig:
   """The learner: networks, losses and optimisers (adaptive_q/config.py says where each default
   comes from)."""
-  learner: str = "gcql"          # which update rule (adaptive_q.agents.LEARNERS)
-  hidden_dims: Sequence[int] = (256, 256)
-  num_critics: int = 5           # N, the ensemble size
-  num_target_critics: int = 2    # M, the random subset whose min forms the target (eq. 4)
-  discount: float = 0.99
-  tau: float = 0.005             # Polyak rate of the target critics
-  actor_lr: float = 1e-4
-  critic_lr: float = 3e-4
-  alpha_lr: float = 3e-4
-  init_temperature: float = 1.0
-  target_entropy: Optional[float] = None  # None: -act_dim
-  backup_entropy: bool = True
-  log_std_min: float = -5.0      # actor's log-std floor (CQL code's policy; REDQ, CORL: -20)
-  actor_after_critic_update: bool = True  # actor step on this update's new critics (Algorithm 1
-                                          # lines 23-24); False: on the ones before (REDQ, CQL)
-  policy_update_delay: int = 1   # actor and temperature move on every k-th update only (REDQ: 20)
-  cql_alpha: float = 10.0        # eq. 3's alpha in CQL-code units (min_q_weight; no 1/2)
-  cql_num_actions: int = 10      # per source: random, pi(s), pi(s')
-  cql_temperature: float = 1.0
-  compute_dtype: str = "float32"  # matmul dtype: float32 | bfloat16
-  cql_kernel: str = "xla"        # Q of the CQL(H) rows: xla | pallas (the fused kernels of
-                                 # adaptive_q.kernels.fused_mlp; two hidden layers only)
+  learner: str = knob("gcql", "the update rule: gcql, cql, td3bc, awac or off2on "
+                      "(adaptive_q.agents.LEARNERS; --algo sets it)")
+  hidden_dims: Sequence[int] = knob((256, 256), "hidden layer widths of the actor and each "
+                                    "critic, comma-separated", each_at_least(1))
+  num_critics: int = knob(5, "N, the critic ensemble size", at_least(1))
+  num_target_critics: int = knob(2, "M, the random subset of critics whose min forms the "
+                                 "target (eq. 4; <= num_critics)", at_least(1))
+  discount: float = knob(0.99, "gamma", interval(0, 1, False, False))
+  tau: float = knob(0.005, "Polyak rate of the target critics", interval(0, 1, False, True))
+  actor_lr: float = knob(1e-4, "actor learning rate (Adam)", at_least(0))
+  critic_lr: float = knob(3e-4, "critic learning rate (Adam)", at_least(0))
+  alpha_lr: float = knob(3e-4, "entropy temperature learning rate (Adam)", at_least(0))
+  init_temperature: float = knob(1.0, "the entropy temperature alpha at the start", above(0))
+  target_entropy: Optional[float] = knob(None, "the temperature's entropy target (unset: "
+                                         "-action dim)")
+  backup_entropy: bool = knob(True, "the SAC entropy term in the Bellman target")
+  log_std_min: float = knob(-5.0, "the actor's log-std floor (CQL code's policy; REDQ, CORL: "
+                            "-20)", below(2, "the log-std ceiling"))
+  actor_after_critic_update: bool = knob(True, "actor step on this update's new critics "
+                                         "(Algorithm 1 lines 23-24); False: on the ones before "
+                                         "(REDQ, CQL)")
+  policy_update_delay: int = knob(1, "actor and temperature move on every k-th update only "
+                                  "(REDQ: 20)", at_least(1))
+  cql_alpha: float = knob(10.0, "eq. 3's CQL(H) weight alpha in CQL-code units (min_q_weight)",
+                          at_least(0, " (0 turns the penalty off)"))
+  cql_num_actions: int = knob(10, "CQL(H) actions per source: random, pi(s), pi(s')",
+                              at_least(1))
+  cql_temperature: float = knob(1.0, "temperature of CQL(H)'s logsumexp", above(0))
+  compute_dtype: str = knob("float32", "matmul compute dtype (params and optimiser state "
+                            "stay float32)", one_of("float32", "bfloat16"))
+  cql_kernel: str = knob("xla", "Q of the CQL(H) rows: xla, or pallas (the fused kernels of "
+                         "adaptive_q.kernels.fused_mlp; two hidden layers; a GPU's, on a CPU "
+                         "the slow Pallas interpreter)", one_of("xla", "pallas"))
   rule: Any = None               # the learner's own section (LEARNERS[learner].section); None:
                                  # its defaults, or a rule without one (gcql)
 

@@ -39,6 +39,7 @@ import optax
 from adaptive_q import losses
 from adaptive_q.agents.base import AgentBase
 from adaptive_q.agents.gcql import GCQLLearner, TrainState
+from adaptive_q.knobs import at_least, knob
 
 MEAN_MIN, MEAN_MAX = -9.0, 9.0  # rlkit/torch/sac/policies.py, used by TanhGaussianPolicy.log_prob
 ATANH_EPS = 1e-6                # policies.py atanh clamp and TanhNormal's epsilon
@@ -65,12 +66,9 @@ def policy_loss(value, log_prob, alpha):
 class CQLConfig:
   """CQL's own knob (`AgentConfig.rule`; flag --cql_policy_eval_start). Its CQL(H) penalty's
   weight, actions and temperature are GCQL's (`AgentConfig.cql_*`)."""
-  policy_eval_start: int = 0     # the actor clones the data while update t (1-based) < this
-                                 # (the CQL code's MuJoCo setting, the `cql` preset: 40K)
-
-  def errors(self) -> list[str]:
-    return ([] if self.policy_eval_start >= 0 else
-            [f"cql_policy_eval_start={self.policy_eval_start} must be >= 0"])
+  policy_eval_start: int = knob(0, "the actor clones the data while update t (1-based) < this "
+                                "(the CQL code's MuJoCo setting, the `cql` preset: 40K)",
+                                at_least(0))
 
 
 @dataclasses.dataclass(frozen=True)

@@ -44,6 +44,7 @@ import optax
 
 from adaptive_q.agents.base import AgentBase, init_seeds, select_seeds
 from adaptive_q.agents.gcql import GCQLLearner, TrainState
+from adaptive_q.knobs import above, at_least, interval, knob
 from adaptive_q.networks import MLP
 from adaptive_q.replay import FIELDS, Sampler, rows_at
 
@@ -120,17 +121,25 @@ def uniform_positions(key, n: int, size):
 @dataclasses.dataclass(frozen=True)
 class Off2OnConfig:
   """Off2On's own knobs (`AgentConfig.rule`), its examples/ours.py values."""
-  temperature: float = 5.0       # --temperature: priority w^(1/T)
-  init_online_fraction: float = 0.5  # --init_online_fraction
-  ratio_lr: float = 3e-4         # --weight_net_lr
-  ratio_batch_size: int = 256    # --weight_net_batch_size
-  max_rows: int = 3_000_000      # priority table rows (>= D + online steps): the paper's 3M buffer
+  temperature: float = knob(5.0, "T of the priority w^(1/T) (Off2On's --temperature)",
+                            above(0))
+  init_online_fraction: float = knob(0.5, "f: the fraction of draws the first online rows make "
+                                     "up (--init_online_fraction)",
+                                     interval(0, 1, False, False))
+  ratio_lr: float = knob(3e-4, "density-ratio network learning rate (--weight_net_lr)",
+                         at_least(0))
+  ratio_batch_size: int = knob(256, "rows of each density-ratio batch, online and offline "
+                               "(--weight_net_batch_size)", at_least(1))
+  max_rows: int = knob(3_000_000, "priority table rows (>= dataset rows + online_steps): the "
+                       "paper's 3M buffer", at_least(1))
 
-  def errors(self) -> list[str]:
-    checks = [(self.temperature > 0, f"off2on_temperature={self.temperature} must be > 0"),
-              (0.0 < self.init_online_fraction < 1.0,
-               f"off2on_init_online_fraction={self.init_online_fraction} must be in (0, 1)")]
-    return [msg for ok, msg in checks if not ok]
+  def capacity_errors(self, dataset_rows: int, online_rows: int) -> list[str]:
+    """Whether the table holds `dataset_rows` (the largest dataset of the program) and
+    `online_rows` (online_steps) positions."""
+    if dataset_rows + max(online_rows, 1) <= math.prod(table_shape(self.max_rows)):
+      return []
+    return [f"dataset ({dataset_rows} rows) plus online rows ({online_rows}) exceed "
+            f"off2on_max_rows={self.max_rows}; raise it to at least {dataset_rows + online_rows}"]
 
 
 @flax.struct.dataclass
@@ -206,9 +215,9 @@ class Off2OnLearner(AgentBase):
     d_max, max_online = replay.max_dataset_size, replay.online["rewards"].shape[1]
     if d_max == 0:
       raise ValueError("off2on needs an offline dataset (its density ratio is online vs offline)")
-    if d_max + max_online > math.prod(state.priorities.shape[1:]):
-      raise ValueError(f"dataset ({d_max}) plus online rows ({max_online}) exceed off2on_max_rows="
-                       f"{self.rule.max_rows}; raise it")
+    errors = self.rule.capacity_errors(d_max, max_online)
+    if errors:
+      raise ValueError(errors[0])
     batch_size, ratio_batch = replay_config.batch_size, self.rule.ratio_batch_size
 
     def one(online_s, n, start, d, priorities, block_sums, num_rows, key):

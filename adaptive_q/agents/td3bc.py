@@ -29,20 +29,19 @@ import optax
 
 from adaptive_q import losses
 from adaptive_q.agents.base import AgentBase, clipped_double_q_target
+from adaptive_q.knobs import at_least, knob
 from adaptive_q.networks import MLP, numpy_mlp, select_critics
 
 
 @dataclasses.dataclass(frozen=True)
 class TD3BCConfig:
   """TD3+BC's own knobs (`AgentConfig.rule`; flags --td3bc_<name>), from the TD3 / TD3+BC code."""
-  alpha: float = 2.5             # TD3+BC paper and code: lambda = alpha / mean|Q|
-  policy_noise: float = 0.2      # std of the target policy smoothing noise
-  noise_clip: float = 0.5        # clip of that noise
-  policy_freq: int = 2           # one actor and target update per 2 updates
-  exploration_noise: float = 0.1  # expl_noise: collection noise std
-
-  def errors(self) -> list[str]:
-    return [] if self.policy_freq >= 1 else [f"td3bc_policy_freq={self.policy_freq} must be >= 1"]
+  alpha: float = knob(2.5, "the actor's Q weight lambda = alpha / mean|Q| (TD3+BC paper and "
+                      "code)", at_least(0))
+  policy_noise: float = knob(0.2, "std of the target policy smoothing noise", at_least(0))
+  noise_clip: float = knob(0.5, "clip of that noise", at_least(0))
+  policy_freq: int = knob(2, "one actor and target update per this many updates", at_least(1))
+  exploration_noise: float = knob(0.1, "expl_noise: collection noise std", at_least(0))
 
 
 @dataclasses.dataclass(frozen=True)

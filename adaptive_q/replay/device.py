@@ -19,6 +19,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from adaptive_q.knobs import at_least, interval, knob
+
 FIELDS = ("observations", "actions", "rewards", "next_observations", "dones")
 
 
@@ -38,14 +40,20 @@ def dataset_to_rows(dataset: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
 class ReplayConfig:
   """OORB (section 4.3): the online FIFO and the offline buffer, W of eq. 6, and the batches a
   `Sampler` draws from them."""
-  batch_size: int = 256          # rows per seed in each update's batch
-  online_capacity: int = 20_000
-  offline_capacity: int = 3_000_000
-  online_prob: float = 0.5       # p: probability a batch comes from the online buffer
-  t_start: int = 5_000           # T_s: the online buffer is used once it holds more than this
-  weight_online: float = 0.0     # W for batches from the online buffer (greedy)
-  weight_offline: float = 1.0    # W for batches from the offline buffer (conservative)
-  use_dataset: bool = True       # False: learn online from scratch (no dataset in the buffer)
+  batch_size: int = knob(256, "rows per seed in each update's batch", at_least(1))
+  online_capacity: int = knob(20_000, "rows the online FIFO holds (>= t_online)", at_least(1))
+  offline_capacity: int = knob(3_000_000, "rows the offline buffer holds: the newest of (dataset "
+                               "++ online rows)", at_least(1))
+  online_prob: float = knob(0.5, "p: probability a batch comes from the online buffer",
+                            interval(0, 1, True, True))
+  t_start: int = knob(5_000, "T_s: the online buffer is used once it holds more than this",
+                      at_least(0))
+  weight_online: float = knob(0.0, "W for batches from the online buffer (0: greedy, no CQL "
+                              "penalty)", at_least(0))
+  weight_offline: float = knob(1.0, "W for batches from the offline buffer (1: conservative)",
+                               at_least(0))
+  use_dataset: bool = knob(True, "False: learn online from scratch (no dataset in the buffer; "
+                           "needs t_initial=0)")
 
 
 @flax.struct.dataclass
