@@ -1,6 +1,7 @@
 r"""Turns run directories into learning curves and a table next to the paper's Table 1.
 
   python -m experiments.report --runs=DIR[,DIR...] --out=experiments/results/NAME
+  python -m experiments.report --runs=DIR --runs=DIR ... --out=...         (the same runs)
   python -m experiments.report --campaign=experiments/results/table1_random   [--out=...]
 
 Each DIR is an `experiments.run` workdir (config.json + metrics.jsonl, all seeds of one run).
@@ -25,7 +26,8 @@ import numpy as np
 from absl import app, flags
 
 FLAGS = flags.FLAGS
-flags.DEFINE_list("runs", None, "Run directories.")
+flags.DEFINE_multi_string("runs", None, "Run directories, comma-separated, or the flag repeated "
+                          "(--runs=A,B and --runs=A --runs=B report the same two runs).")
 flags.DEFINE_string("out", None, "Output directory (default with --campaign: its folder).")
 flags.DEFINE_string("campaign", None, "A campaign folder (<results_root>/<name>) instead of --runs.")
 
@@ -50,12 +52,38 @@ PAPER_TABLE1 = {
 }
 
 
+class ReportError(ValueError):
+  """An input the report cannot read: one line naming the path and what to do."""
+
+
+def run_dirs(values: Sequence[str]) -> list[str]:
+  """The run directories of --runs: each value comma-separated, the flag repeatable."""
+  return [path for value in values for path in value.split(",") if path]
+
+
+def _read_json(path: str, what: str):
+  try:
+    with open(path) as f:
+      return json.load(f)
+  except json.JSONDecodeError as e:
+    raise ReportError(f"{path} is not valid JSON ({e}): {what}") from None
+
+
 def load_run(path: str) -> dict:
-  """(task, algo, online steps [E], normalized scores [E, S]) of one run directory."""
-  config = json.load(open(os.path.join(path, "config.json")))["config"]
-  records = [json.loads(line) for line in open(os.path.join(path, "metrics.jsonl")) if line.strip()]
+  """(task, algo, online steps [E], normalized scores [E, S]) of one run directory; ReportError
+  naming the path when it is missing, not a run directory, or holds no record yet."""
+  if not os.path.isdir(path):
+    raise ReportError(f"run folder {path} does not exist; pass an experiments.run --workdir")
+  config_path, metrics_path = (os.path.join(path, n) for n in ("config.json", "metrics.jsonl"))
+  if not os.path.isfile(config_path):
+    raise ReportError(f"{path} has no config.json: not an experiments.run workdir (or its run "
+                      "was refused before it started)")
+  config = _read_json(config_path, "the run's config is damaged")["config"]
+  lines = open(metrics_path).read().splitlines() if os.path.isfile(metrics_path) else []
+  records = [json.loads(line) for line in lines if line.strip()]
   if not records:
-    raise ValueError(f"{path}/metrics.jsonl has no records yet")
+    raise ReportError(f"{path} has no records yet (metrics.jsonl is empty or missing): let its "
+                      "run reach its first evaluation, or leave it out")
   return {"task": config["task"], "algo": config["algo"], "path": path,
           "steps": np.array([r["env_steps"] for r in records]),
           "scores": np.array([r["normalized_score"] for r in records])}
@@ -141,19 +169,38 @@ def write_report(runs: list[dict], out: str, unfinished: Sequence[str] = ()) -> 
   return text
 
 
+def reported_runs(runs: Sequence[str], campaign: str, out: str) -> tuple[list, list, str]:
+  """(runs, unfinished run directories, output folder) of the command line; ReportError (one
+  line naming the path) for a folder that is missing or holds nothing to report."""
+  if bool(runs) == bool(campaign):
+    raise ReportError("give --runs=DIR[,DIR...] or --campaign=DIR")
+  if campaign:
+    if not os.path.isdir(campaign):
+      raise ReportError(f"campaign folder {campaign} does not exist; pass "
+                        "<results_root>/<campaign name> (e.g. experiments/results/table1_random)")
+    found, unfinished = campaign_runs(campaign)
+    if not found:
+      raise ReportError(f"{campaign} holds no finished run yet"
+                        + (f" ({len(unfinished)} unfinished)" if unfinished else ""))
+    return found, unfinished, out or campaign
+  if not out:
+    raise ReportError("--out is required with --runs: the folder report.md is written to")
+  return [load_run(path) for path in run_dirs(runs)], [], out
+
+
 def main(argv):
   del argv
-  if bool(FLAGS.runs) == bool(FLAGS.campaign):
-    raise app.UsageError("give --runs=DIR[,DIR...] or --campaign=DIR")
-  out, unfinished = FLAGS.out or FLAGS.campaign, []
-  if FLAGS.campaign:
-    runs, unfinished = campaign_runs(FLAGS.campaign)
-  else:
-    runs = [load_run(p) for p in FLAGS.runs]
-  if not out or not runs:
-    raise app.UsageError("--out is required with --runs" if not out else
-                         f"{FLAGS.campaign} holds no finished run yet")
-  print(write_report(runs, out, unfinished))
+  try:
+    runs, unfinished, out = reported_runs(FLAGS.runs, FLAGS.campaign, FLAGS.out)
+    text = write_report(runs, out, unfinished)
+  except ReportError as e:
+    print(e, file=sys.stderr)
+    sys.exit(1)
+  except OSError as e:  # --out not writable
+    print(f"cannot write the report to {FLAGS.out or FLAGS.campaign}: {e.strerror or e}; pass a "
+          "writable --out", file=sys.stderr)
+    sys.exit(1)
+  print(text)
 
 
 if __name__ == "__main__":

@@ -1,11 +1,15 @@
 """experiments.report: the table is computed from the run's records, the paper's value beside it."""
 import json
+import os
+import subprocess
 import sys
 
 import numpy as np
 import pytest
 
 from experiments import report
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def write_run(path, task, algo, scores):
@@ -49,3 +53,53 @@ def test_report_without_matplotlib_says_so(tmp_path, monkeypatch, capsys):
                                      "installed (pip install -e \".[plot]\")\n")
   assert (out / "report.md").read_text() == text and "curves.png" not in text
   assert not (out / "curves.png").exists()
+
+
+def report_cli(*args):
+  return subprocess.run([sys.executable, "-m", "experiments.report", *args], cwd=REPO,
+                        capture_output=True, text=True, timeout=120)
+
+
+def test_runs_given_as_a_list_or_repeated_report_every_run(tmp_path):
+  """--runs=A,B and --runs=A --runs=B report both runs (absl list flags would keep only B)."""
+  write_run(tmp_path / "a", "hopper_random", "gcql", [[1.0], [2.0]])
+  write_run(tmp_path / "b", "hopper_random", "cql", [[5.0], [3.0]])
+  a, b = tmp_path / "a", tmp_path / "b"
+  texts = []
+  for name, args in (("listed", [f"--runs={a},{b}"]), ("repeated", [f"--runs={a}", f"--runs={b}"])):
+    out = report_cli(*args, f"--out={tmp_path / name}")
+    assert out.returncode == 0, out.stderr
+    texts.append((tmp_path / name / "report.md").read_text())
+  assert texts[0] == texts[1]
+  rows = [line.split(" | ")[1:3] for line in texts[0].splitlines() if line.startswith("| hopper")]
+  assert rows == [["gcql", "1"], ["cql", "1"]]
+  assert f"Runs: {a}, {b}\n" in texts[0]
+
+
+@pytest.mark.parametrize("case", ["missing run", "no config", "no records", "no out",
+                                  "missing campaign", "empty campaign"])
+def test_bad_report_inputs_get_one_line_naming_the_path(tmp_path, case):
+  run = tmp_path / "run"
+  if case in ("no records", "no out"):
+    write_run(run, "hopper_random", "gcql", [] if case == "no records" else [[1.0]])
+  if case in ("no config", "empty campaign"):
+    run.mkdir()
+  args, line = {
+      "missing run": ([f"--runs={run}", f"--out={tmp_path / 'o'}"],
+                      f"run folder {run} does not exist; pass an experiments.run --workdir"),
+      "no config": ([f"--runs={run}", f"--out={tmp_path / 'o'}"],
+                    f"{run} has no config.json: not an experiments.run workdir (or its run was "
+                    "refused before it started)"),
+      "no records": ([f"--runs={run}", f"--out={tmp_path / 'o'}"],
+                     f"{run} has no records yet (metrics.jsonl is empty or missing): let its run "
+                     "reach its first evaluation, or leave it out"),
+      "no out": ([f"--runs={run}"],
+                 "--out is required with --runs: the folder report.md is written to"),
+      "missing campaign": ([f"--campaign={tmp_path / 'c'}"],
+                           f"campaign folder {tmp_path / 'c'} does not exist; pass <results_root>/"
+                           "<campaign name> (e.g. experiments/results/table1_random)"),
+      "empty campaign": ([f"--campaign={run}"], f"{run} holds no finished run yet"),
+  }[case]
+  out = report_cli(*args)
+  assert (out.returncode, out.stderr, out.stdout) == (1, line + "\n", ""), out.stderr[-2000:]
+  assert not (tmp_path / "o").exists()
