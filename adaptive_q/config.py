@@ -129,6 +129,17 @@ PROFILE_PRESETS = {"quick": {
     "awac": dict(agent=dict(hidden_dims=(64, 64, 64))),
     "redq_online": dict(schedule=dict(t_offline=4_000, random_steps=200))}}
 
+# Rows of the datasets a profile generates (random, medium, expert, and each part of
+# medium_expert; medium_replay is the shipped buffer): the quick profile's 100K are built in
+# seconds, not minutes, and cached under their own name (<task>-n100000-v0aq.hdf5).
+PROFILE_TRANSITIONS = {"paper": None, "quick": 100_000}  # None: adaptive_q.data's default 1M
+
+
+def dataset_transitions(task: str, profile: str) -> Optional[int]:
+  """The num_transitions of the dataset `task` reads at `profile` (None: the default file)."""
+  return None if TASKS[task][1] == "medium_replay" else PROFILE_TRANSITIONS[profile]
+
+
 SECTIONS = {"agent": AgentConfig, "replay": ReplayConfig, "schedule": ScheduleConfig}
 
 

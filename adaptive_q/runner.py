@@ -63,16 +63,27 @@ def default_backend() -> str:
   return "gymnasium"
 
 
-def load_dataset(config: config_lib.Config, path: Optional[str], mode: str, progress: bool = True):
-  """(dataset dict, path): ours for the task (built on first use), or a D4RL / Minari file;
-  no rows at all when the method learns from scratch (use_dataset=False)."""
+D4RL_SUFFIXES = (".hdf5", ".h5", ".hdf")
+
+
+def dataset_format(path: str) -> str:
+  """'d4rl' for a file (whatever its name: HDF5 or not, load_d4rl says) or a missing path named
+  like one; 'minari' for a folder or a dataset id under the Minari root."""
+  return "d4rl" if os.path.isfile(path) or path.endswith(D4RL_SUFFIXES) else "minari"
+
+
+def load_dataset(config: config_lib.Config, path: Optional[str], mode: str, progress: bool = True,
+                 profile: str = "paper"):
+  """(dataset dict, path): ours for the task at `profile`'s size (built on first use), or a D4RL
+  / Minari file; no rows at all when the method learns from scratch (use_dataset=False)."""
   spec = envs.ENV_SPECS[config.env_name]
   if not config.replay.use_dataset:
     empty = lambda *d: np.zeros((0,) + d, np.float32)
     return {"observations": empty(spec.obs_dim), "actions": empty(spec.act_dim), "rewards": empty(),
             "next_observations": empty(spec.obs_dim), "terminals": empty()}, None
-  path = str(path or data.get_dataset(config.task, progress=progress))
-  if os.path.isdir(path) or not path.endswith((".hdf5", ".h5")):
+  size = config_lib.dataset_transitions(config.task, profile)
+  path = str(path or data.get_dataset(config.task, size, progress=progress))
+  if dataset_format(path) == "minari":
     dataset = data.load_minari(path, obs_dim=spec.obs_dim, act_dim=spec.act_dim)
   else:
     dataset = data.load_d4rl(path, mode=mode, obs_dim=spec.obs_dim, act_dim=spec.act_dim)
@@ -251,7 +262,8 @@ def _datasets_and_infos(configs, dataset_paths, dataset_mode, progress, run_info
   for config, dataset_path in zip(configs, dataset_paths):
     key = os.path.abspath(dataset_path) if dataset_path else config.task
     if key not in loaded:
-      dataset, path = load_dataset(config, dataset_path, dataset_mode, progress)
+      dataset, path = load_dataset(config, dataset_path, dataset_mode, progress,
+                                   run_info["profile"])
       loaded[key] = dataset, path, path and _checksum(path)
     dataset, path, checksum = loaded[key]
     datasets.append(dataset)
@@ -270,8 +282,9 @@ def _run_together(configs, records, checkpoints, infos, datasets, layout, backen
                   checkpoint_every, progress, deadline) -> list[dict]:
   """The unfinished runs in one program, from their common checkpoint (or fresh); summaries."""
   pack = _pack_info(configs)
-  for info, part in zip(infos, pack):
-    info.update(sharding=layout.describe(), **part)
+  for info, part, config in zip(infos, pack, configs):
+    info.update(sharding=layout.describe_packed(config.num_seeds) if part else layout.describe(),
+                **part)
   ckpts = _resume_point(records, checkpoints, infos)
   if ckpts is not None:
     sharding.same_on_every_process(ckpts[0].iteration, "the checkpoint iteration to resume from")

@@ -122,9 +122,17 @@ class SeedLayout:
     return int(np.random.SeedSequence([seed, self.process_index]).generate_state(1)[0])
 
   def describe(self) -> dict[str, Any]:
+    """config.json's `sharding` of the run this layout holds alone."""
     return {"devices": self.num_devices, "processes": self.process_count,
             "seeds_per_device": self.seeds_per_device, "first_seed": self.first_seed,
             "local_seeds": self.local_seeds}
+
+  def describe_packed(self, run_seeds: int) -> dict[str, Any]:
+    """config.json's `sharding` of a run of `run_seeds` seeds packed into this layout's program
+    (one process): the run's seeds, all on this host, and the program's learners (every packed
+    run's) per device; config.json's `pack` says which learners are the run's."""
+    return {"devices": self.num_devices, "processes": self.process_count, "first_seed": 0,
+            "local_seeds": run_seeds, "program_learners_per_device": self.seeds_per_device}
 
   # ---- placement ----------------------------------------------------------------------------
   @property

@@ -1,6 +1,7 @@
 """Builds and caches offline datasets, prints one summary line each, optionally exports to Minari.
 
-  python -m experiments.make_datasets --task=hopper_random
+  python -m experiments.make_datasets --task=hopper_random                   (1M rows)
+  python -m experiments.make_datasets --task=hopper_random --profile=quick   (100K rows)
   python -m experiments.make_datasets --task=walker2d_medium_replay
   python -m experiments.make_datasets --all --envs=walker2d
   python -m experiments.make_datasets --all --num_transitions=1000000 --minari_export_dir=/tmp/m
@@ -17,14 +18,19 @@ import sys
 
 from absl import app, flags
 
+from adaptive_q import config as config_lib
 from adaptive_q import data
 from adaptive_q.envs.tasks import ENVS
 
 _TASK = flags.DEFINE_string("task", None, f"One of: {', '.join(data.TASKS)}.")
 _ALL = flags.DEFINE_bool("all", False, "Build every task (those that cannot be built are listed).")
 _ENVS = flags.DEFINE_list("envs", None, "With --all: only these envs' tasks (e.g. walker2d,hopper).")
-_NUM = flags.DEFINE_integer("num_transitions", None, "Rows to generate (default 1,000,000); "
-                           "another size is cached under its own name, <task>-n<rows>-v0aq.hdf5.")
+_NUM = flags.DEFINE_integer("num_transitions", None, "Rows to generate (default: --profile's "
+                           "size); another size than 1M is cached under its own name, "
+                           "<task>-n<rows>-v0aq.hdf5.")
+_PROFILE = flags.DEFINE_enum("profile", "paper", tuple(config_lib.PROFILES),
+                             "Build the size this experiments.run profile reads (paper: 1M rows; "
+                             "quick: 100K).")
 _MINARI = flags.DEFINE_string("minari_export_dir", None,
                               "Also export each dataset as Minari 'adaptive_q/<env>/<kind>-v0' "
                               "under this root.")
@@ -56,13 +62,16 @@ def export_minari(task: str, arrays: dict, root: str) -> None:
 
 def build(task: str) -> None:
   """Gets (generating if needed) one task's dataset, prints its summary, exports it."""
-  n = None if data.TASKS[task][1] == "medium_replay" else _NUM.value  # fixed size
+  n = config_lib.dataset_transitions(task, _PROFILE.value)
+  if data.TASKS[task][1] != "medium_replay" and _NUM.value is not None:  # fixed size
+    n = _NUM.value
   path = data.get_dataset(task, num_transitions=n)
   arrays = data.read_d4rl(path, keys=("observations", "actions", "rewards", "next_observations",
                                       "terminals", "timeouts"))
   print(summary(task, path, arrays), flush=True)
-  if path != data.dataset_path(task):
-    print(f"  not the default size, so experiments.run does not pick it up: train on it with "
+  if not any(path == data.dataset_path(task, config_lib.dataset_transitions(task, p))
+             for p in config_lib.PROFILES):
+    print(f"  no profile's size, so experiments.run does not pick it up: train on it with "
           f"`python -m experiments.run --config={task} --dataset_path={path}`", flush=True)
   if _MINARI.value:
     export_minari(task, arrays, _MINARI.value)

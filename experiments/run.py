@@ -166,7 +166,8 @@ def dataset_paths(tasks: list[str]) -> list[typing.Optional[str]]:
   if not given:
     return [None] * len(tasks)
   if len(given) != len(tasks):
-    raise ValueError(f"--dataset_path is given {len(given)} times for {len(tasks)} tasks "
+    times = "once" if len(given) == 1 else f"{len(given)} times"
+    raise ValueError(f"--dataset_path is given {times} for {len(tasks)} tasks "
                      f"(--config={','.join(tasks)}); give it once per task, in their order ('' "
                      "for a task's own dataset)")
   return [path or None for path in given]
@@ -188,6 +189,14 @@ def deadline() -> typing.Optional[float]:
   return None if FLAGS.max_minutes is None else _START + 60 * FLAGS.max_minutes
 
 
+def pallas_note(configs: list[config_lib.Config], backend: str) -> typing.Optional[str]:
+  """The line saying --cql_kernel=pallas runs in the Pallas interpreter on `backend` 'cpu'."""
+  if backend != "cpu" or all(c.agent.cql_kernel != "pallas" for c in configs):
+    return None
+  return ("note: --cql_kernel=pallas on a CPU runs the Pallas interpreter (slow: the fused "
+          "kernels are a GPU's); --cql_kernel=xla is the fast path here")
+
+
 def quiet_backend_probe() -> None:
   """Drops JAX's INFO lines about platforms it probes and cannot use (e.g. "Unable to initialize
   backend 'tpu'"), which absl prints on every run; --verbosity keeps them."""
@@ -205,6 +214,7 @@ def main(argv):
     paths, dirs = dataset_paths(FLAGS.config), workdirs(configs)
   except ValueError as e:
     fail(str(e))
+  import jax
   from adaptive_q import runner  # heavy imports after flag validation
   try:
     for config in configs:
@@ -213,6 +223,9 @@ def main(argv):
     sharding.make_layout(sum(c.num_seeds for c in configs), FLAGS.num_devices)
   except ValueError as e:
     fail(str(e))
+  note = pallas_note(configs, jax.default_backend())
+  if note:
+    print(note, file=sys.stderr)
   try:
     summaries = runner.run_packed(
         configs, dirs, paths, profile=FLAGS.profile, env_backend=FLAGS.env_backend,

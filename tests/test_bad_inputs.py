@@ -245,6 +245,41 @@ def test_cli_error_is_one_line_without_backend_noise(tmp_path, hopper_arrays):
                         "the D4RL file).\n")
 
 
+@pytest.mark.parametrize("paths, times", [(["a.hdf5"], "once"), (["a", "b", "c"], "3 times")])
+def test_dataset_path_count_is_counted_in_words(paths, times):
+  out = cli("--config=hopper_random,hopper_medium", *[f"--dataset_path={p}" for p in paths])
+  assert (out.returncode, out.stderr) == (1, (
+      f"--dataset_path is given {times} for 2 tasks (--config=hopper_random,hopper_medium); give "
+      "it once per task, in their order ('' for a task's own dataset)\n")), out.stderr[-2000:]
+
+
+def test_pallas_on_a_cpu_says_it_runs_the_interpreter(tmp_path, hopper_arrays):
+  """One line before the run starts (here refused by its dataset, to stay quick)."""
+  path = write_raw(tmp_path / "x.hdf5", {k: v[:1] for k, v in hopper_arrays.items()})
+  out = cli("--cql_kernel=pallas", f"--dataset_path={path}", f"--workdir={tmp_path / 'run'}",
+            "--noprogress")
+  lines = out.stderr.splitlines()
+  assert out.returncode == 1 and len(lines) == 2 and lines[1].startswith("DatasetError: "), lines
+  assert lines[0] == ("note: --cql_kernel=pallas on a CPU runs the Pallas interpreter (slow: the "
+                      "fused kernels are a GPU's); --cql_kernel=xla is the fast path here")
+
+
+def test_a_d4rl_file_named_hdf_is_read_as_d4rl(tmp_path, hopper_arrays):
+  """Any file is a D4RL file (x.hdf, no suffix); a folder or a dataset id is Minari."""
+  whole = write_d4rl(tmp_path / "x.hdf5", hopper_arrays)
+  want = load_d4rl(str(whole))
+  for name in ("x.hdf", "x_no_suffix"):
+    (tmp_path / name).write_bytes(whole.read_bytes())
+    config = make_config("hopper_random", "gcql", "quick", overrides=QUICK)
+    got, path = runner.load_dataset(config, str(tmp_path / name), "d4rl")
+    assert path == str(tmp_path / name)
+    for k in want:
+      np.testing.assert_array_equal(got[k], want[k], err_msg=k)
+  assert runner.dataset_format(str(tmp_path / "missing.hdf")) == "d4rl"
+  assert runner.dataset_format(str(tmp_path)) == "minari"
+  assert runner.dataset_format("adaptive_q/hopper/random-v0") == "minari"
+
+
 def test_run_arguments_are_checked_before_any_work(tmp_path):
   config = make_config("hopper_random", "gcql", "quick", overrides=QUICK)
   with pytest.raises(ValueError, match="checkpoint_every=0 must be >= 1"):

@@ -407,6 +407,26 @@ def test_get_dataset_generates_random_once(monkeypatch, tmp_path):
     data.load_task("hopper_random")
 
 
+def test_quick_profile_reads_a_smaller_dataset_named_apart(monkeypatch, tmp_path):
+  """The quick profile's first run builds 100K rows, not 1M (seconds, not minutes), under the
+  -n name; the paper profile's file name and size are unchanged; medium_replay is the shipped
+  buffer at both."""
+  from adaptive_q import config as config_lib, runner
+  monkeypatch.setenv("ADAPTIVE_Q_DATA", str(tmp_path))
+  sizes = {p: config_lib.dataset_transitions("hopper_random", p) for p in ("paper", "quick")}
+  assert sizes == {"paper": None, "quick": 100_000}
+  assert [registry.dataset_path("hopper_random", n).name for n in sizes.values()] == [
+      "hopper_random-v0aq.hdf5", "hopper_random-n100000-v0aq.hdf5"]
+  assert [config_lib.dataset_transitions("hopper_medium_replay", p) for p in sizes] == [None] * 2
+  # what a quick run loads: its size's file, built on first use (300 rows here, to stay quick)
+  monkeypatch.setitem(config_lib.PROFILE_TRANSITIONS, "quick", 300)
+  quick = config_lib.make_config("hopper_random", profile="quick")
+  dataset, path = runner.load_dataset(quick, None, "d4rl", progress=False, profile="quick")
+  assert path == str(tmp_path / "hopper_random-n300-v0aq.hdf5") and data.num_rows(path) == 300
+  assert len(dataset["rewards"]) == len(data.load_d4rl(path)["rewards"])
+  assert sorted(p.name for p in tmp_path.iterdir()) == ["hopper_random-n300-v0aq.hdf5"]
+
+
 def test_make_datasets_summary(tmp_path, hopper):
   from experiments import make_datasets
   path = data.write_d4rl(tmp_path / "h.hdf5", hopper)

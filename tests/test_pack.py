@@ -115,9 +115,13 @@ def test_packed_redq_runs_equal_their_runs_alone(datasets, tmp_path):
     assert {k: (v.shape, v.dtype) for k, v in got.items()} == {
         k: (v.shape, v.dtype) for k, v in want.items()}
     np.testing.assert_array_equal(got["key"], want["key"])
-    saved = json.load(open(packed / "config.json"))
-    assert saved["config"] == json.load(open(alone / "config.json"))["config"]
+    saved, solo = (json.load(open(d / "config.json")) for d in (packed, alone))
+    assert saved["config"] == solo["config"]
     assert saved["dataset"]["path"] == datasets[c.task]
+    assert solo["sharding"] == {"devices": 1, "processes": 1, "seeds_per_device": c.num_seeds,
+                                "first_seed": 0, "local_seeds": c.num_seeds}
+    assert saved["sharding"] == {"devices": 1, "processes": 1, "first_seed": 0,  # the run's seeds
+                                 "local_seeds": c.num_seeds, "program_learners_per_device": 3}
 
 
 def test_packed_gcql_learner_equals_its_run_alone(datasets, packed, tmp_path):

@@ -156,6 +156,8 @@ def get_dataset(task: str, num_transitions: int | None = None, progress: bool = 
     return _build_medium_expert(task, num_transitions, progress)
   if kind != "random":
     return _build_policy(task, n, progress)
+  if progress:
+    print(f"Generating {task}: {n} steps of uniform actions -> {path} (once; cached)", flush=True)
   arrays = generate.generate_random(env, n, GENERATION_SEED, progress=progress)
   return write_d4rl(path, arrays, _provenance(task, n, GENERATION_SEED))
 
