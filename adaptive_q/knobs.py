@@ -55,9 +55,9 @@ def knob(default, meaning: str, allowed: Optional[Allowed] = None):
 
 
 def field_help(field: dataclasses.Field) -> str:
-  """'meaning (allowed values)' of a field declared with `knob` ('' for another field)."""
+  """'meaning; allowed values' of a field declared with `knob` ('' for another field)."""
   text, allowed = field.metadata.get("help", ""), field.metadata.get("allowed")
-  return f"{text} ({allowed.text})" if allowed and text else text
+  return f"{text}; {allowed.text}" if allowed and text else text
 
 
 def show(value) -> str:

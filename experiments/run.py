@@ -9,7 +9,13 @@ Every field of the agent, replay and schedule configs is also a flag (e.g. --onl
 --t_initial=200000, --cql_alpha=5), and so is every knob of each learner's own section, named
 <learner>_<field> (--td3bc_alpha=3 sets agent.rule.alpha of learner td3bc; it needs an --algo
 that runs that learner); absl sweeps work; unset flags keep the preset of --algo and --profile.
-See adaptive_q/config.py for what each one means and where defaults come from.
+Below, each with its meaning, allowed values and preset ([paper profile, quick profile]), by
+config section; --helpfull gives every flag with the --algo presets that set it
+(adaptive_q/config.py says where each default comes from).
+
+Start with --config, --algo, --profile, --num_seeds and --workdir; of the knobs, the schedule's
+(T_initial, T_on, T_off, online_steps) set a run's length, and on a GPU --compute_dtype and
+--cql_kernel its speed.
 """
 from __future__ import annotations
 
@@ -22,6 +28,7 @@ import typing
 from absl import app, flags
 
 from adaptive_q import config as config_lib
+from experiments import flag_help
 
 _START = time.time()  # --max_minutes counts from here
 FLAGS = flags.FLAGS
@@ -58,55 +65,26 @@ flags.DEFINE_float("max_minutes", None, "Wall-clock limit of this process: stop 
                    "iteration boundary before it with a checkpoint, exit status 75 (RunPaused); "
                    "rerun the same command to resume.", lower_bound=0)
 
-def _show(value) -> str:
-  return ",".join(map(str, value)) if isinstance(value, tuple) else str(value)
-
-
-def _preset(layer: dict, path: tuple, default):
-  """The value at `path` (e.g. ("agent", "rule", "alpha")) of a preset layer, or `default`."""
-  for key in path:
-    if not isinstance(layer, dict) or key not in layer:
-      return default
-    layer = layer[key]
-  return layer
-
-
-def preset_help(path: tuple, default, learner: typing.Optional[str] = None) -> str:
-  """'agent.hidden_dims (paper profile: 256,256; quick: 64,64; set by --algo=...)'; a learner's
-  own knob: 'agent.rule.alpha of learner td3bc (--algo=td3bc|td3bc_gc; paper profile: 2.5)'."""
-  by_profile = {p: _preset(o, path, default) for p, o in config_lib.PROFILES.items()}
-  text = ".".join(path)
-  if learner is not None:
-    users = [a for a in config_lib.ALGOS if config_lib.preset_learner(a) == learner]
-    text += f" of learner {learner} (--algo={'|'.join(users)}; "
-  else:
-    text += " ("
-  text += f"paper profile: {_show(by_profile['paper'])}"
-  text += "".join(f"; {p}: {_show(v)}" for p, v in by_profile.items() if v != by_profile["paper"])
-  missing = object()
-  algos = [a for a, o in config_lib.ALGOS.items() if _preset(o, path, missing) is not missing]
-  return text + (f"; set by --algo={'|'.join(algos)}" if algos else "") + ")"
-
-
 def _define_config_flags():
   """One flag per config_lib.CONFIG_FLAGS entry (every section field, every learner's own knob),
-  default None = keep the preset."""
+  default None = keep the preset; --helpfull lists them by section (their absl module name)."""
   for name, flag in config_lib.CONFIG_FLAGS.items():
     kind = typing.get_type_hints(flag.section)[flag.field.name]
-    helptext = preset_help(flag.path, flag.field.default, flag.learner)
+    helptext, group = flag_help.flag_help(flag), flag_help.group(flag)
     if kind is bool:
-      flags.DEFINE_bool(name, None, helptext)
+      flags.DEFINE_bool(name, None, helptext, module_name=group)
     elif kind is int:
-      flags.DEFINE_integer(name, None, helptext)
+      flags.DEFINE_integer(name, None, helptext, module_name=group)
     elif kind in (float, typing.Optional[float]):
-      flags.DEFINE_float(name, None, helptext)
+      flags.DEFINE_float(name, None, helptext, module_name=group)
     elif kind is str:
-      flags.DEFINE_string(name, None, helptext)
+      flags.DEFINE_string(name, None, helptext, module_name=group)
     else:  # Sequence[int]
-      flags.DEFINE_list(name, None, helptext)
+      flags.DEFINE_list(name, None, helptext, module_name=group)
 
 
 _define_config_flags()
+__doc__ += "\n" + flag_help.knob_table() + "\n"  # --help prints the docstring, then the flags above
 
 
 def overrides_from_flags() -> dict:

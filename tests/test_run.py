@@ -113,16 +113,48 @@ def test_progress_bar_counts_updates_and_env_steps(tiny_dataset, tmp_path, capsy
   assert "env_steps=300" in frames[-1] and "score=" in frames[-1]
 
 
-def test_help_shows_each_profiles_presets():
-  out = subprocess.run([sys.executable, "-m", "experiments.run", "--help"], cwd=REPO,
+def help_text(flag):
+  out = subprocess.run([sys.executable, "-m", "experiments.run", flag], cwd=REPO,
                        capture_output=True, text=True, timeout=120).stdout
-  text = " ".join(out.split())  # absl wraps long help lines
-  assert ("--hidden_dims: agent.hidden_dims (paper profile: 256,256; quick: 64,64; set by "
+  return out, " ".join(out.split())  # absl wraps long help lines
+
+
+def test_help_lists_each_knob_with_meaning_and_allowed_values_by_section():
+  """--help: one entry per config flag under its section's heading, its meaning, allowed values
+  and each profile's preset, from the field's knob (adaptive_q.knobs)."""
+  out, text = help_text("--help")
+  headings = [line for line in out.splitlines() if line.startswith("config: ")]
+  assert headings == ["config: schedule (Algorithm 1):", "config: replay (OORB and batches):",
+                      "config: agent (networks, losses, optimisers):",
+                      "config: learner awac's own knobs (--algo=awac):",
+                      "config: learner cql's own knobs (--algo=cql):",
+                      "config: learner off2on's own knobs (--algo=off2on):",
+                      "config: learner td3bc's own knobs (--algo=td3bc|td3bc_gc):"]
+  assert "--t_online: T_on: env steps per iteration; >= 1 [paper: 1000, quick: 200]" in text
+  assert ("--compute_dtype: matmul compute dtype (params and optimiser state stay float32); "
+          "float32 or bfloat16 [paper: float32]") in text
+  assert "interpreter); xla or pallas [paper: xla]" in text
+  assert ("--learner: the update rule: gcql, cql, td3bc, awac or off2on (adaptive_q.agents."
+          "LEARNERS; --algo sets it) [paper: gcql; varies by --algo]") in text
+  assert "--online_prob: p: probability a batch comes from the online buffer; in [0, 1]" in text
+  from adaptive_q.agents import LEARNERS
+  from adaptive_q.config import CONFIG_FLAGS
+  named = re.findall(r"\w+", CONFIG_FLAGS["learner"].field.metadata["help"].split(" (")[0])
+  assert set(LEARNERS) <= set(named)  # the learner's help names every registered rule
+  assert all(f"--{name}: " in text for name in CONFIG_FLAGS)
+  assert "--t_online: schedule.t_online" not in text  # the per-flag presets are --helpfull's
+
+
+def test_helpfull_shows_each_profiles_presets():
+  _, text = help_text("--helpfull")
+  assert ("--hidden_dims: hidden layer widths of the actor and each critic (a list: 256,256); "
+          "all >= 1. agent.hidden_dims (paper profile: 256,256; quick: 64,64; set by "
           "--algo=cql|awac)") in text
-  assert ("--num_critics: agent.num_critics (paper profile: 5; set by "
-          "--algo=cql|gcql_we|td3bc|td3bc_gc|awac|redq_online)") in text
-  assert "--batch_size: replay.batch_size (paper profile: 256; quick: 64)" in text
-  assert ("--td3bc_alpha: agent.rule.alpha of learner td3bc (--algo=td3bc|td3bc_gc; paper "
+  assert ("--num_critics: N, the critic ensemble size; >= 1. agent.num_critics (paper profile: 5; "
+          "set by --algo=cql|gcql_we|td3bc|td3bc_gc|awac|redq_online)") in text
+  assert "replay.batch_size (paper profile: 256; quick: 64)" in text
+  assert ("--td3bc_alpha: the actor's Q weight lambda = alpha / mean|Q| (TD3+BC paper and code); "
+          ">= 0. agent.rule.alpha of learner td3bc (--algo=td3bc|td3bc_gc; paper "
           "profile: 2.5)") in text
 
 

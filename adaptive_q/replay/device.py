@@ -41,7 +41,8 @@ class ReplayConfig:
   """OORB (section 4.3): the online FIFO and the offline buffer, W of eq. 6, and the batches a
   `Sampler` draws from them."""
   batch_size: int = knob(256, "rows per seed in each update's batch", at_least(1))
-  online_capacity: int = knob(20_000, "rows the online FIFO holds (>= t_online)", at_least(1))
+  online_capacity: int = knob(20_000, "rows the online FIFO holds (at least t_online)",
+                             at_least(1))
   offline_capacity: int = knob(3_000_000, "rows the offline buffer holds: the newest of (dataset "
                                "++ online rows)", at_least(1))
   online_prob: float = knob(0.5, "p: probability a batch comes from the online buffer",
