@@ -239,18 +239,6 @@ def make_config(task: str, algo: str = "gcql", profile: str = "paper", seed: int
   return config
 
 
-def flag_values(config: Config) -> dict[str, object]:
-  """Every value of the agent, replay and schedule sections by its flag name (`rule_flag` for
-  the learner's own knobs)."""
-  a, rule = config.agent, config.agent.rule
-  out = {f.name: getattr(c, f.name) for c in (a, config.replay, config.schedule)
-         for f in dataclasses.fields(c) if f.name != "rule"}
-  if rule is not None:
-    out.update({rule_flag(a.learner, f.name): getattr(rule, f.name)
-                for f in dataclasses.fields(rule)})
-  return out
-
-
 RUN_VALUES = {"seed": at_least(0), "num_seeds": at_least(1)}  # Config's own, beside its sections
 
 # Checks between values: (the values each reads, whether it holds, its message). Each runs only

@@ -12,14 +12,16 @@ import sys
 import time
 from typing import Optional
 
+from adaptive_q import config as config_lib
 from experiments.campaign import PAUSED, Campaign, CampaignError, Job, TimeModel, campaign_dir
 
 
 def _missing_datasets(campaign: Campaign, job: Job) -> int:
   """How many of the job's tasks' datasets this machine would have to build first."""
   from adaptive_q.data import registry
+  size = lambda t: config_lib.dataset_transitions(t, campaign.profile)  # the file its runs read
   return sum(campaign.config(t, job.algo).replay.use_dataset and t not in campaign.datasets
-             and not registry.dataset_path(t).exists() for t in job.tasks)
+             and not registry.dataset_path(t, size(t)).exists() for t in job.tasks)
 
 
 def _die_with_parent():

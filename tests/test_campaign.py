@@ -328,3 +328,18 @@ def test_packed_campaign_job_killed_resumes_per_cell(setup, tmp_path):
   assert "2 done, 0 partial, 0 pending" in out.stdout
   out = cli(env, "run", *common)
   assert out.returncode == 0 and "rc=" not in out.stdout
+
+
+def test_missing_datasets_are_the_files_the_campaigns_profile_reads(tmp_path, monkeypatch):
+  """The plan's dataset-build time counts the file the job's runs read: the quick profile's 100K
+  rows file, the paper profile's default one."""
+  import types
+  monkeypatch.setenv("ADAPTIVE_Q_DATA", str(tmp_path))
+  job = types.SimpleNamespace(tasks=("hopper_random",), algo="gcql")
+  quick, paper = (cl.Campaign("c", ("hopper_random",), ("gcql",), (0,), p, {})
+                  for p in ("quick", "paper"))
+  assert [campaign_jobs._missing_datasets(c, job) for c in (quick, paper)] == [1, 1]
+  (tmp_path / "hopper_random-n100000-v0aq.hdf5").write_bytes(b"")
+  assert [campaign_jobs._missing_datasets(c, job) for c in (quick, paper)] == [0, 1]
+  (tmp_path / "hopper_random-v0aq.hdf5").write_bytes(b"")
+  assert [campaign_jobs._missing_datasets(c, job) for c in (quick, paper)] == [0, 0]

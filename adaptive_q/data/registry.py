@@ -16,6 +16,7 @@ A missing artifact raises DatasetError naming `experiments.train_behavior`, whic
 from __future__ import annotations
 
 import os
+import sys
 from pathlib import Path
 
 import gymnasium as gym
@@ -157,7 +158,8 @@ def get_dataset(task: str, num_transitions: int | None = None, progress: bool = 
   if kind != "random":
     return _build_policy(task, n, progress)
   if progress:
-    print(f"Generating {task}: {n} steps of uniform actions -> {path} (once; cached)", flush=True)
+    print(f"Generating {task}: {n} steps of uniform actions -> {path} (once; cached)",
+          file=sys.stderr, flush=True)  # beside the progress bar, off a script's stdout
   arrays = generate.generate_random(env, n, GENERATION_SEED, progress=progress)
   return write_d4rl(path, arrays, _provenance(task, n, GENERATION_SEED))
 
