@@ -427,6 +427,32 @@ def test_quick_profile_reads_a_smaller_dataset_named_apart(monkeypatch, tmp_path
   assert sorted(p.name for p in tmp_path.iterdir()) == ["hopper_random-n300-v0aq.hdf5"]
 
 
+def test_make_datasets_builds_the_size_a_profile_reads(monkeypatch, tmp_path, capsys):
+  """--profile=quick builds the quick profile's file, which experiments.run then reads (no
+  --dataset_path hint); another --num_transitions gets the hint."""
+  from absl import flags
+  from absl.testing import flagsaver
+  from adaptive_q import config as config_lib
+  from experiments import make_datasets
+  monkeypatch.setenv("ADAPTIVE_Q_DATA", str(tmp_path))
+  monkeypatch.setitem(config_lib.PROFILE_TRANSITIONS, "quick", 300)
+  parsed = flags.FLAGS.is_parsed()
+  flags.FLAGS.mark_as_parsed()
+  try:
+    with flagsaver.flagsaver(profile="quick"):
+      make_datasets.build("hopper_random")
+      assert "does not pick it up" not in capsys.readouterr().out
+      assert [p.name for p in tmp_path.iterdir()] == ["hopper_random-n300-v0aq.hdf5"]
+    with flagsaver.flagsaver(profile="quick", num_transitions=200):
+      make_datasets.build("hopper_random")
+      assert (f"no profile's size, so experiments.run does not pick it up: train on it with "
+              f"`python -m experiments.run --config=hopper_random --dataset_path="
+              f"{tmp_path}/hopper_random-n200-v0aq.hdf5`") in capsys.readouterr().out
+  finally:
+    if not parsed:
+      flags.FLAGS.unparse_flags()
+
+
 def test_make_datasets_summary(tmp_path, hopper):
   from experiments import make_datasets
   path = data.write_d4rl(tmp_path / "h.hdf5", hopper)
