@@ -12,6 +12,7 @@ import sys
 import time
 from typing import Optional
 
+from adaptive_q import config as config_lib
 from experiments.campaign.grid import (Campaign, CampaignError, Job, TimeModel, campaign_dir,
                                        dataset_builds)
 
@@ -21,7 +22,8 @@ PAUSED = 75  # exit status: stopped with jobs left (experiments.run --max_minute
 def _missing_datasets(campaign: Campaign, job: Job) -> int:
   """How many of the job's tasks' datasets this machine would have to build first."""
   from adaptive_q.data import registry
-  return sum(not registry.dataset_path(t).exists()
+  size = lambda t: config_lib.dataset_transitions(t, campaign.profile)  # the file its runs read
+  return sum(not registry.dataset_path(t, size(t)).exists()
              for t in dataset_builds(campaign, job.tasks, job.column))
 
 
