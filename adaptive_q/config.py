@@ -270,6 +270,18 @@ RELATIONS = (
 )
 
 
+def flag_values(config: Config) -> dict[str, object]:
+  """Every value of the agent, replay and schedule sections by its flag name (`rule_flag` for
+  the learner's own knobs): how a campaign names the fields where two configs differ."""
+  a, rule = config.agent, config.agent.rule
+  out = {f.name: getattr(c, f.name) for c in (a, config.replay, config.schedule)
+         for f in dataclasses.fields(c) if f.name != "rule"}
+  if rule is not None:
+    out.update({rule_flag(a.learner, f.name): getattr(rule, f.name)
+                for f in dataclasses.fields(rule)})
+  return out
+
+
 def _allowed(config: Config) -> dict[str, tuple[Any, Any]]:
   """(value, knobs.Allowed or None) of every section field (but agent.rule) and of seed and
   num_seeds, by flag name."""
