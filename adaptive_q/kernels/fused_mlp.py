@@ -36,7 +36,7 @@ At H = 256, Bf = Bb = 8: 0.72 MFLOP (Dp = 16, hopper) / 0.92 (Dp = 32, halfcheet
 memory, registers); the alternative, one h1 per row tile looping over all of W2, re-reads W2
 (256 KB) from L2 for every 64 rows (~150 MB per seed and kernel).
 HBM bytes per critic (float32, R = 7,680, H = 256, S = 8): the plain path moves each [R, H]
-tensor (7.9 MB) about 12 times (~94 MB; BUILD.md "Profiling the step"); here the rows (R Dp 4 B
+tensor (7.9 MB) about 12 times (~94 MB, an estimate the first GPU profile checks); here the rows (R Dp 4 B
 = 0.5 MB per seed, shared by the critics), dq and q (31 KB; q as Bf partials, 0.25 MB), and the
 backward's partials (S H^2 4 B = 2.1 MB for dW2, S Bb Dp H 4 B = 1 MB for dW1) written once and
 read once by the sums: ~7 MB. Weights come from L2 once per program (G x blocks x S programs).

@@ -26,11 +26,12 @@ def define_flags():
                       "for none.")
   flags.DEFINE_multi_string("updates_per_s", [], "ALGO:S=RATE: updates/s of all S seeds together "
                             "(float32), overriding the table (repeatable).")
-  flags.DEFINE_float("efficiency", 0.75, "Run throughput / bench throughput (0.77 measured: the "
-                     "short protocol's 455 vs 593 steps/s; env steps and evaluation).")
+  flags.DEFINE_float("efficiency", 0.75, "Run throughput / bench throughput (the short protocol's "
+                     "454 vs the bench's 593 updates/s per seed: env steps and evaluation; "
+                     "experiments/results/short_protocol_h200_2026-12-13).")
   flags.DEFINE_float("startup_s", 90.0, "Seconds per process before training: imports, dataset "
-                     "load, compilation (about 65 measured for the short protocol).")
-  flags.DEFINE_float("dataset_s", 150.0, "Seconds to build a missing 1M-row dataset (README).")
+                     "load, compilation (a margin over the short protocol's first record).")
+  flags.DEFINE_float("dataset_s", 150.0, "Seconds to build a missing 1M-row dataset (an estimate).")
   flags.DEFINE_enum("executor", "local", ("local", "slurm"), "submit: submitit executor.")
   flags.DEFINE_string("slurm_partition", None, "submit --executor=slurm: the partition.")
   flags.DEFINE_string("out", None, "pack: the archive to write.")
