@@ -8,8 +8,8 @@ results in shard order, so every env sees the same seed and actions as in the se
 backend and the arrays come back bit for bit (float64 observations and rewards, flags as 0/1).
 
 Wire format (one duplex pipe per worker). A step is raw bytes both ways (cheaper than pickling
-NumPy tuples per step; no committed measurement compares them): b"S" + header (group, action dtype, shard size) + the
-active mask + the actions, answered by b"R" + float64 rows [next_obs | obs | reward |
+NumPy tuples per step; no committed measurement compares them): b"S" + header (group, action
+dtype, shard size) + the active mask + the actions, answered by b"R" + float64 rows [next_obs | obs | reward |
 terminated | truncated]. Resets and collector states (rare) are pickled: b"C" + (group, method,
 args). A worker that fails answers b"E" + the error; one that dies is an EnvWorkerError.
 
