@@ -11,8 +11,8 @@ Wire format (one duplex pipe per worker). A step is raw bytes both ways (cheaper
 NumPy tuples per step; no committed measurement compares them): b"S" + header (group, action
 dtype, shard size) + the active mask + the actions, answered by b"R" + float64 rows
 [next_obs | obs | reward | terminated | truncated]. Resets and collector states (rare) are
-pickled: b"C" + (group, method,
-args). A worker that fails answers b"E" + the error; one that dies is an EnvWorkerError.
+pickled: b"C" + (group, method, args). A worker that fails answers b"E" + the error; one that
+dies is an EnvWorkerError.
 
 Workers are forked from multiprocessing's forkserver (started once per parent process by exec,
 so no thread of the JAX parent is ever forked; it imports this module once, so pools after the
