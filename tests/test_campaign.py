@@ -16,6 +16,8 @@ from adaptive_q import runner
 from adaptive_q.data import generate_random, write_d4rl
 from experiments.campaign import archive as campaign_archive
 from experiments.campaign import grid
+from experiments.campaign import spec as campaign_spec
+from experiments.campaign import timing
 from experiments.campaign import jobs as campaign_jobs
 from experiments.campaign import plan as planner
 
@@ -29,7 +31,7 @@ TINY = dict(hidden_dims=[32, 32], batch_size=32, t_initial=50, t_online=100, t_o
 RATES = ["--bench=", "--updates_per_s=gcql:1=10", "--updates_per_s=gcql:2=16",
          "--updates_per_s=redq:1=10", "--updates_per_s=redq:2=16", "--startup_s=1",
          "--efficiency=1", "--dataset_s=0"]
-MODEL = grid.TimeModel({(a, "float32"): {1: 10.0, 2: 16.0} for a in ("gcql", "redq")}, 1.0, 1.0,
+MODEL = timing.TimeModel({(a, "float32"): {1: 10.0, 2: 16.0} for a in ("gcql", "redq")}, 1.0, 1.0,
                        0.0)
 
 
@@ -61,7 +63,7 @@ def cli(env, *args, timeout=300):
 
 
 def test_plan_packs_seeds_within_the_budget(setup, tmp_path):
-  campaign = grid.load_campaign(setup[0])
+  campaign = campaign_spec.load_campaign(setup[0])
   every = {(t, a, s) for t in campaign.tasks for a in campaign.algos for s in (0, 1)}
   for budget, seeds, estimate in ((21, 2, 19.75), (18, 1, 16.0)):
     jobs = planner.plan(campaign, str(tmp_path), budget, MODEL)
@@ -74,11 +76,11 @@ def test_plan_packs_seeds_within_the_budget(setup, tmp_path):
   assert "runs across ~2 leases" in planner.describe(campaign, str(tmp_path), jobs, MODEL, 12)
   jobs = planner.plan(campaign, str(tmp_path), 7, MODEL)  # 2 seeds reach no checkpoint (7.25 s): 1
   assert [(j.num_seeds, j.split, j.leases) for j in jobs] == [(1, True, 3)] * 8  # 15 s / 6 s
-  with pytest.raises(grid.CampaignError, match="too small.*first checkpoint"):
+  with pytest.raises(campaign_spec.CampaignError, match="too small.*first checkpoint"):
     planner.plan(campaign, str(tmp_path), 5, MODEL)  # 1 s + 50 updates x 0.1 s > 5 s
 
-  paper = grid.load_campaign("table1_random")
-  model = grid.TimeModel.from_flags(os.path.join(REPO, grid.DEFAULT_BENCH), [], 0.75, 90, 150)
+  paper = campaign_spec.load_campaign("table1_random")
+  model = timing.TimeModel.from_flags(os.path.join(REPO, timing.DEFAULT_BENCH), [], 0.75, 90, 150)
   assert model.step_s("gcql", "float32", 5) == (pytest.approx(5 / 2967, rel=1e-4), "table")  # slower of 2
   assert model.step_s("gcql", "bfloat16", 1)[0] == pytest.approx(1 / 3040, rel=1e-3)
   assert model.step_s("td3bc", "float32", 1) == (pytest.approx(2 / 2282, rel=1e-3), "fallback")
@@ -129,7 +131,7 @@ def test_max_minutes_stops_at_a_boundary_with_exit_75(setup, tmp_path, monkeypat
   assert out.returncode == 75 and "RunPaused:" in out.stderr, out.stderr
   assert os.listdir(f"{workdir}/checkpoints") == ["iter_000000"]
   assert not os.path.exists(f"{workdir}/summary.json")
-  config = grid.Campaign("t", (), (), (0,), "quick", TINY).config("hopper_random", "gcql", 0, 2)
+  config = campaign_spec.Campaign("t", (), (), (0,), "quick", TINY).config("hopper_random", "gcql", 0, 2)
   monkeypatch.setenv("ADAPTIVE_Q_DATA", env["ADAPTIVE_Q_DATA"])
   summary = runner.run(config, workdir, profile="quick", env_backend="gymnasium", progress=False,
                        dataset_path=dataset)
@@ -172,7 +174,7 @@ def test_campaign_run_kill_resume_pack_collect_report(setup, tmp_path, monkeypat
   job_pid = int(open(f"{second}/.lock").read())
   time.sleep(1)
   assert not _running(job_pid)  # the job died with the campaign
-  campaign = grid.load_campaign(spec)
+  campaign = campaign_spec.load_campaign(spec)
   states = grid.cell_states(campaign, root)
   assert [list(states.values()).count(k) for k in ("done", "partial", "pending")] == [2, 2, 4]
   assert not os.path.exists(f"{second}/summary.json")
@@ -283,11 +285,11 @@ def test_plan_packs_tasks_of_one_env_within_the_budget(setup, tmp_path):
   learners: 0.175 s a step, 1 s + 150 x 0.175 = 27.25 s; 6: 34.75 s), in near-equal packs;
   unfinished run directories at one checkpoint resume in one job; pack_tasks=False: one task
   per job."""
-  data = os.path.dirname(grid.load_campaign(setup[0]).datasets["hopper_random"])
+  data = os.path.dirname(campaign_spec.load_campaign(setup[0]).datasets["hopper_random"])
   tasks = ("hopper_random", "hopper_medium", "hopper_expert")
   spec = write_campaign(tmp_path / "three.py", tasks=tasks, algos=("gcql",),
                         datasets={t: f"{data}/hopper_random_tiny.hdf5" for t in tasks})
-  campaign = grid.load_campaign(spec)
+  campaign = campaign_spec.load_campaign(spec)
   root = str(tmp_path / "results")
   jobs = planner.plan(campaign, root, 30, MODEL)
   assert [(j.tasks, j.num_seeds, j.learners) for j in jobs] == [(tasks[:2], 2, 4), (tasks[2:], 2, 2)]
@@ -327,7 +329,7 @@ def test_packed_campaign_job_killed_resumes_per_cell(setup, tmp_path):
   _wait_for(f"{runs[1]}/checkpoints/iter_000000/meta.json")
   os.killpg(proc.pid, signal.SIGKILL)
   proc.wait()
-  campaign = grid.load_campaign(spec)
+  campaign = campaign_spec.load_campaign(spec)
   assert list(grid.cell_states(campaign, root).values()) == ["partial", "partial"]
   job, = planner.plan(campaign, root, 21, MODEL)
   assert job.resume and job.tasks == ("hopper_random", "hopper_medium")
@@ -349,7 +351,7 @@ def test_missing_datasets_are_the_files_the_campaigns_profile_reads(tmp_path, mo
   import types
   monkeypatch.setenv("ADAPTIVE_Q_DATA", str(tmp_path))
   job = types.SimpleNamespace(tasks=("hopper_random",), column="gcql")
-  quick, paper = (grid.Campaign("c", ("hopper_random",), ("gcql",), (0,), p, {})
+  quick, paper = (campaign_spec.Campaign("c", ("hopper_random",), ("gcql",), (0,), p, {})
                   for p in ("quick", "paper"))
   assert [campaign_jobs._missing_datasets(c, job) for c in (quick, paper)] == [1, 1]
   (tmp_path / "hopper_random-n100000-v0aq.hdf5").write_bytes(b"")

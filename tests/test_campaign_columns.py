@@ -12,6 +12,8 @@ import sys
 import pytest
 
 from experiments.campaign import grid
+from experiments.campaign import spec as campaign_spec
+from experiments.campaign import timing
 from experiments.campaign import jobs as campaign_jobs
 from experiments.campaign import plan as planner
 
@@ -21,7 +23,7 @@ TINY = dict(hidden_dims=[32, 32], batch_size=32, t_initial=50, t_online=100, t_o
             online_steps=200, updates_per_call=50, eval_episodes=1, online_capacity=200,
             t_start=50, env_backend="gymnasium")
 # 10 updates/s for one seed, 16 for two (0.1 / 0.125 s a step), 1 s startup, 100 s a dataset.
-MODEL = grid.TimeModel({("gcql", "float32"): {1: 10.0, 2: 16.0}}, 1.0, 1.0, 100.0)
+MODEL = timing.TimeModel({("gcql", "float32"): {1: 10.0, 2: 16.0}}, 1.0, 1.0, 100.0)
 
 
 def write(path, **config):
@@ -45,7 +47,7 @@ def test_variants_are_columns_with_their_folders_flags_and_schedules(tmp_path):
                profile="quick", overrides=TINY,
                variants={"gcql_p0.3": dict(algo="gcql", overrides={"online_prob": 0.3}),
                          "gcql_o1e2": dict(algo="gcql", overrides={"t_offline": 100})})
-  c = grid.load_campaign(spec)
+  c = campaign_spec.load_campaign(spec)
   assert c.columns == ("gcql", "gcql_p0.3", "gcql_o1e2")
   assert [c.config("hopper_random", col).replay.online_prob for col in c.columns] == [
       0.5, 0.3, 0.5]
@@ -81,8 +83,8 @@ def test_variants_are_columns_with_their_folders_flags_and_schedules(tmp_path):
 def test_bad_variants_are_named(tmp_path, variants, message):
   spec = write(tmp_path / "bad.py", tasks=["hopper_random"], algos=["gcql"], profile="quick",
                variants=variants)
-  with pytest.raises(grid.CampaignError, match="bad.py: " + message.replace("(", r"\(")):
-    grid.load_campaign(spec)
+  with pytest.raises(campaign_spec.CampaignError, match="bad.py: " + message.replace("(", r"\(")):
+    campaign_spec.load_campaign(spec)
 
 
 def test_reused_cells_are_read_from_their_campaign_and_planned_there(tmp_path):
@@ -93,7 +95,7 @@ def test_reused_cells_are_read_from_their_campaign_and_planned_there(tmp_path):
   a = write(tmp_path / "a.py", algos=["gcql", "redq"], seeds=2, **common)
   b = write(tmp_path / "b.py", algos=["gcql"], seeds=3, reuse=[a],
             variants={"gcql_p0.3": dict(algo="gcql", overrides={"online_prob": 0.3})}, **common)
-  c = grid.load_campaign(b)
+  c = campaign_spec.load_campaign(b)
   homes = grid.homes(c)
   assert [str(homes[("hopper_random", "gcql", s)]) for s in range(3)] == [
       "a/hopper_random/gcql"] * 2 + ["b/hopper_random/gcql"]
@@ -114,18 +116,18 @@ def test_reused_cells_are_read_from_their_campaign_and_planned_there(tmp_path):
 
   other = write(tmp_path / "other.py", algos=["gcql"], seeds=2, reuse=[a],
                 **dict(common, overrides=dict(TINY, batch_size=64)))
-  with pytest.raises(grid.CampaignError, match=r"other.py: reuse: a runs hopper_random x gcql "
+  with pytest.raises(campaign_spec.CampaignError, match=r"other.py: reuse: a runs hopper_random x gcql "
                      r"with another config \(batch_size differ\)"):
-    grid.load_campaign(other)
+    campaign_spec.load_campaign(other)
   for reuse, message in (("a", r"reuse='a' must be a list of campaign names"),
                          (["nope"], r"reuse: no campaign 'nope' \(")):
     bad = write(tmp_path / "bad.py", algos=["gcql"], reuse=reuse, **common)
-    with pytest.raises(grid.CampaignError, match="bad.py: " + message):
-      grid.load_campaign(bad)
+    with pytest.raises(campaign_spec.CampaignError, match="bad.py: " + message):
+      campaign_spec.load_campaign(bad)
   write(tmp_path / "a.py", algos=["gcql"], seeds=2, reuse=[b], **common)
-  with pytest.raises(grid.CampaignError, match="reuse: .*b.py' must name another campaign, not "
+  with pytest.raises(campaign_spec.CampaignError, match="reuse: .*b.py' must name another campaign, not "
                                                "one that reuses this one"):
-    grid.load_campaign(b)
+    campaign_spec.load_campaign(b)
 
 
 def test_a_column_without_a_dataset_runs_once_per_env(tmp_path):
@@ -133,11 +135,11 @@ def test_a_column_without_a_dataset_runs_once_per_env(tmp_path):
   once, with no dataset build in the estimate."""
   spec = write(tmp_path / "online.py", tasks=["hopper_random", "hopper_medium", "walker2d_random"],
                algos=["redq_online"], seeds=1, profile="quick")
-  c = grid.load_campaign(spec)
+  c = campaign_spec.load_campaign(spec)
   assert str(grid.homes(c)[("hopper_medium", "redq_online", 0)]) == (
       "online/hopper_random/redq_online")
   root = str(tmp_path / "results")
-  model = grid.TimeModel({("redq_online", "float32"): {1: 1000.0}}, 1.0, 1.0, 100.0)
+  model = timing.TimeModel({("redq_online", "float32"): {1: 1000.0}}, 1.0, 1.0, 100.0)
   jobs = planner.plan(c, root, 60, model)
   assert [j.tasks for j in jobs] == [("hopper_random",), ("walker2d_random",)]
   s = c.config("hopper_random", "redq_online").schedule
@@ -155,9 +157,9 @@ def test_a_column_without_a_dataset_runs_once_per_env(tmp_path):
 def test_an_unmeasured_ablation_is_timed_at_its_measured_preset():
   """gcql_wo / gcql_we run GCQL's update (same learner, N <= 5, same layers): gcql's speed;
   redq_online (N = 10) and td3bc (another learner) keep the fallback."""
-  c = grid.Campaign("t", ("hopper_random",), ("gcql_wo", "gcql_we", "redq_online", "td3bc"),
+  c = campaign_spec.Campaign("t", ("hopper_random",), ("gcql_wo", "gcql_we", "redq_online", "td3bc"),
                     (0,), "paper", {})
-  model = grid.TimeModel({("gcql", "float32"): {1: 10.0}, ("cql", "float32"): {1: 20.0}},
+  model = timing.TimeModel({("gcql", "float32"): {1: 10.0}, ("cql", "float32"): {1: 20.0}},
                          1.0, 0.0, 0.0)
   assert [planner.rate_algo(c, model, "hopper_random", a) for a in c.columns] == [
       "gcql", "gcql", "redq_online", "td3bc"]
@@ -178,15 +180,15 @@ def test_column_keys_of_the_wrong_type_are_one_line_naming_the_file(tmp_path, ex
   reuse a list: each mistake is one line naming the campaign file."""
   spec = write(tmp_path / "bad.py", tasks=["hopper_random"], algos=["gcql"], profile="quick",
                **extra)
-  with pytest.raises(grid.CampaignError) as e:
-    grid.load_campaign(spec)
+  with pytest.raises(campaign_spec.CampaignError) as e:
+    campaign_spec.load_campaign(spec)
   assert str(e.value).startswith(f"{spec}: {message}") and "\n" not in str(e.value), e.value
 
 
 def test_dataset_builds_follow_each_columns_preset():
   """A variant of redq_online reads no dataset: it builds none; a variant of gcql builds the
   datasets of its tasks that the campaign does not name."""
-  c = grid.Campaign("ds", ("hopper_random", "hopper_medium"), ("gcql",), (0,), "quick", TINY,
+  c = campaign_spec.Campaign("ds", ("hopper_random", "hopper_medium"), ("gcql",), (0,), "quick", TINY,
                     variants={"online": ("redq_online", {"t_initial": 0}),
                               "gcql_p0.3": ("gcql", {"online_prob": 0.3})})
   assert [grid.dataset_builds(c, c.tasks, col) for col in c.columns] == [
@@ -219,7 +221,7 @@ def test_damaged_runs_of_a_variant_and_of_a_reused_campaign(tmp_path):
   a = write(tmp_path / "a.py", algos=["gcql"], seeds=2, **common)
   b = write(tmp_path / "b.py", algos=["gcql"], seeds=2, reuse=[a],
             variants={"gcql_p0.3": dict(algo="gcql", overrides={"online_prob": 0.3})}, **common)
-  c, root = grid.load_campaign(b), str(tmp_path / "results")
+  c, root = campaign_spec.load_campaign(b), str(tmp_path / "results")
   mine, theirs = f"{root}/b/hopper_random/gcql_p0.3/s0-1", f"{root}/a/hopper_random/gcql/s0"
   torn(mine)
   torn(theirs)
@@ -227,7 +229,7 @@ def test_damaged_runs_of_a_variant_and_of_a_reused_campaign(tmp_path):
   assert [states[("hopper_random", col, s)] for col in c.columns for s in (0, 1)] == [
       "damaged", "pending", "damaged", "damaged"]
   assert planner.plan(c, root, 200, MODEL) == []
-  assert [(j.column, j.seed) for j in planner.plan(grid.load_campaign(a), root, 200, MODEL)] == [
+  assert [(j.column, j.seed) for j in planner.plan(campaign_spec.load_campaign(a), root, 200, MODEL)] == [
       ("gcql", 1)]
   lines = grid.status_text(c, root).splitlines()
   assert lines[2:5] == [f"{'hopper_random':<28}{'gcql':<12}{'damaged^':>9}{'pending^':>9}",

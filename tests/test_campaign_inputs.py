@@ -18,7 +18,8 @@ import pytest
 
 from adaptive_q.data import generate_random, write_d4rl
 from experiments.campaign import archive as campaign_archive
-from experiments.campaign import grid
+from experiments.campaign import spec as campaign_spec
+from experiments.campaign import timing
 from experiments.campaign import jobs as campaign_jobs
 from experiments.campaign import plan as planner
 
@@ -199,8 +200,8 @@ def test_campaign_file_and_flag_mistakes_in_one_line(tmp_path, data):
                      "overrides: checkpoint_every=True must be an integer")}
   for name, (text, message) in cases.items():
     spec = write_campaign(tmp_path / f"{name}.py", data, text=text)
-    with pytest.raises(grid.CampaignError) as e:
-      grid.load_campaign(spec)
+    with pytest.raises(campaign_spec.CampaignError) as e:
+      campaign_spec.load_campaign(spec)
     assert str(e.value).startswith(f"{spec}: ") and message in str(e.value), (name, e.value)
     assert "\n" not in str(e.value) and not re.search(r"_campaign_\d", str(e.value))
   line = one_line(cli("plan", f"--campaign={tmp_path / 'syntax.py'}"))
@@ -248,9 +249,9 @@ def test_run_with_nothing_left_says_so(tmp_path, data):
 def test_packed_job_messages_name_each_run_directory(tmp_path, data, monkeypatch, capsys):
   """A packed job's workdir is a {task} template: the printed lines and campaign_log.jsonl name
   each task's run directory instead (the command keeps the template: experiments.run's flag)."""
-  campaign = grid.load_campaign(write_campaign(tmp_path / "tiny.py", data))
+  campaign = campaign_spec.load_campaign(write_campaign(tmp_path / "tiny.py", data))
   root = str(tmp_path / "results")
-  model = grid.TimeModel({("gcql", "float32"): {1: 10.0, 2: 16.0}}, 1.0, 1.0, 0.0)
+  model = timing.TimeModel({("gcql", "float32"): {1: 10.0, 2: 16.0}}, 1.0, 1.0, 0.0)
   job, = planner.plan(campaign, root, 30, model)
   assert "{task}" in job.workdir and len(job.workdirs) == 2
   assert campaign_jobs.execute(campaign, root, [job], model, minutes=0.1) == 75
@@ -273,14 +274,14 @@ def test_packed_job_messages_name_each_run_directory(tmp_path, data, monkeypatch
 def test_plan_counts_no_build_for_datasets_the_campaign_names(tmp_path, data):
   """Dataset minutes only for tasks whose dataset a job builds: none when the campaign names
   every file (two 16 s jobs fit one 40 s lease, with 150 s per build they would need two)."""
-  named = grid.load_campaign(write_campaign(tmp_path / "named.py", data))
-  model = grid.TimeModel({("gcql", "float32"): {1: 10.0, 2: 16.0}}, 1.0, 1.0, 150.0)
+  named = campaign_spec.load_campaign(write_campaign(tmp_path / "named.py", data))
+  model = timing.TimeModel({("gcql", "float32"): {1: 10.0, 2: 16.0}}, 1.0, 1.0, 150.0)
   jobs = planner.plan(dataclasses.replace(named, pack_tasks=False), str(tmp_path), 40, model)
   assert [j.estimate_s for j in jobs] == [16.0, 16.0]
   assert planner.leases_needed(named, jobs, 40, model) == 1
   text = planner.describe(named, str(tmp_path), jobs, model, 40)
   assert "2 jobs, ~1 GPU-min, no dataset to build: about 1 leases of 0.666667 min" in text
-  built = grid.load_campaign(write_campaign(tmp_path / "built.py", data, datasets={}))
+  built = campaign_spec.load_campaign(write_campaign(tmp_path / "built.py", data, datasets={}))
   jobs = planner.plan(built, str(tmp_path), 400, model)  # 1 s + 150 x 0.125 s, + 2 x 150 s
   assert [j.tasks for j in jobs] == [TASKS]
   assert planner.leases_needed(built, jobs, 400, model) == 1

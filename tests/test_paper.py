@@ -13,6 +13,8 @@ import pytest
 from adaptive_q import config as config_lib
 from adaptive_q.data import generate_random, write_d4rl
 from experiments.campaign import grid
+from experiments.campaign import spec as campaign_spec
+from experiments.campaign import timing
 from experiments.campaign import plan as planner
 from experiments.paper import cells, layout, numbers, page, queue
 
@@ -88,10 +90,10 @@ def test_every_campaign_file_is_the_papers_grid():
   """Each file in experiments/campaigns loads (tasks, presets, overrides, reuse checked) and is
   the paper's grid: its tasks, methods, the values a variant changes and nothing else, seeds,
   the paper profile (section 5.1's schedule, no per-task values)."""
-  files = sorted(f[:-3] for f in os.listdir(grid.CAMPAIGN_DIR) if f.endswith(".py"))
+  files = sorted(f[:-3] for f in os.listdir(campaign_spec.CAMPAIGN_DIR) if f.endswith(".py"))
   assert files == sorted(GRIDS)
   for name, (tasks, columns, seeds) in GRIDS.items():
-    c = grid.load_campaign(name)
+    c = campaign_spec.load_campaign(name)
     assert (set(c.tasks), len(c.tasks), set(c.columns), c.seeds) == (
         tasks, len(tasks), set(columns), tuple(range(seeds))), name
     assert (c.profile, c.overrides, c.datasets) == ("paper", {}, {}), name
@@ -101,7 +103,7 @@ def test_every_campaign_file_is_the_papers_grid():
         want = config_lib.make_config(task, c.algo_of(column), "paper",
                                       overrides=config_lib.flag_overrides(own))
         assert c.config(task, column) == want, (name, column, task)
-  s = grid.load_campaign("fig5").config("walker2d_medium", "gcql_o5e3").schedule
+  s = campaign_spec.load_campaign("fig5").config("walker2d_medium", "gcql_o5e3").schedule
   assert (s.t_initial, s.t_online, s.t_offline, s.online_steps) == (100_000, 1000, 5000, 90_000)
 
 
@@ -109,15 +111,15 @@ def test_every_cell_on_the_page_is_planned_by_a_campaign_of_the_queue():
   in_queue = set(layout.QUEUE)
   assert len(in_queue) == len(layout.QUEUE) and in_queue == set(GRIDS)
   for exp in layout.PAPER:
-    homes = grid.homes(grid.load_campaign(exp.campaign))
+    homes = grid.homes(campaign_spec.load_campaign(exp.campaign))
     assert {h.campaign for h in homes.values()} <= in_queue, exp.key
-  c = grid.load_campaign("fig10")
+  c = campaign_spec.load_campaign("fig10")
   assert {str(grid.homes(c)[(t, "redq_online", 0)]) for t in c.tasks} == {
       f"fig10/{e}_random/redq_online" for e in ENVS}
 
 
 def paper_model():
-  return grid.TimeModel.from_flags(os.path.join(REPO, grid.DEFAULT_BENCH), [], 0.75, 90, 150)
+  return timing.TimeModel.from_flags(os.path.join(REPO, timing.DEFAULT_BENCH), [], 0.75, 90, 150)
 
 
 def test_the_queue_runs_table1_then_the_figures_cheapest_first(tmp_path):
@@ -164,7 +166,7 @@ def test_the_page_renders_with_no_runs(tmp_path):
 TINY = dict(hidden_dims=[32, 32], batch_size=32, t_initial=50, t_online=100, t_offline=50,
             online_steps=200, updates_per_call=50, eval_episodes=1, online_capacity=200,
             t_start=50, env_backend="gymnasium")
-MODEL = grid.TimeModel({("gcql", "float32"): {1: 10.0, 2: 16.0}}, 1.0, 1.0, 0.0)
+MODEL = timing.TimeModel({("gcql", "float32"): {1: 10.0, 2: 16.0}}, 1.0, 1.0, 0.0)
 RATES = ["--bench=", "--updates_per_s=gcql:1=10", "--updates_per_s=gcql:2=16", "--startup_s=1",
          "--efficiency=1", "--dataset_s=0", "--budget_min=0.5", "--minutes=10"]
 
@@ -215,7 +217,7 @@ def test_two_tiny_campaigns_run_into_the_page(tmp_path):
   assert rows == [f"| hopper-random | {ours} (2/2) | 84±40 |",  # Table 1, the paper's beside
                   f"| hopper-random | {both} |",  # its curves' numbers
                   f"| hopper-random | {both} | no runs (0/2) |"]  # the figure: gcql reused
-  job, = planner.plan(grid.load_campaign(str(figure)), root, 30, MODEL)
+  job, = planner.plan(campaign_spec.load_campaign(str(figure)), root, 30, MODEL)
   assert (job.column, job.seed, job.num_seeds) == ("gcql_p0.3", 0, 2)
   assert job.estimate_s == pytest.approx(1 + 150 * 2 / 16)  # 19.75 s
   assert f"| 1 | hopper_random / gcql_p0.3 / s0-1 | 2 | {job.estimate_s / 60:.1f} | table |" in (
@@ -236,7 +238,7 @@ def test_two_tiny_campaigns_run_into_the_page(tmp_path):
              open(f"{root}/tiny_fig/hopper_random/gcql_p0.3/s0-1/metrics.jsonl")]
   scores = np.array([r["normalized_score"] for r in records])
   assert np.allclose(scores.max(0), summary["max_normalized_score"]["per_seed"])
-  fig_cells = cells.campaign_cells(grid.load_campaign(str(figure)), root)
+  fig_cells = cells.campaign_cells(campaign_spec.load_campaign(str(figure)), root)
   np.testing.assert_allclose(fig_cells[("hopper_random", "gcql_p0.3")].curve_array(), scores)
   best = np.array(summary["max_normalized_score"]["per_seed"])
   final = np.array(summary["final_normalized_score"]["per_seed"])

@@ -22,7 +22,7 @@ import time
 import zlib
 
 from adaptive_q.runner import git_commit
-from experiments.campaign.grid import CampaignError
+from experiments.campaign.spec import CampaignError
 
 RUN_FILES = ("config.json", "metrics.jsonl", "log.txt", "summary.json")  # summary.json last
 MAX_ARCHIVE_BYTES = 15 * 2 ** 20  # one $OUT file holds at most 16 MiB

@@ -7,9 +7,10 @@ import sys
 from absl import app, flags
 
 from experiments.campaign import archive, jobs, plan
-from experiments.campaign.grid import (DEFAULT_BENCH, CampaignError, TimeModel, campaign_dir,
-                                       cell_states, count_text, damage_text, damaged_runs,
-                                       load_campaign, status_text)
+from experiments.campaign.grid import (campaign_dir, cell_states, count_text, damage_text,
+                                       damaged_runs, status_text)
+from experiments.campaign.spec import CampaignError, load_campaign
+from experiments.campaign.timing import DEFAULT_BENCH, TimeModel
 
 FLAGS = flags.FLAGS
 

@@ -13,8 +13,9 @@ import time
 from typing import Optional
 
 from adaptive_q import config as config_lib
-from experiments.campaign.grid import (Campaign, CampaignError, Job, TimeModel, campaign_dir,
-                                       dataset_builds)
+from experiments.campaign.grid import Job, campaign_dir, dataset_builds
+from experiments.campaign.spec import Campaign, CampaignError
+from experiments.campaign.timing import TimeModel
 
 PAUSED = 75  # exit status: stopped with jobs left (experiments.run --max_minutes uses it too)
 

@@ -17,9 +17,11 @@ import os
 from typing import Optional
 
 from adaptive_q import config as config_lib
-from experiments.campaign.grid import (Campaign, CampaignError, Job, RunDir, TimeModel,
-                                       campaign_dir, cell_states, cells, count_text, damage_text,
-                                       damaged_runs, dataset_builds, own_cells, run_name, scan)
+from experiments.campaign.grid import (Job, RunDir, campaign_dir, cell_states, cells, count_text,
+                                       damage_text, damaged_runs, dataset_builds, own_cells,
+                                       run_name, scan)
+from experiments.campaign.spec import Campaign, CampaignError
+from experiments.campaign.timing import TimeModel
 
 
 def _env(task: str) -> str:

@@ -13,7 +13,8 @@ import sys
 
 from absl import app, flags
 
-from experiments.campaign import grid
+from experiments.campaign import spec as campaign_spec
+from experiments.campaign import timing
 from experiments.paper import layout, page, queue
 
 FLAGS = flags.FLAGS
@@ -21,14 +22,14 @@ flags.DEFINE_string("out", "experiments/results/paper", "Folder of the page (REA
                     "paper.json).")
 flags.DEFINE_string("results_root", "experiments/results", "Where the campaign folders are.")
 flags.DEFINE_float("budget_min", 20.0, "GPU-minutes one job may take, as the campaign tool's.")
-flags.DEFINE_string("bench", grid.DEFAULT_BENCH, "Throughput table for the time model.")
+flags.DEFINE_string("bench", timing.DEFAULT_BENCH, "Throughput table for the time model.")
 
 
 def main(argv):
   if len(argv) > 2 or (len(argv) == 2 and argv[1] != "next"):
     raise app.UsageError("give no command (render the page) or `next`")
   try:
-    model = grid.TimeModel.from_flags(FLAGS.bench, [], 0.75, 90.0, 150.0)  # CampaignError
+    model = timing.TimeModel.from_flags(FLAGS.bench, [], 0.75, 90.0, 150.0)  # CampaignError
     if len(argv) == 2:
       first = queue.next_job(queue.lazy(layout.QUEUE, FLAGS.results_root, FLAGS.budget_min * 60,
                                         model))
@@ -41,7 +42,7 @@ def main(argv):
     page.render(list(layout.PAPER), entries, FLAGS.results_root, FLAGS.out, FLAGS.budget_min,
                 model, FLAGS.bench)
     print(f"wrote {FLAGS.out}/README.md")
-  except grid.CampaignError as e:
+  except campaign_spec.CampaignError as e:
     print(f"CampaignError: {e}", file=sys.stderr)
     sys.exit(1)
 

@@ -15,6 +15,7 @@ from typing import Optional
 import numpy as np
 
 from experiments.campaign import grid
+from experiments.campaign import spec as campaign_spec
 
 
 @dataclasses.dataclass
@@ -45,7 +46,7 @@ def _read_run(path: str) -> tuple:
           np.array([r["normalized_score"] for r in records], dtype=float).reshape(len(records), -1))
 
 
-def campaign_cells(campaign: grid.Campaign, root: str) -> dict:
+def campaign_cells(campaign: campaign_spec.Campaign, root: str) -> dict:
   """{(task, column): Cell} for every cell of the campaign, from the runs under `root`."""
   located = grid.locate(campaign, root)
   out, cache = {}, {}
@@ -66,7 +67,7 @@ def campaign_cells(campaign: grid.Campaign, root: str) -> dict:
         summary, steps, scores = cache[run.path]
         k = key[2] - run.seeds[0]
         if cell.steps is not None and not np.array_equal(cell.steps, steps):
-          raise grid.CampaignError(f"{run.path} evaluates at other online steps than the other "
+          raise campaign_spec.CampaignError(f"{run.path} evaluates at other online steps than the other "
                                    f"runs of {task} {column}; their curves cannot be averaged")
         cell.steps = steps
         cell.done.append(key[2])

@@ -9,7 +9,8 @@ import json
 import os
 import sys
 
-from experiments.campaign import grid
+from experiments.campaign import spec as campaign_spec
+from experiments.campaign import timing
 from experiments.paper import cells as cells_lib
 from experiments.paper import numbers, queue
 from experiments.paper.layout import Experiment
@@ -41,7 +42,7 @@ def task_name(task: str) -> str:
   return task.replace("_", "-")
 
 
-def table1_markdown(exp: Experiment, campaign: grid.Campaign, cells: dict) -> str:
+def table1_markdown(exp: Experiment, campaign: campaign_spec.Campaign, cells: dict) -> str:
   """Table 1: a row per task in the paper's order, ours beside the paper's for each method."""
   head, rule = ["Environment"], ["---"]
   for column in campaign.columns:
@@ -60,7 +61,7 @@ def table1_markdown(exp: Experiment, campaign: grid.Campaign, cells: dict) -> st
   return "\n".join(lines) + "\n"
 
 
-def figure_markdown(exp: Experiment, campaign: grid.Campaign, cells: dict) -> str:
+def figure_markdown(exp: Experiment, campaign: campaign_spec.Campaign, cells: dict) -> str:
   """A figure's numbers: a row per panel, a column per line (max and final score, seeds)."""
   lines = ["| panel | " + " | ".join(exp.label(c) for c in campaign.columns) + " |",
            "|---|" + "---|" * len(campaign.columns)]
@@ -70,7 +71,7 @@ def figure_markdown(exp: Experiment, campaign: grid.Campaign, cells: dict) -> st
   return "\n".join(lines) + "\n"
 
 
-def plot(exp: Experiment, campaign: grid.Campaign, cells: dict, path: str) -> bool:
+def plot(exp: Experiment, campaign: campaign_spec.Campaign, cells: dict, path: str) -> bool:
   """The figure's panels (a task each): per column the mean normalized score over its done
   seeds against online steps with a one-std band; a panel without runs says so. False (and a
   note on stderr) without matplotlib."""
@@ -116,7 +117,7 @@ def plot(exp: Experiment, campaign: grid.Campaign, cells: dict, path: str) -> bo
   return True
 
 
-def experiment_section(exp: Experiment, campaign: grid.Campaign, cells: dict, out: str,
+def experiment_section(exp: Experiment, campaign: campaign_spec.Campaign, cells: dict, out: str,
                        entry) -> str:
   """One table or figure: the paper's caption, where its cells come from, how far it is, the
   PNG and the numbers."""
@@ -142,7 +143,7 @@ def experiment_section(exp: Experiment, campaign: grid.Campaign, cells: dict, ou
   return "\n".join(text)
 
 
-def queue_markdown(entries: list, budget_min: float, model: grid.TimeModel, bench: str) -> str:
+def queue_markdown(entries: list, budget_min: float, model: timing.TimeModel, bench: str) -> str:
   """The queue: a row per campaign in run order, then each one's pending jobs (their cells)."""
   total = sum(e.hours for e in entries)
   lines = ["## The queue: what is pending and what it costs", "",
@@ -232,13 +233,13 @@ def anchor(title: str) -> str:
 
 
 def render(experiments: list, entries: list, root: str, out: str, budget_min: float,
-           model: grid.TimeModel, bench: str = grid.DEFAULT_BENCH) -> str:
+           model: timing.TimeModel, bench: str = timing.DEFAULT_BENCH) -> str:
   """Writes out/README.md, out/<figure>.png and out/paper.json; returns the markdown."""
   os.makedirs(out, exist_ok=True)
   by_name = {e.campaign.name: e for e in entries}
   all_cells, sections = {}, []
   for exp in experiments:
-    campaign = grid.load_campaign(exp.campaign)
+    campaign = campaign_spec.load_campaign(exp.campaign)
     all_cells[exp.key] = cells_lib.campaign_cells(campaign, root)
     entry = by_name.get(campaign.name) or queue.entry(campaign, root, budget_min * 60, model)
     sections.append(experiment_section(exp, campaign, all_cells[exp.key], out, entry))

@@ -6,13 +6,15 @@ from __future__ import annotations
 import dataclasses
 
 from experiments.campaign import grid
+from experiments.campaign import spec as campaign_spec
+from experiments.campaign import timing
 from experiments.campaign import plan as plan_lib
 
 
 @dataclasses.dataclass
 class Entry:
   """One campaign of the queue and what is left of it."""
-  campaign: grid.Campaign
+  campaign: campaign_spec.Campaign
   jobs: list          # plan_lib.plan's jobs: its own cells not finished, in run order
   states: dict        # {(task, column, seed): done | partial | pending} of its own cells
   reused: int         # cells read from another campaign (planned there)
@@ -26,16 +28,16 @@ class Entry:
     return list(self.states.values()).count(state)
 
 
-def entry(campaign: grid.Campaign, root: str, budget_s: float, model: grid.TimeModel) -> Entry:
+def entry(campaign: campaign_spec.Campaign, root: str, budget_s: float, model: timing.TimeModel) -> Entry:
   """The campaign's queue entry: its plan under `root` (reused cells are not in it)."""
   states, own = grid.cell_states(campaign, root), grid.own_cells(campaign)
   return Entry(campaign, plan_lib.plan(campaign, root, budget_s, model),
                {k: v for k, v in states.items() if k in own}, len(states) - len(own))
 
 
-def build(specs, root: str, budget_s: float, model: grid.TimeModel) -> list[Entry]:
+def build(specs, root: str, budget_s: float, model: timing.TimeModel) -> list[Entry]:
   """The queue's entries for the campaigns `specs`, in that order."""
-  return [entry(grid.load_campaign(s), root, budget_s, model) for s in specs]
+  return [entry(campaign_spec.load_campaign(s), root, budget_s, model) for s in specs]
 
 
 def next_job(entries):
@@ -44,9 +46,9 @@ def next_job(entries):
   return next(((e, e.jobs[0]) for e in entries if e.jobs), None)
 
 
-def lazy(specs, root: str, budget_s: float, model: grid.TimeModel):
+def lazy(specs, root: str, budget_s: float, model: timing.TimeModel):
   """build's entries one at a time."""
-  return (entry(grid.load_campaign(s), root, budget_s, model) for s in specs)
+  return (entry(campaign_spec.load_campaign(s), root, budget_s, model) for s in specs)
 
 
 def run_command(e: Entry, budget_min: float) -> str:

@@ -1,0 +1,86 @@
+"""The time model: how long a planned job takes, from a bench table (experiments.bench output)."""
+from __future__ import annotations
+
+import json
+import math
+
+from experiments.campaign.spec import CampaignError
+
+DEFAULT_BENCH = "experiments/results/bench_updates_h200_2026-12-13.json"  # TimeModel's table
+FALLBACK_UPDATES_PER_S = 500.0  # all seeds together, when the table knows nothing at all
+
+
+def _read_bench(path: str) -> dict:
+  """{(algo, dtype): {S: updates/s of all S seeds}} of a bench table (the slower of duplicate
+  entries); CampaignError naming the file when it cannot be read or is not such a table."""
+  points = {}
+  try:
+    with open(path) as f:
+      bench = json.load(f)
+    for run in bench["runs"]:
+      for r in run["fused"]:
+        key, seeds = (str(r["algo"]), str(r["compute_dtype"])), int(r["num_seeds"])
+        rate = float(r["updates_per_s_total"])
+        if not (seeds >= 1 and rate > 0):
+          raise ValueError(f"num_seeds={seeds}, updates_per_s_total={rate} must be >= 1 and > 0")
+        points.setdefault(key, {})[seeds] = min(rate, points.get(key, {}).get(seeds, math.inf))
+  except (OSError, ValueError, KeyError, TypeError) as e:  # ValueError: also not JSON or UTF-8
+    raise CampaignError(f"cannot read the throughput table --bench={path} ({type(e).__name__}: "
+                        f"{e}); pass an experiments.bench output, or --bench='' for the "
+                        "fallback") from None
+  return points
+
+
+class TimeModel:
+  """How long a job takes: startup plus updates at the measured speed of an S-seed program
+  ((algo, dtype, S) points of a bench table), plus building a missing dataset."""
+
+  def __init__(self, points: dict, efficiency: float, startup_s: float, dataset_s: float):
+    self.points = points  # {(algo, dtype): {S: updates/s of all S seeds}}
+    self.efficiency, self.startup_s, self.dataset_s = efficiency, startup_s, dataset_s
+
+  @classmethod
+  def from_flags(cls, path: str, overrides: list[str], efficiency: float, startup_s: float,
+                 dataset_s: float):
+    points = _read_bench(path) if path else {}
+    for spec in overrides:
+      try:
+        head, rate = spec.split("=")
+        algo, s = head.split(":")
+        points.setdefault((algo, "float32"), {})[int(s)] = float(rate)
+      except ValueError:
+        raise CampaignError(f"--updates_per_s={spec!r} must look like ALGO:S=RATE, "
+                            "e.g. gcql:5=2967")
+    if not 0 < efficiency <= 1 or min(startup_s, dataset_s) < 0:
+      raise CampaignError(f"--efficiency={efficiency} must be in (0, 1], --startup_s={startup_s} "
+                          f"and --dataset_s={dataset_s} >= 0")
+    return cls(points, efficiency, startup_s, dataset_s)
+
+  def step_s(self, algo: str, dtype: str, seeds: int) -> tuple[float, str]:
+    """(seconds per update of all `seeds` seeds, where the number came from)."""
+    for key, source in (((algo, dtype), "table"), ((algo, "float32"), "table (float32)")):
+      if key in self.points:
+        return _interpolate(self.points[key], seeds), source
+    if self.points:  # an unmeasured method: twice the slowest measured one
+      return 2 * max(_interpolate(p, seeds) for p in self.points.values()), "fallback"
+    return seeds / FALLBACK_UPDATES_PER_S, "fallback"
+
+  def measured(self) -> list[str]:
+    """The methods the table (or --updates_per_s) has numbers for."""
+    return sorted({algo for algo, _ in self.points})
+
+  def seconds(self, algo: str, dtype: str, seeds: int, updates: int) -> float:
+    return self.startup_s + updates * self.step_s(algo, dtype, seeds)[0] / self.efficiency
+
+
+def _interpolate(rates: dict, s: int) -> float:
+  """Seconds per step at `s` seeds: linear in s between measured points and beyond the last two
+  (beyond a single point: linear from 0); below the first point, the first point's."""
+  xs = sorted(rates)
+  ts = [x / rates[x] for x in xs]
+  if s <= xs[0]:
+    return ts[0]
+  if len(xs) == 1:
+    return ts[0] * s / xs[0]
+  i = next((k for k in range(1, len(xs)) if s <= xs[k]), len(xs) - 1)
+  return ts[i - 1] + (ts[i] - ts[i - 1]) * (s - xs[i - 1]) / (xs[i] - xs[i - 1])
