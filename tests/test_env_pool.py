@@ -128,8 +128,9 @@ def alive(pid: int) -> bool:
     return False
 
 
-def wait_gone(pids, timeout=15.0) -> list[int]:
-  """The pids still alive after `timeout` seconds."""
+def wait_gone(pids, timeout=300.0) -> list[int]:
+  """Waits for the pids to exit; those still alive after `timeout` seconds (a safety net for a
+  regression: exiting takes well under a second)."""
   deadline = time.time() + timeout
   while time.time() < deadline and any(map(alive, pids)):
     time.sleep(0.05)
@@ -171,26 +172,57 @@ def test_workers_exit_on_close_garbage_collection_and_eof():
   assert {name: wait_gone(p) for name, p in pids.items()} == {"close": [], "gc": [], "eof": []}
 
 
+def test_a_stopped_worker_is_one_clear_error():
+  """A SIGSTOPped worker never answers: the exchange gives up after the backend's
+  worker_timeout_s (injected small; the default is REPLY_TIMEOUT_S) with one line naming the
+  worker, the pool stays unusable, and close() kills the stopped worker instead of waiting."""
+  backend = GymnasiumBackend("hopper", num_workers=2, worker_timeout_s=0.5)
+  victim = backend._pool.procs[0]  # the first one waited on: no healthy reply is timed
+  os.kill(victim.pid, signal.SIGSTOP)
+  want = (f"env worker 0 (pid {victim.pid}) sent no reply within 0.5 s (stopped, e.g. by SIGSTOP, "
+          "or hung), so its envs cannot continue; make a new backend (a run resumes from its "
+          "checkpoint)")
+  with pytest.raises(EnvWorkerError) as e:
+    backend.init_collectors(2, 0)
+  assert str(e.value) == want
+  with pytest.raises(EnvWorkerError) as e:
+    backend.evaluate(NoisyLinearPolicy(), linear_params(backend.spec, 2, seed=0), 1, 0)
+  assert str(e.value) == want
+  backend.close()
+  assert victim.exitcode == -signal.SIGKILL
+  assert wait_gone([p.pid for p in backend._pool.procs]) == []
+
+
+# Any weakref.finalize made before multiprocessing.util is imported (here a TemporaryDirectory's)
+# puts multiprocessing's exit handler, which SIGTERMs daemonic children and joins them without a
+# timeout, before weakref's at interpreter exit: a pool shut down by weakref's hook deadlocked
+# there, as its workers ignore SIGTERM.
 PARENT = """
-import time
+import tempfile, time
+scratch = tempfile.TemporaryDirectory()
 from adaptive_q.envs.gymnasium_backend import GymnasiumBackend
 backend = GymnasiumBackend("hopper", num_workers=2)
 backend.init_collectors(2, 0)
 print(*[p.pid for p in backend._pool.procs], flush=True)
-time.sleep(120)
+time.sleep(600)
 """
 
 
 def test_workers_exit_when_the_parent_is_interrupted():
   """Ctrl-C: SIGINT to the whole process group. The workers ignore it; the parent's
   KeyboardInterrupt ends it, and its exit handlers close the pool. (A parent that dies at once,
-  e.g. of SIGTERM, closes the workers' pipes: the EOF case above.)"""
+  e.g. of SIGTERM, closes the workers' pipes: the EOF case above.) The test waits for the exit
+  itself; the timeout is only a safety net for a deadlock (exiting takes about a second)."""
   env = {**os.environ, "PYTHONPATH": REPO, "JAX_PLATFORMS": "cpu"}
   parent = subprocess.Popen([sys.executable, "-c", PARENT], cwd=REPO, env=env, text=True,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
   workers = [int(pid) for pid in parent.stdout.readline().split()]
   assert len(workers) == 2 and all(map(alive, workers)), parent.stderr.read()
   os.killpg(parent.pid, signal.SIGINT)
-  _, err = parent.communicate(timeout=30)
+  try:
+    _, err = parent.communicate(timeout=300)
+  finally:
+    if parent.poll() is None:
+      os.killpg(parent.pid, signal.SIGKILL)
   assert parent.returncode == -signal.SIGINT and "KeyboardInterrupt" in err, err
   assert wait_gone(workers) == []

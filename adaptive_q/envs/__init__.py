@@ -31,8 +31,8 @@ def __getattr__(name: str):
 
 def make(name: str, backend: str = "gymnasium", **kwargs) -> EnvBackend:
   """The backend `backend` for env `name`; kwargs go to the backend's constructor
-  (both take d4rl_v2 and reset_noise_scale; gymnasium also num_workers, mjx iterations and
-  ls_iterations)."""
+  (both take d4rl_v2 and reset_noise_scale; gymnasium also num_workers and worker_timeout_s,
+  mjx iterations and ls_iterations)."""
   env_task(name)
   if backend not in BACKENDS:
     raise ValueError(f"unknown env backend {backend!r}; valid backends: {sorted(BACKENDS)}")

@@ -138,12 +138,13 @@ class HostCollectors:
 
 class GymnasiumBackend:
   """EnvBackend over `gymnasium.make('<Task>-v5')` envs; `num_workers` > 0 steps them in that
-  many worker processes (adaptive_q/envs/pool.py) with the same results. close() (or garbage
-  collection, or interpreter exit) stops the workers."""
+  many worker processes (adaptive_q/envs/pool.py) with the same results, and a worker that
+  sends no reply within `worker_timeout_s` (stopped or hung) is an EnvWorkerError. close() (or
+  garbage collection, or interpreter exit) stops the workers."""
   kind = "gymnasium"
 
   def __init__(self, name: str, d4rl_v2: bool = False, reset_noise_scale: float | None = None,
-               num_workers: int = 0):
+               num_workers: int = 0, worker_timeout_s: float | None = None):
     if num_workers < 0:
       raise ValueError(f"num_workers={num_workers} must be >= 0 (0: step the envs in this process)")
     env_args = (name, d4rl_v2, reset_noise_scale)
@@ -156,8 +157,9 @@ class GymnasiumBackend:
     self.num_workers = num_workers
     self._pool = None
     if num_workers:
-      from adaptive_q.envs.pool import EnvPool
-      self._pool = EnvPool(env_args, num_workers)
+      from adaptive_q.envs.pool import REPLY_TIMEOUT_S, EnvPool
+      timeout = REPLY_TIMEOUT_S if worker_timeout_s is None else worker_timeout_s
+      self._pool = EnvPool(env_args, num_workers, timeout)
     self._eval_envs = (self._pool.group("eval") if self._pool
                        else LocalEnvs(self._make, False, [probe]))
 

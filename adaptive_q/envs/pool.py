@@ -12,23 +12,26 @@ cost about 4x as much per step; a shared-memory block with a pipe wake-up measur
 raw bytes, BUILD.md "Environments"): b"S" + header (group, action dtype, shard size) + the
 active mask + the actions, answered by b"R" + float64 rows [next_obs | obs | reward |
 terminated | truncated]. Resets and collector states (rare) are pickled: b"C" + (group, method,
-args). A worker that fails answers b"E" + the error; one that dies is an EnvWorkerError.
+args). A worker that fails answers b"E" + the error; one that dies, or sends no reply within
+`reply_timeout_s` (stopped by SIGSTOP, or hung), is an EnvWorkerError.
 
 Workers are forked from multiprocessing's forkserver (started once per parent process by exec,
 so no thread of the JAX parent is ever forked; it imports this module once, so pools after the
 first start in milliseconds). Workers ignore SIGINT and SIGTERM (a Ctrl-C or a process-group
-signal stops the parent, which still checkpoints through them) and exit when the pool closes
-(close(), garbage collection or interpreter exit) or when their pipe reaches EOF because the
-parent died.
+signal stops the parent, which still checkpoints through them) and exit at EOF on their pipe:
+when the pool closes (close(), garbage collection or interpreter exit) or the parent dies. The
+pool's shutdown is a multiprocessing finalizer of positive exit priority, so at interpreter exit
+it runs before multiprocessing's own exit handler, which would SIGTERM the (deaf) daemonic
+workers and join them without a timeout; workers that do not exit (stopped ones) are SIGKILLed.
 """
 from __future__ import annotations
 
 import functools
 import multiprocessing
+import multiprocessing.util
 import pickle
 import signal
 import struct
-import weakref
 
 import numpy as np
 
@@ -38,6 +41,7 @@ from adaptive_q.envs.gymnasium_backend import LocalEnvs, make_gym_env
 GROUPS = {"collect": True, "eval": False}  # group -> auto_reset
 _HEADER = struct.Struct("<c8sI")  # group initial, action dtype (np.dtype.str), shard size
 _CLOSE_TIMEOUT_S = 5.0
+REPLY_TIMEOUT_S = 300.0  # a reply is one env step or reset of a few envs: milliseconds
 
 
 def encode_step(group: str, actions: np.ndarray, active: np.ndarray) -> bytes:
@@ -83,7 +87,7 @@ def handle(groups: dict[str, LocalEnvs], msg: bytes) -> bytes:
 
 
 def serve(conn, env_args: tuple) -> None:
-  """A worker's life: answer requests until b"X" or EOF (the parent is gone)."""
+  """A worker's life: answer requests until EOF (the pool closed, or the parent is gone)."""
   signal.signal(signal.SIGINT, signal.SIG_IGN)
   signal.signal(signal.SIGTERM, signal.SIG_IGN)
   make = functools.partial(make_gym_env, *env_args)
@@ -91,8 +95,6 @@ def serve(conn, env_args: tuple) -> None:
   while True:
     try:
       msg = conn.recv_bytes()
-      if msg == b"X":
-        return
       try:
         reply = handle(groups, msg)
       except Exception as e:  # noqa: BLE001 - sent back to the parent, which raises it
@@ -103,38 +105,38 @@ def serve(conn, env_args: tuple) -> None:
 
 
 def _shutdown(procs: list, conns: list) -> None:
-  """Asks each worker to exit, waits, terminates stragglers, and reaps them all."""
+  """Closes the parent's ends of the pipes (each worker reads EOF and exits), waits, SIGKILLs
+  the workers still there (stopped or hung ones: they ignore SIGTERM), and reaps them all."""
   for conn in conns:
-    try:
-      conn.send_bytes(b"X")
-    except OSError:
-      pass
+    conn.close()
   for proc in procs:
     proc.join(_CLOSE_TIMEOUT_S)
     if proc.is_alive():
-      proc.terminate()
+      proc.kill()
       proc.join()
-  for conn in conns:
-    conn.close()
 
 
 class EnvPool:
-  """W worker processes, each holding a shard of each env group."""
+  """W worker processes, each holding a shard of each env group. `reply_timeout_s`: how long an
+  exchange waits for a worker's reply before the worker counts as lost."""
 
-  def __init__(self, env_args: tuple, num_workers: int):
+  def __init__(self, env_args: tuple, num_workers: int, reply_timeout_s: float = REPLY_TIMEOUT_S):
     ctx = multiprocessing.get_context("forkserver")  # no fork of a multithreaded (JAX) parent
     ctx.set_forkserver_preload([__name__])  # workers fork from a server that imported this once
     self.procs, self.conns = [], []
+    self.reply_timeout_s = reply_timeout_s
+    self.owners: dict[str, PooledEnvs] = {}
+    self._broken = None  # why the pool cannot be used any more
+    # Before the first start: a Ctrl-C while the workers start still shuts the started ones down.
+    self._finalizer = multiprocessing.util.Finalize(self, _shutdown, (self.procs, self.conns),
+                                                    exitpriority=100)
     for w in range(num_workers):
       parent, child = ctx.Pipe()
+      self.conns.append(parent)
       proc = ctx.Process(target=serve, args=(child, env_args), name=f"env-worker-{w}", daemon=True)
       proc.start()
       child.close()  # so that the worker's death reads as EOF here
       self.procs.append(proc)
-      self.conns.append(parent)
-    self.owners: dict[str, PooledEnvs] = {}
-    self._broken = None  # why the pool cannot be used any more
-    self._finalizer = weakref.finalize(self, _shutdown, self.procs, self.conns)
 
   @property
   def num_workers(self) -> int:
@@ -161,6 +163,8 @@ class EnvPool:
     replies = {}
     for w in messages:
       try:
+        if not self.conns[w].poll(self.reply_timeout_s):
+          self._lost(w)
         replies[w] = self.conns[w].recv_bytes()
       except (EOFError, OSError):
         self._fail(w)
@@ -175,6 +179,12 @@ class EnvPool:
     proc.join(1.0)
     self._broken = (f"env worker {w} (pid {proc.pid}) died (exit code {proc.exitcode}), and "
                     "its envs with it; make a new backend (a run resumes from its checkpoint)")
+    raise EnvWorkerError(self._broken)
+
+  def _lost(self, w: int):
+    self._broken = (f"env worker {w} (pid {self.procs[w].pid}) sent no reply within "
+                    f"{self.reply_timeout_s:g} s (stopped, e.g. by SIGSTOP, or hung), so its envs "
+                    "cannot continue; make a new backend (a run resumes from its checkpoint)")
     raise EnvWorkerError(self._broken)
 
 
