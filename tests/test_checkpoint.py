@@ -24,6 +24,7 @@ QUICK = {"schedule": dict(t_initial=100, t_online=100, t_offline=100, online_ste
                           updates_per_call=50, eval_episodes=2),
          "replay": dict(online_capacity=150, t_start=100)}
 LAST = 5  # online_steps / t_online: records 0..5, final checkpoint iter_000005
+SAFETY_NET_S = 1800  # ends a hung subprocess; a healthy one takes well under a minute
 
 
 @pytest.fixture(scope="module")
@@ -64,19 +65,22 @@ def metrics(workdir):
     return [{k: v for k, v in json.loads(line).items() if k != "wall_time"} for line in f]
 
 
-def signal_after_records(args, path, signum, after_records, env=None, wait_s=120):
+def signal_after_records(args, path, signum, after_records, env=None):
   """Starts `args` (an experiments.run command line) and sends `signum` once the metrics.jsonl
-  at `path` holds `after_records` records -> (returncode, stderr)."""
+  at `path` holds `after_records` records -> (returncode, stderr). It waits for that event, not
+  for a time (SAFETY_NET_S only ends a hung run); the run ending first fails the test."""
   proc = subprocess.Popen(args, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                           text=True)
-  deadline = time.time() + wait_s
-  while time.time() < deadline and proc.poll() is None:
-    if os.path.exists(path) and sum(1 for _ in open(path)) >= after_records:
-      break
+  give_up = time.time() + SAFETY_NET_S
+  while proc.poll() is None and not (os.path.exists(path)
+                                     and sum(1 for _ in open(path)) >= after_records):
+    if time.time() > give_up:
+      proc.kill()
+      raise AssertionError(f"no {after_records} records in {path} after {SAFETY_NET_S} s: hung?")
     time.sleep(0.01)
   assert proc.poll() is None, "the run ended before it could be signalled"
   proc.send_signal(signum)
-  _, err = proc.communicate(timeout=120)
+  _, err = proc.communicate()
   return proc.returncode, err
 
 

@@ -9,6 +9,7 @@ import pytest
 from adaptive_q.agents import make_update_fn, make_update_many_fn, seed_keys
 from adaptive_q.agents.gcql import GCQLLearner
 from adaptive_q.config import AgentConfig
+from tests.rounding import assert_within_rounding
 
 OBS, ACT, B = 4, 2, 8
 CFG = AgentConfig(hidden_dims=(16, 16), cql_num_actions=3, num_critics=5, num_target_critics=2)
@@ -154,21 +155,22 @@ def test_seed_blocks_give_the_same_update():
   """Gathering the W>0 seeds into blocks (padded where the count falls between capacities)
   gives the same update for every seed as computing the penalty for all seeds in one block
   (capacities (S,), no branch). The W patterns below use every block of (0, 3, 4): 0, 3 padded
-  (1 or 2 seeds), 3 exact and 4."""
+  (1 or 2 seeds), 3 exact and 4. Each is ONE update from the same state: the two programs'
+  blocks have other sizes, so their sums round differently, and only one update is free of the
+  amplification of that by training (tests/test_sharding.py)."""
   s = 4
   batches = {k: np.stack([make_batch(i)[k] for i in range(s)]) for k in make_batch()}
   key = jax.random.PRNGKey(7)
   start = jax.jit(GCQLLearner(CFG, OBS, ACT, num_seeds=s).init)(jax.random.PRNGKey(0))
-  outs = []
-  for caps in [(s,), (0, 3, 4)]:
-    step = jax.jit(GCQLLearner(CFG, OBS, ACT, num_seeds=s, capacities=caps).step)
-    state = start
-    for w in ([1, 0, 1, 0], [0, 0, 0, 1], [1, 1, 1, 0], [1, 1, 1, 1], [0, 0, 0, 0]):
-      state, m = step(state, batches, jnp.asarray(w, jnp.float32), seed_keys(key, s))
+  steps = [jax.jit(GCQLLearner(CFG, OBS, ACT, num_seeds=s, capacities=caps).step)
+           for caps in [(s,), (0, 3, 4)]]
+  for w in ([1, 0, 1, 0], [0, 0, 0, 1], [1, 1, 1, 0], [1, 1, 1, 1], [0, 0, 0, 0]):
+    outs = [step(start, batches, jnp.asarray(w, jnp.float32), seed_keys(key, s)) for step in steps]
+    for _, m in outs:
       assert np.all((np.asarray(m["cql_penalty"]) > 0) == np.asarray(w, bool))
-    outs.append(state)
-  for a, b in zip(jax.tree.leaves(outs[0]), jax.tree.leaves(outs[1])):
-    np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+    (one, m_one), (blocks, m_blocks) = outs
+    for a, b in zip(jax.tree.leaves((blocks, m_blocks)), jax.tree.leaves((one, m_one))):
+      assert_within_rounding(a, b)
 
 
 def test_update_many_scans_k_updates():

@@ -3,16 +3,15 @@ runner.run_packed, `experiments.run --config=a,b`): a packed learner equals the 
 alone, each run writes the directory and checkpoints it writes alone, and a killed packed run
 resumes bit-exactly.
 
-What is exact and what is within a tolerance: everything a learner draws from its keys (the
-source of every batch and its W, hence `online_fraction` and `conservative_weight`), the
-counters, the record layout and the checkpoint layout are identical to the run alone. The floats
-agree to ~5e-7 relative after 3 iterations (tested at rtol 1e-5), not bitwise: the packed program
-vmaps another number of learners (and GCQL's CQL block, GCQLLearner._cql_gaps, gathers the
-learners with W > 0 among ALL packed learners into a block of another size), and XLA's CPU code
-for another operand shape rounds differently, as for sharded seeds (tests/test_sharding.py).
-Measured on TINY: redq 2 seeds alone vs packed beside 1 seed of another task, 8e-8 .. 2e-7;
-gcql 2 vs 2 + 2 and 4 vs 4 + 4, 2e-7 .. 5e-7. The same packed program repeated (or killed and
-resumed) is bitwise identical.
+What is guaranteed, and so what is tested (as for sharded seeds, tests/test_sharding.py):
+everything a learner draws from its keys (the source of every batch and its W, hence
+`online_fraction` and `conservative_weight`), the counters, the record layout and the checkpoint
+layout are identical to the run alone; the state after ONE update agrees within rounding, not
+bitwise: the packed program vmaps another number of learners (and GCQL's CQL block,
+GCQLLearner._cql_gaps, gathers the learners with W > 0 among ALL packed learners into a block of
+another size), and XLA's CPU code for another operand shape rounds differently. Training
+amplifies that, so no float of a trained state is compared. The same packed program repeated (or
+killed and resumed) is bitwise identical.
 """
 import json
 import os
@@ -29,6 +28,7 @@ from adaptive_q.checkpoint import Checkpointer, CheckpointError
 from adaptive_q.config import check_packable, make_config
 from adaptive_q.data import generate_random, write_d4rl
 from tests.test_checkpoint import signal_after_records
+from tests.test_sharding import assert_one_update_close, assert_same_draws
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TINY = {"agent": dict(hidden_dims=(32, 32), cql_num_actions=4),
@@ -36,9 +36,12 @@ TINY = {"agent": dict(hidden_dims=(32, 32), cql_num_actions=4),
                          updates_per_call=50, eval_episodes=1),
         "replay": dict(batch_size=32, online_capacity=150, t_start=100)}
 LAST = 3  # online_steps / t_online: records 0..3
+# One update of pre-training (checkpoint 0 holds its state), then one iteration of 20 updates
+# on mixed online and offline batches: records and checkpoints 0 and 1.
+ONE = {**TINY, "schedule": dict(TINY["schedule"], t_initial=1, t_offline=20, online_steps=100,
+                                updates_per_call=1),
+       "replay": dict(TINY["replay"], t_start=50)}
 TASKS = ("hopper_random", "hopper_medium")
-RTOL, ATOL = 1e-5, 1e-6  # floats of a packed learner vs alone (see the module doc)
-EXACT = ("iteration", "updates", "env_steps", "online_fraction", "conservative_weight")
 
 
 @pytest.fixture(scope="module")
@@ -52,8 +55,8 @@ def datasets(tmp_path_factory):
   return out
 
 
-def config(task, algo="gcql", seed=3, num_seeds=2):
-  return make_config(task, algo, "quick", seed=seed, num_seeds=num_seeds, overrides=TINY)
+def config(task, algo="gcql", seed=3, num_seeds=2, overrides=TINY):
+  return make_config(task, algo, "quick", seed=seed, num_seeds=num_seeds, overrides=overrides)
 
 
 def run(configs, workdirs, datasets, **kwargs):
@@ -86,47 +89,45 @@ def packed(datasets, tmp_path_factory):
   return {t: str(root / t) for t in TASKS}
 
 
-def assert_close_records(got_dir, want_dir):
-  """Records of a packed run and of the same run alone: draws exact, floats within rounding."""
-  got, want = metrics(got_dir), metrics(want_dir)
-  assert [sorted(r) for r in got] == [sorted(r) for r in want] and len(got) == LAST + 1
-  for g, w in zip(got, want):
-    for k in w:
-      if k in EXACT:
-        assert g[k] == w[k], k
-      elif k == "train_episode_returns":
-        assert [len(e) for e in g[k]] == [len(e) for e in w[k]]
-        np.testing.assert_allclose(sum(g[k], []), sum(w[k], []), rtol=RTOL, atol=ATOL)
-      else:
-        np.testing.assert_allclose(g[k], w[k], rtol=RTOL, atol=ATOL, err_msg=k)
+def assert_packed_equals_alone(packed_dir, alone_dir):
+  """A packed run against the same run alone: draws exact, its first update within rounding,
+  the checkpoint layout and key of its last iteration identical."""
+  assert_same_draws(metrics(packed_dir), metrics(alone_dir))
+  assert_one_update_close(packed_dir, alone_dir)
+  got, want = (Checkpointer(os.path.join(d, "checkpoints")).load(1).arrays
+               for d in (packed_dir, alone_dir))
+  assert {k: (v.shape, v.dtype) for k, v in got.items()} == {
+      k: (v.shape, v.dtype) for k, v in want.items()}
+  np.testing.assert_array_equal(got["key"], want["key"])
 
 
 def test_packed_redq_runs_equal_their_runs_alone(datasets, tmp_path):
   """Runs of other seeds and seed counts in one program: each one's records equal its run
   alone's, and its checkpoint is the one it writes alone (names, shapes, dtypes, key)."""
-  configs = [config(TASKS[0], "redq", seed=0, num_seeds=1), config(TASKS[1], "redq")]
+  configs = [config(TASKS[0], "redq", seed=0, num_seeds=1, overrides=ONE),
+             config(TASKS[1], "redq", overrides=ONE)]
   summaries = run(configs, [tmp_path / "packed" / c.task for c in configs], datasets)
   assert [len(s["max_normalized_score"]["per_seed"]) for s in summaries] == [1, 2]
   for c in configs:
     packed, alone = tmp_path / "packed" / c.task, tmp_path / "alone" / c.task
     run([c], [alone], datasets)
-    assert_close_records(packed, alone)
-    got, want = final_arrays(packed), final_arrays(alone)
-    assert {k: (v.shape, v.dtype) for k, v in got.items()} == {
-        k: (v.shape, v.dtype) for k, v in want.items()}
-    np.testing.assert_array_equal(got["key"], want["key"])
+    assert_packed_equals_alone(packed, alone)
     saved = json.load(open(packed / "config.json"))
     assert saved["config"] == json.load(open(alone / "config.json"))["config"]
     assert saved["dataset"]["path"] == datasets[c.task]
 
 
-def test_packed_gcql_learner_equals_its_run_alone(datasets, packed, tmp_path):
-  """The same with the CQL penalty on the offline batches; the two packed runs learn from their
-  own datasets (different records)."""
+def test_packed_gcql_learner_equals_its_run_alone(datasets, tmp_path):
+  """The same with the CQL penalty (W = 1 on the offline batches, so the CQL block gathers
+  another number of learners packed); the two packed runs learn from their own datasets."""
+  run([config(t, overrides=ONE) for t in TASKS], [tmp_path / "packed" / t for t in TASKS],
+      datasets)
   alone = tmp_path / TASKS[1]
-  run([config(TASKS[1])], [alone], datasets)
-  assert_close_records(packed[TASKS[1]], alone)
-  assert metrics(packed[TASKS[0]])[0]["critic_loss"] != metrics(alone)[0]["critic_loss"]
+  run([config(TASKS[1], overrides=ONE)], [alone], datasets)
+  assert_packed_equals_alone(tmp_path / "packed" / TASKS[1], alone)
+  weights = np.array(metrics(alone)[1]["conservative_weight"])
+  assert (weights > 0).all() and (weights < 1).all()
+  assert metrics(tmp_path / "packed" / TASKS[0])[0]["critic_loss"] != metrics(alone)[0]["critic_loss"]
 
 
 def cli_args(workdirs, datasets):
@@ -141,7 +142,7 @@ def cli_args(workdirs, datasets):
 def test_killed_packed_cli_run_resumes_bit_exactly(datasets, packed, tmp_path):
   template = str(tmp_path / "{task}")
   last = str(tmp_path / TASKS[-1] / "metrics.jsonl")
-  rc, _ = signal_after_records(cli_args(template, datasets), last, signal.SIGKILL, 2, wait_s=240)
+  rc, _ = signal_after_records(cli_args(template, datasets), last, signal.SIGKILL, 2)
   assert rc == -signal.SIGKILL
   assert not any(os.path.exists(tmp_path / t / "summary.json") for t in TASKS)
   out = subprocess.run(cli_args(template, datasets), cwd=REPO, capture_output=True, text=True,

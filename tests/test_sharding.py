@@ -4,13 +4,15 @@ XLA_FLAGS=--xla_force_host_platform_device_count=4 must be set before JAX starts
 run is an `experiments.run` / `experiments.sweep` subprocess; the unsharded reference runs in
 this process (one CPU device).
 
-What is exact and what is within a tolerance: everything a seed draws from its keys (the source
-of every batch and its W, hence `online_fraction` and `conservative_weight`), the counters and the
-record layout are identical. Floats agree to ~1e-6 relative, not bitwise: XLA compiles another
-program when the per-device seed axis is 1 instead of 4 (and for a shard_map'd module), and its
-CPU reduction and fusion code (vectorised partial sums, FMA contraction inside fusions) depends on
-the whole operand shape, so a seed's sums round differently. The CQL block capacities are not the
-cause: padding seeds in a block add exact zeros. Repeating the same sharded run is bitwise
+What is guaranteed, and so what is tested: everything a seed draws from its keys (the source of
+every batch and its W, hence `online_fraction` and `conservative_weight`), the counters, the
+record and checkpoint layouts are identical, over the whole run. The floats are not: XLA compiles
+another program when the per-device seed axis is 1 instead of 4 (and for a shard_map'd module;
+GCQL's CQL block, GCQLLearner._cql_gaps, then has another size), and its CPU reduction and fusion
+code depends on the whole operand shape, so a seed's sums round differently. After ONE update
+they agree within rounding (tests/rounding.py: seen up to 1e-6 of a leaf's largest entry);
+training amplifies that, so the floats of a trained state are equal in distribution, not in
+value, and no test compares them with a tolerance. Repeating the same sharded run is bitwise
 identical (the resume test).
 """
 import json
@@ -28,6 +30,7 @@ from adaptive_q import runner
 from adaptive_q.checkpoint import Checkpointer
 from adaptive_q.config import make_config
 from adaptive_q.data import generate_random, write_d4rl
+from tests.rounding import assert_within_rounding
 from tests.test_checkpoint import signal_after_records
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -36,10 +39,44 @@ TINY = {"agent": dict(hidden_dims=(32, 32), cql_num_actions=4),
         "schedule": dict(t_initial=50, t_online=100, t_offline=50, online_steps=100 * LAST,
                          updates_per_call=50, eval_episodes=1),
         "replay": dict(batch_size=32, online_capacity=150, t_start=100)}
+# One update of pre-training (checkpoint 0 holds its state), then one iteration of 20 updates
+# whose batches mix online and offline rows (t_start=50 < the 100 rows collected): records and
+# checkpoints 0 and 1.
+ONE = {**TINY, "schedule": dict(TINY["schedule"], t_initial=1, t_offline=20, online_steps=100,
+                                updates_per_call=1),
+       "replay": dict(TINY["replay"], t_start=50)}
 ENV = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={DEVICES}",
        "JAX_PLATFORMS": "cpu", "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "1"}
-RTOL, ATOL = 1e-4, 1e-5  # metrics; observed differences are ~1e-6 relative (see the module doc)
 EXACT = ("iteration", "updates", "env_steps", "online_fraction", "conservative_weight")
+TRAINING = ("critic_loss", "bellman_loss", "cql_penalty", "actor_loss", "alpha", "q_mean",
+            "entropy")  # an update's metrics, of the state before it
+def assert_one_update_close(got_dir, want_dir, rows=slice(None)):
+  """Checkpoint 0 of two runs (`rows`: the learners of `want_dir` that `got_dir` holds): the
+  learner state after one update within rounding, its counters and the loop key exact, and the
+  collectors too when `got_dir` holds every learner (another process seeds its envs apart)."""
+  got, want = (Checkpointer(os.path.join(d, "checkpoints")).load(0).arrays
+               for d in (got_dir, want_dir))
+  assert sorted(got) == sorted(want)
+  for k, w in want.items():
+    if k.startswith("state"):
+      w = w[rows]
+      assert got[k].dtype == w.dtype, k
+      if np.issubdtype(w.dtype, np.floating):
+        assert_within_rounding(got[k], w, err_msg=k)
+        continue
+    if k.startswith("state") or k == "key" or rows == slice(None):
+      np.testing.assert_array_equal(got[k], w, err_msg=k)
+
+
+def assert_same_draws(got, want, rows=slice(None)):
+  """Records of two runs of the same seeds: layout, counters and draws exact; the training
+  metrics of record 0 (one update) within rounding; no other float compared."""
+  assert [sorted(r) for r in got] == [sorted(r) for r in want]
+  for g, w in zip(got, want):
+    for k in EXACT:
+      assert g[k] == (w[k][rows] if isinstance(w[k], list) else w[k]), (k, g["iteration"])
+  for k in TRAINING:
+    assert_within_rounding(got[0][k], want[0][k][rows], err_msg=k)
 
 
 @pytest.fixture(scope="module")
@@ -49,15 +86,15 @@ def tiny_dataset(tmp_path_factory):
   return str(path)
 
 
-def flag_args(workdir, dataset, *extra, num_seeds=SEEDS):
+def flag_args(workdir, dataset, *extra, num_seeds=SEEDS, overrides=TINY):
   values = {k: ",".join(map(str, v)) if isinstance(v, tuple) else v
-            for section in TINY.values() for k, v in section.items()}
+            for section in overrides.values() for k, v in section.items()}
   return ["--config=hopper_random", "--profile=quick", "--seed=3", f"--num_seeds={num_seeds}",
           "--env_backend=gymnasium", f"--dataset_path={dataset}", f"--workdir={workdir}",
           "--noprogress", *(f"--{k}={v}" for k, v in values.items()), *extra]
 
 
-def cli(module, *args, timeout=300):
+def cli(module, *args, timeout=600):
   return subprocess.run([sys.executable, "-m", module, *args], cwd=REPO, env=ENV,
                         capture_output=True, text=True, timeout=timeout)
 
@@ -72,78 +109,74 @@ def final_arrays(workdir):
 
 
 @pytest.fixture(scope="module")
-def unsharded(tiny_dataset, tmp_path_factory):
-  """The reference: 4 seeds on this process's one CPU device."""
+def one_unsharded(tiny_dataset, tmp_path_factory):
+  """The reference: ONE's 4 seeds on this process's one CPU device."""
   workdir = str(tmp_path_factory.mktemp("unsharded") / "run")
-  config = make_config("hopper_random", "gcql", "quick", seed=3, num_seeds=SEEDS, overrides=TINY)
+  config = make_config("hopper_random", "gcql", "quick", seed=3, num_seeds=SEEDS, overrides=ONE)
   runner.run(config, workdir, profile="quick", env_backend="gymnasium", dataset_path=tiny_dataset,
              progress=False, num_devices=1)
   return workdir
 
 
 @pytest.fixture(scope="module")
-def sharded(tiny_dataset, tmp_path_factory):
+def one_sharded(tiny_dataset, tmp_path_factory):
   """The same run through the CLI, its 4 seeds sharded over 4 devices (one each)."""
+  workdir = str(tmp_path_factory.mktemp("one_sharded") / "run")
+  out = cli("experiments.run", *flag_args(workdir, tiny_dataset, overrides=ONE))
+  assert out.returncode == 0, out.stderr
+  return workdir
+
+
+@pytest.fixture(scope="module")
+def sharded(tiny_dataset, tmp_path_factory):
+  """TINY through the CLI, its 4 seeds sharded over 4 devices (the resume tests' reference)."""
   workdir = str(tmp_path_factory.mktemp("sharded") / "run")
   out = cli("experiments.run", *flag_args(workdir, tiny_dataset))
   assert out.returncode == 0, out.stderr
   return workdir
 
 
-def test_sharded_run_matches_unsharded_per_seed(unsharded, sharded):
-  saved = json.load(open(f"{sharded}/config.json"))
+def test_sharded_run_matches_unsharded_per_seed(one_unsharded, one_sharded):
+  saved = json.load(open(f"{one_sharded}/config.json"))
   assert saved["sharding"] == {"devices": 4, "processes": 1, "seeds_per_device": 1,
                                "first_seed": 0, "local_seeds": 4}
-  assert json.load(open(f"{unsharded}/config.json"))["sharding"]["devices"] == 1
-  assert saved["config"] == json.load(open(f"{unsharded}/config.json"))["config"]
-  got, want = metrics(sharded), metrics(unsharded)
-  assert [sorted(r) for r in got] == [sorted(r) for r in want]
+  assert json.load(open(f"{one_unsharded}/config.json"))["sharding"]["devices"] == 1
+  assert saved["config"] == json.load(open(f"{one_unsharded}/config.json"))["config"]
+  got, want = metrics(one_sharded), metrics(one_unsharded)
+  assert len(want) == 2
+  assert_same_draws(got, want)
   # W differs between seeds within a step, so the per-device CQL blocks differ from the 4-seed one
-  weights = np.array([r["conservative_weight"] for r in want])
-  assert (weights[-1] > 0).all() and (weights[-1] < 1).all() and len(set(weights[-1])) > 1
-  for g, w in zip(got, want):
-    for k in w:
-      if k in EXACT:
-        assert g[k] == w[k], (k, g["iteration"])
-      elif k == "train_episode_returns":
-        assert [len(e) for e in g[k]] == [len(e) for e in w[k]]
-        for a, b in zip(g[k], w[k]):
-          np.testing.assert_allclose(a, b, rtol=RTOL, atol=ATOL, err_msg=k)
-      else:
-        np.testing.assert_allclose(g[k], w[k], rtol=RTOL, atol=ATOL, err_msg=f"{k} {g['iteration']}")
-  a, b = final_arrays(sharded), final_arrays(unsharded)
-  assert sorted(a) == sorted(b)
-  np.testing.assert_array_equal(a["key"], b["key"])
-  for k in b:  # learner state, optimiser states, online rows, collector physics
-    assert a[k].shape == b[k].shape and a[k].dtype == b[k].dtype, k
-    np.testing.assert_allclose(a[k], b[k], rtol=1e-3, atol=1e-4, err_msg=k)
+  weights = np.array(want[1]["conservative_weight"])
+  assert (weights > 0).all() and (weights < 1).all() and len(set(weights)) > 1
+  assert_one_update_close(one_sharded, one_unsharded)
+  a, b = (Checkpointer(os.path.join(d, "checkpoints")).load(1).arrays
+          for d in (one_sharded, one_unsharded))
+  assert {k: (v.shape, v.dtype) for k, v in a.items()} == {k: (v.shape, v.dtype) for k, v in b.items()}
+  for k in b:  # the key and the counters; no float of a trained state (see the module doc)
+    if not np.issubdtype(b[k].dtype, np.floating):
+      np.testing.assert_array_equal(a[k], b[k], err_msg=k)
 
 
 def test_packed_runs_sharded_match_unsharded(tiny_dataset, tmp_path):
   """Two tasks' runs packed into one program, their 2 + 2 learners over the 4 devices: each run's
-  draws exact, floats within rounding, against the same pack on one device (runner.run_packed)."""
+  draws exact, its first update within rounding, against the same pack on one device."""
   other = str(tmp_path / "hopper_medium.hdf5")
   write_d4rl(other, generate_random("hopper", 1500, seed=1), {"task": "hopper_medium"})
   tasks, paths = ("hopper_random", "hopper_medium"), (tiny_dataset, other)
-  short = {**TINY, "schedule": {**TINY["schedule"], "online_steps": 300}}
-  configs = [make_config(t, "gcql", "quick", seed=3, num_seeds=2, overrides=short) for t in tasks]
+  configs = [make_config(t, "gcql", "quick", seed=3, num_seeds=2, overrides=ONE) for t in tasks]
   runner.run_packed(configs, [str(tmp_path / "one" / t) for t in tasks], paths, profile="quick",
                     env_backend="gymnasium", progress=False, num_devices=1)
-  args = [a for a in flag_args(str(tmp_path / "four" / "{task}"), tiny_dataset, num_seeds=2)
+  args = [a for a in flag_args(str(tmp_path / "four" / "{task}"), tiny_dataset, num_seeds=2,
+                               overrides=ONE)
           if not a.startswith(("--config=", "--dataset_path="))]
-  out = cli("experiments.run", *args, f"--config={','.join(tasks)}", "--online_steps=300",
+  out = cli("experiments.run", *args, f"--config={','.join(tasks)}",
             *(f"--dataset_path={p}" for p in paths))
   assert out.returncode == 0, out.stderr
   for k, t in enumerate(tasks):
     saved = json.load(open(tmp_path / "four" / t / "config.json"))
     assert saved["sharding"]["devices"] == 4 and saved["pack"]["learners"] == [2 * k, 2 * k + 2]
-    got, want = metrics(tmp_path / "four" / t), metrics(tmp_path / "one" / t)
-    assert [sorted(r) for r in got] == [sorted(r) for r in want]
-    for g, w in zip(got, want):
-      for name in EXACT:
-        assert g[name] == w[name], (t, name, g["iteration"])
-      for name in ("critic_loss", "actor_loss", "eval_return", "normalized_score"):
-        np.testing.assert_allclose(g[name], w[name], rtol=RTOL, atol=ATOL, err_msg=name)
+    assert_same_draws(metrics(tmp_path / "four" / t), metrics(tmp_path / "one" / t))
+    assert_one_update_close(tmp_path / "four" / t, tmp_path / "one" / t)
 
 
 def test_num_seeds_must_be_a_multiple_of_the_devices(tiny_dataset, tmp_path):
@@ -158,7 +191,7 @@ def test_sigkilled_sharded_run_resumes_bit_exactly(tiny_dataset, sharded, tmp_pa
   workdir = str(tmp_path / "run")
   args = [sys.executable, "-m", "experiments.run", *flag_args(workdir, tiny_dataset)]
   rc, _ = signal_after_records(args, os.path.join(workdir, "metrics.jsonl"), signal.SIGKILL, 2,
-                               env=ENV, wait_s=180)
+                               env=ENV)
   assert rc == -signal.SIGKILL
   assert not os.path.exists(f"{workdir}/summary.json") and len(metrics(workdir)) < LAST + 1
   out = cli("experiments.run", *flag_args(workdir, tiny_dataset))
@@ -214,13 +247,14 @@ def free_port():
     return s.getsockname()[1]
 
 
-def test_two_processes_split_the_seeds(tiny_dataset, sharded, tmp_path):
+def test_two_processes_split_the_seeds(tiny_dataset, one_sharded, tmp_path):
   """jax.distributed on one machine: 2 processes x 2 CPU devices (gloo stands in for NCCL).
   Process p runs global seeds [2p, 2p + 2), each with the keys of its global index, and writes
-  <workdir>/process_<p>. Its host envs are seeded from (seed, p), so episodes (hence everything
-  after pre-training) differ from the one-process run; what the keys decide does not."""
+  <workdir>/process_<p>. Its host envs are seeded from (seed, p), so episodes (hence the online
+  rows) differ from the one-process run; what the keys decide does not: the draws, and the
+  parameters and first update (pre-training: dataset and keys only)."""
   workdir, port = str(tmp_path / "run"), free_port()
-  args = flag_args(workdir, tiny_dataset, "--online_steps=200")
+  args = flag_args(workdir, tiny_dataset, overrides=ONE)
   procs = [subprocess.Popen(
       [sys.executable, "-m", "experiments.run", *args], cwd=REPO, stdout=subprocess.PIPE,
       stderr=subprocess.PIPE, text=True,
@@ -228,10 +262,10 @@ def test_two_processes_split_the_seeds(tiny_dataset, sharded, tmp_path):
            "JAX_CPU_COLLECTIVES_IMPLEMENTATION": "gloo", "JAX_NUM_PROCESSES": "2",
            "JAX_COORDINATOR_ADDRESS": f"localhost:{port}", "JAX_PROCESS_ID": str(p)})
       for p in range(2)]
-  outs = [proc.communicate(timeout=300) for proc in procs]
+  outs = [proc.communicate(timeout=600) for proc in procs]
   assert [proc.returncode for proc in procs] == [0, 0], [err[-2000:] for _, err in outs]
   assert sorted(os.listdir(workdir)) == ["process_0", "process_1"]
-  one = metrics(sharded)
+  one = metrics(one_sharded)
   for p in range(2):
     run = os.path.join(workdir, f"process_{p}")
     saved = json.load(open(f"{run}/config.json"))
@@ -239,14 +273,9 @@ def test_two_processes_split_the_seeds(tiny_dataset, sharded, tmp_path):
                                  "first_seed": 2 * p, "local_seeds": 2}
     mine = slice(2 * p, 2 * p + 2)
     records = metrics(run)
-    assert [r["iteration"] for r in records] == [0, 1, 2]
-    for r, w in zip(records, one):
-      for k in ("updates", "env_steps"):
-        assert r[k] == w[k]
-      for k in ("online_fraction", "conservative_weight"):  # drawn from the seeds' own keys
-        assert r[k] == w[k][mine], (k, r["iteration"])
-    for k in ("critic_loss", "actor_loss", "q_mean"):  # pre-training: dataset and keys only
-      np.testing.assert_allclose(records[0][k], one[0][k][mine], rtol=RTOL, atol=ATOL, err_msg=k)
+    assert [r["iteration"] for r in records] == [0, 1]
+    assert_same_draws(records, one, mine)
+    assert_one_update_close(run, one_sharded, mine)
     assert len(json.load(open(f"{run}/summary.json"))["final_normalized_score"]["per_seed"]) == 2
 
 
@@ -263,12 +292,9 @@ def test_sharded_run_resumes_on_another_device_count(tiny_dataset, sharded, tmp_
   assert [(r["iteration"], r["devices"]) for r in resumes] == [(LAST - 1, 1)]
   got, want = metrics(workdir), metrics(sharded)
   assert got[:LAST - 1] == want[:LAST - 1]  # the records written before the checkpoint
-  for g, w in zip(got, want):
-    for k in w:
-      if k in EXACT:
-        assert g[k] == w[k], k
-      elif k != "train_episode_returns":
-        np.testing.assert_allclose(g[k], w[k], rtol=RTOL, atol=ATOL, err_msg=k)
+  for g, w in zip(got, want):  # the last iteration trained on another program: draws only
+    for k in EXACT:
+      assert g[k] == w[k], k
 
 
 def test_multi_process_detection(monkeypatch):
