@@ -25,12 +25,18 @@ TINY = dict(hidden_dims=[32, 32], batch_size=32, t_initial=50, t_online=100, t_o
             env_backend="gymnasium")
 # Two tasks of one env share compiled programs. A learner makes 50 + 2 x 50 = 150 updates; at
 # 10 updates/s for one seed, 16 for two (0.1 / 0.125 s a step) and 1 s startup, a job of one
-# seed takes 16 s, of two 19.75 s.
-RATES = ["--bench=", "--updates_per_s=gcql:1=10", "--updates_per_s=gcql:2=16",
-         "--updates_per_s=redq:1=10", "--updates_per_s=redq:2=16", "--startup_s=1",
-         "--efficiency=1", "--dataset_s=0"]
+# seed takes 16 s, of two 19.75 s (MODEL, for planning in this process).
 MODEL = grid.TimeModel({(a, "float32"): {1: 10.0, 2: 16.0} for a in ("gcql", "redq")}, 1.0, 1.0,
                        0.0)
+# The campaign commands that start jobs get the same model with every time 100 x longer, and
+# budgets 100 x larger (SCALE): they plan exactly as MODEL does with the budget / 100, while the
+# jobs, tiny runs that take well under a minute on any machine, get --max_minutes of half an hour
+# and more. So the plans (and so the tests) follow the injected rates, never this machine's speed.
+SCALE = 100
+RATES = ["--bench=", *(f"--updates_per_s={a}:{s}={r / SCALE:g}" for a in ("gcql", "redq")
+                       for s, r in ((1, 10), (2, 16))),
+         f"--startup_s={SCALE}", "--efficiency=1", "--dataset_s=0"]
+BUDGET = f"--budget_min={0.35 * SCALE:g}"  # MODEL's 21 s
 
 
 def write_campaign(path, tasks=("hopper_random", "hopper_medium"), algos=("gcql", "redq"), seeds=2,
@@ -102,7 +108,7 @@ def test_cli_rejects_bad_campaigns_in_one_line(setup, tmp_path):
                         ([f"--campaign={badflag}"], "env_backend='cuda' must be one of auto"),
                         ([f"--campaign={nofile}"], "datasets: hopper_random: "),
                         (["--campaign=nope"], "no campaign 'nope'"),
-                        ([f"--campaign={setup[0]}", "--budget_min=0.05"], "too small")):
+                        ([f"--campaign={setup[0]}", f"--budget_min={0.05 * SCALE:g}"], "too small")):
     out = cli(env, "plan", *args, *RATES)
     assert out.returncode == 1 and out.stderr.strip().startswith("CampaignError:"), out.stderr
     assert message in out.stderr and len(out.stderr.strip().splitlines()) == 1
@@ -147,31 +153,32 @@ def _running(pid: int) -> bool:
     return False
 
 
-def _wait_for(path, timeout=240):
-  end = time.time() + timeout
-  while not os.path.exists(path):
-    assert time.time() < end, f"{path} did not appear"
+def _wait_for(ready, what, safety_net_s=1800):
+  """Waits until `ready()`, however long this machine takes (the safety net only ends a hang)."""
+  end = time.time() + safety_net_s
+  while not ready():
+    assert time.time() < end, f"{what} after {safety_net_s} s"
     time.sleep(0.05)
 
 
 def test_campaign_run_kill_resume_pack_collect_report(setup, tmp_path, monkeypatch, capsys):
   spec, env = setup
   root, here = str(tmp_path / "device"), str(tmp_path / "repo")
-  common = [f"--campaign={spec}", f"--results_root={root}", "--budget_min=0.35", *RATES]
+  common = [f"--campaign={spec}", f"--results_root={root}", BUDGET, *RATES]
   out = cli(env, "plan", *common)
   assert out.returncode == 0 and out.stdout.count("python -m experiments.run") == 4, out.stderr
   first, second = (f"{root}/tiny/hopper_random/{a}/s0-1" for a in ("gcql", "redq"))
 
   # Kill the campaign (and with it its job) once the second job has its first checkpoint.
   proc = subprocess.Popen([sys.executable, "-m", "experiments.campaign", "run", *common,
-                           "--minutes=10"], cwd=REPO, env=env, stdout=subprocess.DEVNULL,
+                           f"--minutes={10 * SCALE}"], cwd=REPO, env=env, stdout=subprocess.DEVNULL,
                           stderr=subprocess.DEVNULL, start_new_session=True)
-  _wait_for(f"{second}/checkpoints/iter_000000/meta.json")
+  path = f"{second}/checkpoints/iter_000000/meta.json"
+  _wait_for(lambda: os.path.exists(path), f"no {path}")
   os.killpg(proc.pid, signal.SIGKILL)
   proc.wait()
   job_pid = int(open(f"{second}/.lock").read())
-  time.sleep(1)
-  assert not _running(job_pid)  # the job died with the campaign
+  _wait_for(lambda: not _running(job_pid), "the job outlived the campaign")  # PDEATHSIG
   campaign = grid.load_campaign(spec)
   states = grid.cell_states(campaign, root)
   assert [list(states.values()).count(k) for k in ("done", "partial", "pending")] == [2, 2, 4]
@@ -213,7 +220,7 @@ def test_campaign_run_kill_resume_pack_collect_report(setup, tmp_path, monkeypat
   assert not os.path.exists(f"{root}/tiny/hopper_medium")
 
   # Resume: the unfinished job continues from its checkpoint, the finished one is not rerun.
-  out = cli(env, "run", *common, "--minutes=10")
+  out = cli(env, "run", *common, f"--minutes={10 * SCALE}")
   assert out.returncode == 0, out.stdout + out.stderr
   started = [line for line in out.stdout.splitlines() if line.startswith("[")]
   assert len(started) == 3 and out.stdout.count("rc=0") == 3 and f"--workdir={second}" in started[0]
@@ -261,7 +268,7 @@ def test_submitit_local_executor_runs_the_plan(setup, tmp_path):
   spec = write_campaign(tmp_path / "one.py", tasks=("hopper_random",), algos=("gcql",),
                         datasets={"hopper_random": os.path.join(env["ADAPTIVE_Q_DATA"],
                                                                 "hopper_random_tiny.hdf5")})
-  out = cli(env, "submit", f"--campaign={spec}", f"--results_root={tmp_path}", "--budget_min=0.35",
+  out = cli(env, "submit", f"--campaign={spec}", f"--results_root={tmp_path}", BUDGET,
             "--executor=local", *RATES)
   assert out.returncode == 0, out.stdout + out.stderr
   assert out.stdout.count("submitted") == 1
@@ -313,18 +320,20 @@ def test_plan_packs_tasks_of_one_env_within_the_budget(setup, tmp_path):
 
 
 def test_packed_campaign_job_killed_resumes_per_cell(setup, tmp_path):
-  """A job of two tasks x one seed (2 learners: 19.75 s of the 21 s budget) killed after its first
-  checkpoint: both cells partial, resumed by one packed job, then done and never rerun."""
+  """A job of two tasks x one seed (2 learners: MODEL's 19.75 s of 21 s; see SCALE) killed after
+  its first checkpoint: both cells partial, resumed by one packed job, then done and never
+  rerun."""
   spec = write_campaign(tmp_path / "packed.py", algos=("gcql",), seeds=1,
                         datasets={t: os.path.join(setup[1]["ADAPTIVE_Q_DATA"], f"{t}_tiny.hdf5")
                                   for t in ("hopper_random", "hopper_medium")})
   env, root = setup[1], str(tmp_path / "results")
-  common = [f"--campaign={spec}", f"--results_root={root}", "--budget_min=0.35", *RATES]
+  common = [f"--campaign={spec}", f"--results_root={root}", BUDGET, *RATES]
   runs = [f"{root}/packed/{t}/gcql/s0" for t in ("hopper_random", "hopper_medium")]
   proc = subprocess.Popen([sys.executable, "-m", "experiments.campaign", "run", *common],
                           cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                           start_new_session=True)
-  _wait_for(f"{runs[1]}/checkpoints/iter_000000/meta.json")
+  path = f"{runs[1]}/checkpoints/iter_000000/meta.json"
+  _wait_for(lambda: os.path.exists(path), f"no {path}")
   os.killpg(proc.pid, signal.SIGKILL)
   proc.wait()
   campaign = grid.load_campaign(spec)
