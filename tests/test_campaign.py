@@ -99,19 +99,23 @@ def test_plan_packs_seeds_within_the_budget(setup, tmp_path):
 
 
 def test_cli_rejects_bad_campaigns_in_one_line(setup, tmp_path):
+  """Each mistake is a CampaignError naming it (checked in this process: load and plan are what
+  `campaign plan` runs); the command line prints it as one line, exit status 1 (checked once)."""
   env = setup[1]
   bad = write_campaign(tmp_path / "bad.py", algos=("gcql", "nope"), datasets={})
   badflag = write_campaign(tmp_path / "badflag.py", overrides=dict(TINY, env_backend="cuda"),
                            datasets={})
   nofile = write_campaign(tmp_path / "nofile.py")  # tmp_path/data holds no datasets
-  for args, message in (([f"--campaign={bad}"], "unknown algo 'nope'"),
-                        ([f"--campaign={badflag}"], "env_backend='cuda' must be one of auto"),
-                        ([f"--campaign={nofile}"], "datasets: hopper_random: "),
-                        (["--campaign=nope"], "no campaign 'nope'"),
-                        ([f"--campaign={setup[0]}", f"--budget_min={0.05 * SCALE:g}"], "too small")):
-    out = cli(env, "plan", *args, *RATES)
-    assert out.returncode == 1 and out.stderr.strip().startswith("CampaignError:"), out.stderr
-    assert message in out.stderr and len(out.stderr.strip().splitlines()) == 1
+  for spec, message in ((bad, "unknown algo 'nope'"),
+                        (badflag, "env_backend='cuda' must be one of auto"),
+                        (nofile, "datasets: hopper_random: "), ("nope", "no campaign 'nope'")):
+    with pytest.raises(grid.CampaignError, match=message):
+      grid.load_campaign(spec)
+  with pytest.raises(grid.CampaignError, match="too small"):
+    planner.plan(grid.load_campaign(setup[0]), str(tmp_path), 0.05 * 60, MODEL)
+  out = cli(env, "plan", f"--campaign={bad}", *RATES)
+  assert out.returncode == 1 and out.stderr.strip().startswith("CampaignError:"), out.stderr
+  assert "unknown algo 'nope'" in out.stderr and len(out.stderr.strip().splitlines()) == 1
 
 
 def test_help_lists_the_flags(setup):

@@ -31,16 +31,14 @@ from tests.test_checkpoint import signal_after_records
 from tests.test_sharding import assert_one_update_close, assert_same_draws
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+# Pre-training is ONE update, so checkpoint 0 of a run stopped at its first boundary
+# (`first_update`) holds the state after one update; batches mix online and offline rows from
+# iteration 1 on (t_start=50 < the 100 rows collected).
 TINY = {"agent": dict(hidden_dims=(32, 32), cql_num_actions=4),
-        "schedule": dict(t_initial=50, t_online=100, t_offline=50, online_steps=300,
-                         updates_per_call=50, eval_episodes=1),
-        "replay": dict(batch_size=32, online_capacity=150, t_start=100)}
+        "schedule": dict(t_initial=1, t_online=100, t_offline=20, online_steps=300,
+                         updates_per_call=1, eval_episodes=1),
+        "replay": dict(batch_size=32, online_capacity=150, t_start=50)}
 LAST = 3  # online_steps / t_online: records 0..3
-# One update of pre-training (checkpoint 0 holds its state), then one iteration of 20 updates
-# on mixed online and offline batches: records and checkpoints 0 and 1.
-ONE = {**TINY, "schedule": dict(TINY["schedule"], t_initial=1, t_offline=20, online_steps=100,
-                                updates_per_call=1),
-       "replay": dict(TINY["replay"], t_start=50)}
 TASKS = ("hopper_random", "hopper_medium")
 
 
@@ -55,8 +53,8 @@ def datasets(tmp_path_factory):
   return out
 
 
-def config(task, algo="gcql", seed=3, num_seeds=2, overrides=TINY):
-  return make_config(task, algo, "quick", seed=seed, num_seeds=num_seeds, overrides=overrides)
+def config(task, algo="gcql", seed=3, num_seeds=2):
+  return make_config(task, algo, "quick", seed=seed, num_seeds=num_seeds, overrides=TINY)
 
 
 def run(configs, workdirs, datasets, **kwargs):
@@ -89,13 +87,18 @@ def packed(datasets, tmp_path_factory):
   return {t: str(root / t) for t in TASKS}
 
 
-def assert_packed_equals_alone(packed_dir, alone_dir):
-  """A packed run against the same run alone: draws exact, its first update within rounding,
+def first_update(configs, workdirs, datasets):
+  """The runs stopped at their first boundary (a deadline already passed): checkpoint 0."""
+  with pytest.raises(runner.RunPaused):
+    run(configs, workdirs, datasets, deadline=0.0)
+
+
+def assert_packed_equals_alone(packed, alone, packed_first, alone_first):
+  """A packed run against the same run alone: draws exact, the first update within rounding,
   the checkpoint layout and key of its last iteration identical."""
-  assert_same_draws(metrics(packed_dir), metrics(alone_dir))
-  assert_one_update_close(packed_dir, alone_dir)
-  got, want = (Checkpointer(os.path.join(d, "checkpoints")).load(1).arrays
-               for d in (packed_dir, alone_dir))
+  assert_same_draws(metrics(packed), metrics(alone))
+  assert_one_update_close(packed_first, alone_first)
+  got, want = final_arrays(packed), final_arrays(alone)
   assert {k: (v.shape, v.dtype) for k, v in got.items()} == {
       k: (v.shape, v.dtype) for k, v in want.items()}
   np.testing.assert_array_equal(got["key"], want["key"])
@@ -104,30 +107,33 @@ def assert_packed_equals_alone(packed_dir, alone_dir):
 def test_packed_redq_runs_equal_their_runs_alone(datasets, tmp_path):
   """Runs of other seeds and seed counts in one program: each one's records equal its run
   alone's, and its checkpoint is the one it writes alone (names, shapes, dtypes, key)."""
-  configs = [config(TASKS[0], "redq", seed=0, num_seeds=1, overrides=ONE),
-             config(TASKS[1], "redq", overrides=ONE)]
-  summaries = run(configs, [tmp_path / "packed" / c.task for c in configs], datasets)
+  configs = [config(TASKS[0], "redq", seed=0, num_seeds=1), config(TASKS[1], "redq")]
+  dirs = {w: [tmp_path / w / c.task for c in configs] for w in ("packed", "first")}
+  summaries = run(configs, dirs["packed"], datasets)
+  first_update(configs, dirs["first"], datasets)
   assert [len(s["max_normalized_score"]["per_seed"]) for s in summaries] == [1, 2]
-  for c in configs:
-    packed, alone = tmp_path / "packed" / c.task, tmp_path / "alone" / c.task
+  for c, packed, packed_first in zip(configs, dirs["packed"], dirs["first"]):
+    alone, alone_first = tmp_path / "alone" / c.task, tmp_path / "alone_first" / c.task
     run([c], [alone], datasets)
-    assert_packed_equals_alone(packed, alone)
+    first_update([c], [alone_first], datasets)
+    assert_packed_equals_alone(packed, alone, packed_first, alone_first)
     saved = json.load(open(packed / "config.json"))
     assert saved["config"] == json.load(open(alone / "config.json"))["config"]
     assert saved["dataset"]["path"] == datasets[c.task]
 
 
-def test_packed_gcql_learner_equals_its_run_alone(datasets, tmp_path):
+def test_packed_gcql_learner_equals_its_run_alone(datasets, packed, tmp_path):
   """The same with the CQL penalty (W = 1 on the offline batches, so the CQL block gathers
   another number of learners packed); the two packed runs learn from their own datasets."""
-  run([config(t, overrides=ONE) for t in TASKS], [tmp_path / "packed" / t for t in TASKS],
-      datasets)
-  alone = tmp_path / TASKS[1]
-  run([config(TASKS[1], overrides=ONE)], [alone], datasets)
-  assert_packed_equals_alone(tmp_path / "packed" / TASKS[1], alone)
-  weights = np.array(metrics(alone)[1]["conservative_weight"])
+  packed_first = [tmp_path / "packed_first" / t for t in TASKS]
+  first_update([config(t) for t in TASKS], packed_first, datasets)
+  alone, alone_first = tmp_path / TASKS[1], tmp_path / "alone_first" / TASKS[1]
+  run([config(TASKS[1])], [alone], datasets)
+  first_update([config(TASKS[1])], [alone_first], datasets)
+  assert_packed_equals_alone(packed[TASKS[1]], alone, packed_first[1], alone_first)
+  weights = np.array(metrics(alone)[-1]["conservative_weight"])
   assert (weights > 0).all() and (weights < 1).all()
-  assert metrics(tmp_path / "packed" / TASKS[0])[0]["critic_loss"] != metrics(alone)[0]["critic_loss"]
+  assert metrics(packed[TASKS[0]])[0]["critic_loss"] != metrics(alone)[0]["critic_loss"]
 
 
 def cli_args(workdirs, datasets):

@@ -13,6 +13,7 @@ from adaptive_q.config import ALGOS, make_config
 from adaptive_q.data import generate_random, normalized_score, write_d4rl
 from adaptive_q.records import ResultsExist
 from adaptive_q import runner
+from tests.test_checkpoint import QUICK
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -24,20 +25,20 @@ def tiny_dataset(tmp_path_factory):
   return str(path)
 
 
-QUICK = {"schedule": dict(t_initial=100, t_online=100, t_offline=100, online_steps=300,
-                          updates_per_call=50, eval_episodes=2),
-         "replay": dict(online_capacity=150, t_start=100)}
+def quick_config(seed=3):
+  """tests/test_checkpoint.py's run (and dataset), so that its compiled programs serve here."""
+  return make_config("hopper_random", "gcql", "quick", seed=seed, num_seeds=2, overrides=QUICK)
 
 
 def test_quick_profile_writes_consistent_metrics(tiny_dataset, tmp_path, capsys):
-  config = make_config("hopper_random", "gcql", "quick", seed=3, num_seeds=2, overrides=QUICK)
+  config = quick_config()
   workdir = str(tmp_path / "run")
   summary = runner.run(config, workdir, profile="quick", env_backend="gymnasium",
                        dataset_path=tiny_dataset, progress=False)
   records = [json.loads(line) for line in open(f"{workdir}/metrics.jsonl")]
-  assert [r["iteration"] for r in records] == [0, 1, 2, 3]
-  assert [r["env_steps"] for r in records] == [0, 100, 200, 300]
-  assert [r["updates"] for r in records] == [100, 200, 300, 400]
+  assert [r["iteration"] for r in records] == [0, 1, 2, 3, 4, 5]
+  assert [r["env_steps"] for r in records] == [0, 100, 200, 300, 400, 500]
+  assert [r["updates"] for r in records] == [100, 200, 300, 400, 500, 600]
   for r in records:
     assert len(r["eval_return"]) == 2
     np.testing.assert_allclose(r["normalized_score"],
@@ -59,7 +60,7 @@ def test_quick_profile_writes_consistent_metrics(tiny_dataset, tmp_path, capsys)
   assert set(summary) == documented["summary.json"]
   # TensorBoard: each record's per-seed fields, averaged over seeds, at step env_steps
   events = tensorboard_scalars(f"{workdir}/tensorboard")
-  assert sorted(events["normalized_score"]) == [0, 100, 200, 300]
+  assert sorted(events["normalized_score"]) == [0, 100, 200, 300, 400, 500]
   for r in records:
     for name in ("normalized_score", "critic_loss"):
       assert events[name][r["env_steps"]] == pytest.approx(np.mean(r[name])), name
@@ -67,7 +68,7 @@ def test_quick_profile_writes_consistent_metrics(tiny_dataset, tmp_path, capsys)
   assert runner.run(config, workdir, profile="quick", env_backend="gymnasium",
                     dataset_path=tiny_dataset, progress=False) == summary
   assert "already holds this finished run" in capsys.readouterr().err
-  other = make_config("hopper_random", "gcql", "quick", seed=4, num_seeds=2, overrides=QUICK)
+  other = quick_config(seed=4)
   with pytest.raises(ResultsExist, match=r"holds a finished run of another configuration "
                                          r"\(config.seed: 3 in config.json, 4 now\); pass "
                                          "--overwrite"):
@@ -102,15 +103,15 @@ def tensorboard_scalars(folder) -> dict[str, dict[int, float]]:
 
 
 def test_progress_bar_counts_updates_and_env_steps(tiny_dataset, tmp_path, capsys):
-  config = make_config("hopper_random", "gcql", "quick", overrides=QUICK)
-  runner.run(config, str(tmp_path / "run"), env_backend="gymnasium", dataset_path=tiny_dataset)
+  runner.run(quick_config(), str(tmp_path / "run"), env_backend="gymnasium",
+             dataset_path=tiny_dataset)
   frames = capsys.readouterr().err.replace("\r", "\n").splitlines()
-  # 100 pre-training updates, then 3 iterations of 100, in chunks of 50
-  seen = [re.search(r"\| (\d+)/400 .*phase=([\w-]+)", f).groups() for f in frames
+  # 100 pre-training updates, then 5 iterations of 100, in chunks of 50
+  seen = [re.search(r"\| (\d+)/600 .*phase=([\w-]+)", f).groups() for f in frames
           if "phase=" in f]
   assert ("0", "compiling") in seen and ("50", "pre-training") in seen
-  assert ("150", "online") in seen and seen[-1] == ("400", "done"), seen
-  assert "env_steps=300" in frames[-1] and "score=" in frames[-1]
+  assert ("150", "online") in seen and seen[-1] == ("600", "done"), seen
+  assert "env_steps=500" in frames[-1] and "score=" in frames[-1]
 
 
 def test_help_shows_each_profiles_presets():

@@ -35,18 +35,16 @@ from tests.test_checkpoint import signal_after_records
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SEEDS, DEVICES, LAST = 4, 4, 6  # online_steps / t_online = 6: records 0..6
+# Pre-training is ONE update, so checkpoint 0 (a run stopped at its first boundary, e.g. by
+# --max_minutes=0) holds the state after one update; batches mix online and offline rows from
+# iteration 1 on (t_start=50 < the 100 rows collected), so W differs between seeds.
 TINY = {"agent": dict(hidden_dims=(32, 32), cql_num_actions=4),
-        "schedule": dict(t_initial=50, t_online=100, t_offline=50, online_steps=100 * LAST,
-                         updates_per_call=50, eval_episodes=1),
-        "replay": dict(batch_size=32, online_capacity=150, t_start=100)}
-# One update of pre-training (checkpoint 0 holds its state), then one iteration of 20 updates
-# whose batches mix online and offline rows (t_start=50 < the 100 rows collected): records and
-# checkpoints 0 and 1.
-ONE = {**TINY, "schedule": dict(TINY["schedule"], t_initial=1, t_offline=20, online_steps=100,
-                                updates_per_call=1),
-       "replay": dict(TINY["replay"], t_start=50)}
+        "schedule": dict(t_initial=1, t_online=100, t_offline=20, online_steps=100 * LAST,
+                         updates_per_call=1, eval_episodes=1),
+        "replay": dict(batch_size=32, online_capacity=150, t_start=50)}
+SHORT = {**TINY, "schedule": dict(TINY["schedule"], online_steps=100)}  # keeps checkpoint 0
 ENV = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={DEVICES}",
-       "JAX_PLATFORMS": "cpu", "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "1"}
+       "JAX_PLATFORMS": "cpu"}
 EXACT = ("iteration", "updates", "env_steps", "online_fraction", "conservative_weight")
 TRAINING = ("critic_loss", "bellman_loss", "cql_penalty", "actor_loss", "alpha", "q_mean",
             "entropy")  # an update's metrics, of the state before it
@@ -108,50 +106,67 @@ def final_arrays(workdir):
   return Checkpointer(os.path.join(workdir, "checkpoints")).load(LAST).arrays
 
 
+def tiny_config(num_seeds=SEEDS, overrides=TINY, task="hopper_random"):
+  return make_config(task, "gcql", "quick", seed=3, num_seeds=num_seeds, overrides=overrides)
+
+
+def run_unsharded(workdir, dataset, **kwargs):
+  runner.run(tiny_config(), workdir, profile="quick", env_backend="gymnasium",
+             dataset_path=dataset, progress=False, num_devices=1, **kwargs)
+
+
 @pytest.fixture(scope="module")
-def one_unsharded(tiny_dataset, tmp_path_factory):
-  """The reference: ONE's 4 seeds on this process's one CPU device."""
+def unsharded(tiny_dataset, tmp_path_factory):
+  """The reference: TINY's 4 seeds on this process's one CPU device."""
   workdir = str(tmp_path_factory.mktemp("unsharded") / "run")
-  config = make_config("hopper_random", "gcql", "quick", seed=3, num_seeds=SEEDS, overrides=ONE)
-  runner.run(config, workdir, profile="quick", env_backend="gymnasium", dataset_path=tiny_dataset,
-             progress=False, num_devices=1)
+  run_unsharded(workdir, tiny_dataset)
   return workdir
 
 
 @pytest.fixture(scope="module")
-def one_sharded(tiny_dataset, tmp_path_factory):
-  """The same run through the CLI, its 4 seeds sharded over 4 devices (one each)."""
-  workdir = str(tmp_path_factory.mktemp("one_sharded") / "run")
-  out = cli("experiments.run", *flag_args(workdir, tiny_dataset, overrides=ONE))
-  assert out.returncode == 0, out.stderr
+def unsharded_first(tiny_dataset, tmp_path_factory):
+  """The same run stopped at its first boundary: checkpoint 0, the state after one update."""
+  workdir = str(tmp_path_factory.mktemp("unsharded_first") / "run")
+  with pytest.raises(runner.RunPaused):
+    run_unsharded(workdir, tiny_dataset, deadline=0.0)
   return workdir
 
 
 @pytest.fixture(scope="module")
 def sharded(tiny_dataset, tmp_path_factory):
-  """TINY through the CLI, its 4 seeds sharded over 4 devices (the resume tests' reference)."""
+  """The same run through the CLI, its 4 seeds sharded over 4 devices (one each)."""
   workdir = str(tmp_path_factory.mktemp("sharded") / "run")
   out = cli("experiments.run", *flag_args(workdir, tiny_dataset))
   assert out.returncode == 0, out.stderr
   return workdir
 
 
-def test_sharded_run_matches_unsharded_per_seed(one_unsharded, one_sharded):
-  saved = json.load(open(f"{one_sharded}/config.json"))
+@pytest.fixture(scope="module")
+def sharded_first(tiny_dataset, tmp_path_factory):
+  """That run stopped at its first boundary (--max_minutes=0: exit status 75, checkpoint 0)."""
+  workdir = str(tmp_path_factory.mktemp("sharded_first") / "run")
+  out = cli("experiments.run", *flag_args(workdir, tiny_dataset), "--max_minutes=0")
+  assert out.returncode == 75 and "RunPaused:" in out.stderr, out.stderr
+  return workdir
+
+
+def test_sharded_run_matches_unsharded_per_seed(unsharded, sharded, unsharded_first,
+                                                 sharded_first):
+  saved = json.load(open(f"{sharded}/config.json"))
   assert saved["sharding"] == {"devices": 4, "processes": 1, "seeds_per_device": 1,
                                "first_seed": 0, "local_seeds": 4}
-  assert json.load(open(f"{one_unsharded}/config.json"))["sharding"]["devices"] == 1
-  assert saved["config"] == json.load(open(f"{one_unsharded}/config.json"))["config"]
-  got, want = metrics(one_sharded), metrics(one_unsharded)
-  assert len(want) == 2
-  assert_same_draws(got, want)
+  assert json.load(open(f"{unsharded}/config.json"))["sharding"]["devices"] == 1
+  assert saved["config"] == json.load(open(f"{unsharded}/config.json"))["config"]
+  want = metrics(unsharded)
+  assert len(want) == LAST + 1
+  assert_same_draws(metrics(sharded), want)
   # W differs between seeds within a step, so the per-device CQL blocks differ from the 4-seed one
-  weights = np.array(want[1]["conservative_weight"])
+  weights = np.array(want[-1]["conservative_weight"])
   assert (weights > 0).all() and (weights < 1).all() and len(set(weights)) > 1
-  assert_one_update_close(one_sharded, one_unsharded)
-  a, b = (Checkpointer(os.path.join(d, "checkpoints")).load(1).arrays
-          for d in (one_sharded, one_unsharded))
-  assert {k: (v.shape, v.dtype) for k, v in a.items()} == {k: (v.shape, v.dtype) for k, v in b.items()}
+  assert_one_update_close(sharded_first, unsharded_first)
+  a, b = final_arrays(sharded), final_arrays(unsharded)
+  layout = lambda arrays: {k: (v.shape, v.dtype) for k, v in arrays.items()}
+  assert layout(a) == layout(b)
   for k in b:  # the key and the counters; no float of a trained state (see the module doc)
     if not np.issubdtype(b[k].dtype, np.floating):
       np.testing.assert_array_equal(a[k], b[k], err_msg=k)
@@ -163,11 +178,11 @@ def test_packed_runs_sharded_match_unsharded(tiny_dataset, tmp_path):
   other = str(tmp_path / "hopper_medium.hdf5")
   write_d4rl(other, generate_random("hopper", 1500, seed=1), {"task": "hopper_medium"})
   tasks, paths = ("hopper_random", "hopper_medium"), (tiny_dataset, other)
-  configs = [make_config(t, "gcql", "quick", seed=3, num_seeds=2, overrides=ONE) for t in tasks]
+  configs = [tiny_config(2, SHORT, t) for t in tasks]
   runner.run_packed(configs, [str(tmp_path / "one" / t) for t in tasks], paths, profile="quick",
                     env_backend="gymnasium", progress=False, num_devices=1)
   args = [a for a in flag_args(str(tmp_path / "four" / "{task}"), tiny_dataset, num_seeds=2,
-                               overrides=ONE)
+                               overrides=SHORT)
           if not a.startswith(("--config=", "--dataset_path="))]
   out = cli("experiments.run", *args, f"--config={','.join(tasks)}",
             *(f"--dataset_path={p}" for p in paths))
@@ -247,14 +262,14 @@ def free_port():
     return s.getsockname()[1]
 
 
-def test_two_processes_split_the_seeds(tiny_dataset, one_sharded, tmp_path):
+def test_two_processes_split_the_seeds(tiny_dataset, sharded, sharded_first, tmp_path):
   """jax.distributed on one machine: 2 processes x 2 CPU devices (gloo stands in for NCCL).
   Process p runs global seeds [2p, 2p + 2), each with the keys of its global index, and writes
   <workdir>/process_<p>. Its host envs are seeded from (seed, p), so episodes (hence the online
   rows) differ from the one-process run; what the keys decide does not: the draws, and the
   parameters and first update (pre-training: dataset and keys only)."""
   workdir, port = str(tmp_path / "run"), free_port()
-  args = flag_args(workdir, tiny_dataset, overrides=ONE)
+  args = flag_args(workdir, tiny_dataset, overrides=SHORT)
   procs = [subprocess.Popen(
       [sys.executable, "-m", "experiments.run", *args], cwd=REPO, stdout=subprocess.PIPE,
       stderr=subprocess.PIPE, text=True,
@@ -265,7 +280,7 @@ def test_two_processes_split_the_seeds(tiny_dataset, one_sharded, tmp_path):
   outs = [proc.communicate(timeout=600) for proc in procs]
   assert [proc.returncode for proc in procs] == [0, 0], [err[-2000:] for _, err in outs]
   assert sorted(os.listdir(workdir)) == ["process_0", "process_1"]
-  one = metrics(one_sharded)
+  one = metrics(sharded)
   for p in range(2):
     run = os.path.join(workdir, f"process_{p}")
     saved = json.load(open(f"{run}/config.json"))
@@ -274,27 +289,24 @@ def test_two_processes_split_the_seeds(tiny_dataset, one_sharded, tmp_path):
     mine = slice(2 * p, 2 * p + 2)
     records = metrics(run)
     assert [r["iteration"] for r in records] == [0, 1]
-    assert_same_draws(records, one, mine)
-    assert_one_update_close(run, one_sharded, mine)
+    assert_same_draws(records, one[:2], mine)
+    assert_one_update_close(run, sharded_first, mine)
     assert len(json.load(open(f"{run}/summary.json"))["final_normalized_score"]["per_seed"]) == 2
 
 
-def test_sharded_run_resumes_on_another_device_count(tiny_dataset, sharded, tmp_path):
-  """A 4-device run's checkpoint continues on this process's one device."""
+def test_sharded_run_resumes_on_another_device_count(tiny_dataset, sharded, unsharded, tmp_path):
+  """A 4-device run's checkpoint continues on this process's one device (on the program of
+  `unsharded`)."""
   workdir = str(tmp_path / "run")
   shutil.copytree(sharded, workdir)
   os.remove(f"{workdir}/summary.json")
   shutil.rmtree(f"{workdir}/checkpoints/iter_{LAST:06d}")  # resume from iteration LAST - 1
-  config = make_config("hopper_random", "gcql", "quick", seed=3, num_seeds=SEEDS, overrides=TINY)
-  runner.run(config, workdir, profile="quick", env_backend="gymnasium", dataset_path=tiny_dataset,
-             progress=False, num_devices=1)
+  run_unsharded(workdir, tiny_dataset)
   resumes = json.load(open(f"{workdir}/config.json"))["resumes"]
   assert [(r["iteration"], r["devices"]) for r in resumes] == [(LAST - 1, 1)]
   got, want = metrics(workdir), metrics(sharded)
   assert got[:LAST - 1] == want[:LAST - 1]  # the records written before the checkpoint
-  for g, w in zip(got, want):  # the last iteration trained on another program: draws only
-    for k in EXACT:
-      assert g[k] == w[k], k
+  assert_same_draws(got, want)  # the last iteration trained on another program: draws only
 
 
 def test_multi_process_detection(monkeypatch):
