@@ -23,7 +23,7 @@ import numpy as np
 
 from adaptive_q.envs.base import EnvSpec, Policy
 from adaptive_q.envs.local_envs import PHYSICS, LocalEnvs, make_gym_env
-from adaptive_q.envs.pool import EnvPool
+from adaptive_q.envs.pool import REPLY_TIMEOUT_S, EnvPool
 
 
 def env_seeds(seed: int, n: int) -> list[int]:
@@ -42,12 +42,13 @@ class HostCollectors:
 
 class GymnasiumBackend:
   """EnvBackend over `gymnasium.make('<Task>-v5')` envs; `num_workers` > 0 steps them in that
-  many worker processes (adaptive_q/envs/pool.py) with the same results. close() (or garbage
-  collection, or interpreter exit) stops the workers."""
+  many worker processes (adaptive_q/envs/pool.py) with the same results, and a worker that
+  sends no reply within `worker_timeout_s` (stopped or hung) is an EnvWorkerError. close() (or
+  garbage collection, or interpreter exit) stops the workers."""
   kind = "gymnasium"
 
   def __init__(self, name: str, d4rl_v2: bool = False, reset_noise_scale: float | None = None,
-               num_workers: int = 0):
+               num_workers: int = 0, worker_timeout_s: float | None = None):
     if num_workers < 0:
       raise ValueError(f"num_workers={num_workers} must be >= 0 (0: step the envs in this process)")
     env_args = (name, d4rl_v2, reset_noise_scale)
@@ -60,7 +61,8 @@ class GymnasiumBackend:
     self.num_workers = num_workers
     self._pool = None
     if num_workers:
-      self._pool = EnvPool(env_args, num_workers)
+      timeout = REPLY_TIMEOUT_S if worker_timeout_s is None else worker_timeout_s
+      self._pool = EnvPool(env_args, num_workers, timeout)
     self._eval_envs = (self._pool.group("eval") if self._pool
                        else LocalEnvs(self._make, False, [probe]))
 
