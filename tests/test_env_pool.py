@@ -117,6 +117,8 @@ def test_replaced_collectors_and_bad_worker_counts_are_refused(hopper):
     pooled.collect(NoisyLinearPolicy(), params, old, 1)
   with pytest.raises(ValueError, match="num_workers=-1 must be >= 0"):
     GymnasiumBackend("hopper", num_workers=-1)
+  with pytest.raises(ValueError, match=r"worker_timeout_s=0 must be > 0 \(seconds\)"):
+    GymnasiumBackend("hopper", num_workers=2, worker_timeout_s=0)
 
 
 def alive(pid: int) -> bool:

@@ -147,6 +147,8 @@ class GymnasiumBackend:
                num_workers: int = 0, worker_timeout_s: float | None = None):
     if num_workers < 0:
       raise ValueError(f"num_workers={num_workers} must be >= 0 (0: step the envs in this process)")
+    if worker_timeout_s is not None and not worker_timeout_s > 0:
+      raise ValueError(f"worker_timeout_s={worker_timeout_s} must be > 0 (seconds)")
     env_args = (name, d4rl_v2, reset_noise_scale)
     self._make = functools.partial(make_gym_env, *env_args)
     probe = self._make()
