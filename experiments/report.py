@@ -26,6 +26,7 @@ from typing import Sequence
 import numpy as np
 from absl import app, flags
 
+from experiments import plotting
 from experiments.paper import numbers
 
 FLAGS = flags.FLAGS
@@ -122,13 +123,8 @@ def table(runs: list[dict]) -> str:
 
 def plot(runs: list[dict], path: str) -> bool:
   """Writes the curves to `path`; False (and a note on stderr) without matplotlib."""
-  try:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-  except ImportError:
-    print(f"note: {path} not written: matplotlib is not installed (pip install -e \".[plot]\")",
-          file=sys.stderr)
+  plt = plotting.pyplot(path)
+  if plt is None:
     return False
   by_task = collections.defaultdict(list)
   for r, label in zip(runs, labels(runs)):

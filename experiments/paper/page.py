@@ -7,8 +7,8 @@ from __future__ import annotations
 
 import json
 import os
-import sys
 
+from experiments import plotting
 from experiments.campaign import spec as campaign_spec
 from experiments.campaign import timing
 from experiments.paper import cells as cells_lib
@@ -75,13 +75,8 @@ def plot(exp: Experiment, campaign: campaign_spec.Campaign, cells: dict, path: s
   """The figure's panels (a task each): per column the mean normalized score over its done
   seeds against online steps with a one-std band; a panel without runs says so. False (and a
   note on stderr) without matplotlib."""
-  try:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-  except ImportError:
-    print(f"note: {path} not written: matplotlib is not installed (pip install -e \".[plot]\")",
-          file=sys.stderr)
+  plt = plotting.pyplot(path)
+  if plt is None:
     return False
   rows, cols = exp.panels or (1, len(campaign.tasks))
   fig, axes = plt.subplots(rows, cols, figsize=(3.6 * cols, 2.9 * rows), squeeze=False)
