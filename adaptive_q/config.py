@@ -30,6 +30,8 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, Mapping, Optional
 
+import numpy as np
+
 from adaptive_q.agents import LEARNERS, AgentConfig, learner_class, rule_errors, rule_flag
 from adaptive_q.envs.tasks import ENVS, TASKS
 from adaptive_q.knobs import at_least, knob, show, value_errors
@@ -307,7 +309,13 @@ def validate(config: Config) -> None:
     raise ValueError("invalid config: " + "; ".join(errors))
 
 
-PACK_FREE = ("task", "seed", "num_seeds")  # what runs packed into one program may differ in
+PACK_FREE = ("task", "seed", "num_seeds", "algo")  # what runs packed into one program may differ in
+# ... and these values, which a packed program holds per learner (an [S] array where its runs
+# differ, loop.make_train_chunk; the constant it is alone): p and the W rule of OORB (the GCQL
+# ablations, REDQ, TD3BC's p), the CQL weight. Each only selects or scales a number, so no shape,
+# branch or draw depends on it. {field: its section}.
+LEARNER_VALUES = {"online_prob": "replay", "weight_online": "replay", "weight_offline": "replay",
+                  "cql_alpha": "agent"}
 
 
 def _flat(tree: dict, prefix: str = "") -> dict:
@@ -317,22 +325,44 @@ def _flat(tree: dict, prefix: str = "") -> dict:
   return out
 
 
+def _shared(config: Config) -> dict:
+  """The values every run of one program must share: all but PACK_FREE and LEARNER_VALUES."""
+  per_learner = {f"{section}.{name}" for name, section in LEARNER_VALUES.items()}
+  flat = _flat({k: v for k, v in to_dict(config).items() if k not in PACK_FREE})
+  return {k: v for k, v in flat.items() if k not in per_learner}
+
+
 def check_packable(configs) -> None:
   """Raises ValueError unless the runs of `configs` can share one compiled program: one env, and
-  every value but task, seed and num_seeds (PACK_FREE) the same (method, agent, replay,
-  schedule: constants of the compiled update)."""
+  every value but task, seed, num_seeds, the preset's name (PACK_FREE) and the LEARNER_VALUES
+  the same (the update rule, shapes, schedule: constants of the compiled update)."""
   envs = sorted({c.env_name for c in configs})
   if len(envs) > 1:
     raise ValueError(f"runs packed into one program need one env, got {', '.join(envs)} (tasks "
                      f"{', '.join(c.task for c in configs)}); run each env on its own")
-  shared = lambda c: _flat({k: v for k, v in to_dict(c).items() if k not in PACK_FREE})
-  first = shared(configs[0])
+  first = _shared(configs[0])
   for c in configs[1:]:
-    other = shared(c)
-    differ = [f"{k}: {first[k]!r} vs {other[k]!r}" for k in first if first[k] != other[k]]
+    other = _shared(c)
+    keys = list(first) + [k for k in other if k not in first]  # agent.rule: a dict or None
+    differ = [f"{k}: {first.get(k, '<none>')!r} vs {other.get(k, '<none>')!r}" for k in keys
+              if first.get(k, "<none>") != other.get(k, "<none>")]
     if differ:
-      raise ValueError(f"{c.task} cannot share a program with {configs[0].task}: they differ in "
-                       f"{'; '.join(differ)}; packed runs differ only in task, seed and num_seeds")
+      raise ValueError(f"{c.task} {c.algo} cannot share a program with {configs[0].task} "
+                       f"{configs[0].algo}: they differ in {'; '.join(differ)}; packed runs "
+                       f"differ only in task, seed, num_seeds and the per-learner values "
+                       f"{', '.join(LEARNER_VALUES)}")
+
+
+def learner_values(configs) -> dict[str, np.ndarray]:
+  """{field: float32 [S]} of the LEARNER_VALUES in which the runs of `configs` differ, learner by
+  learner (run r's value for each of its num_seeds learners, runs end to end); {} when they
+  share every one (a run alone: its program holds them as constants, as before packing)."""
+  out = {}
+  for name, section in LEARNER_VALUES.items():
+    values = [getattr(getattr(c, section), name) for c in configs]
+    if len(set(values)) > 1:
+      out[name] = np.repeat(np.asarray(values, np.float32), [c.num_seeds for c in configs])
+  return out
 
 
 def to_dict(config: Config) -> dict:

@@ -1,7 +1,8 @@
 """Algorithm 1 for S learners at once: pre-train, then {collect T_on, update T_off} to the budget.
 
-The learners are one run's seeds, or the seeds of several runs of one env and method packed into
-one compiled program (each run with its own dataset, keys, envs and records: `Trainer`).
+The learners are one run's seeds, or the seeds of several runs of one env and update rule packed
+into one compiled program (each run with its own dataset, keys, envs and records, and its own p,
+W rule and CQL weight: `Trainer`).
 The data path runs one way:
   datasets --> DeviceReplay (on the device once each, shared by the seeds of a run)
   per iteration: env.collect(actor) -> transitions -> DeviceReplay.add
@@ -27,7 +28,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from adaptive_q.config import Config, ReplayConfig, check_packable
+from adaptive_q.config import (LEARNER_VALUES, Config, ReplayConfig, check_packable,
+                               learner_values)
 from adaptive_q.agents import Learner, make_learner, seed_keys
 from adaptive_q.replay import FIELDS, DeviceReplay, dataset_to_rows, transitions_to_rows
 from adaptive_q.sharding import AXIS, SeedLayout
@@ -44,8 +46,21 @@ def learner_keys(keys, run_of, index_in_run):
   return jax.vmap(lambda r, i: jax.random.fold_in(keys[r], i))(run_of, index_in_run)
 
 
+def with_learner_values(learner: Learner, replay_config: ReplayConfig, values: Mapping):
+  """(learner, replay config) whose LEARNER_VALUES fields named in `values` hold those [S]
+  arrays, one value per learner, instead of the program's constant (the samplers and updates
+  read them per learner: replay.per_learner, GCQL's and CQL's W * cql_alpha * gap)."""
+  def replaced(section, fields):
+    own = {k: v for k, v in values.items() if LEARNER_VALUES[k] == section}
+    return dataclasses.replace(fields, **own) if own else fields
+  agent = replaced("agent", learner.config)
+  learner = learner if agent is learner.config else dataclasses.replace(learner, config=agent)
+  return learner, replaced("replay", replay_config)
+
+
 def make_train_chunk(learner: Learner, replay_config: ReplayConfig, num_updates: int,
-                     layout: Optional[SeedLayout] = None, runs: Optional[Sequence[int]] = None):
+                     layout: Optional[SeedLayout] = None, runs: Optional[Sequence[int]] = None,
+                     values: Optional[Mapping[str, np.ndarray]] = None):
   """jit(state, replay, key) -> (state, per-seed means of the metrics over `num_updates`).
 
   The whole chunk is one compiled `lax.scan`: `learner.sampler` draws the batches of
@@ -57,12 +72,15 @@ def make_train_chunk(learner: Learner, replay_config: ReplayConfig, num_updates:
   what seed k of run r draws when the run is alone. None: the learners are one run's seeds and
   the chunk takes that run's key.
 
+  `values` (config.learner_values): {field: [S]} of the LEARNER_VALUES in which the packed runs
+  differ, per learner of the whole program; the chunk holds them as a constant array and each
+  learner (on its device) reads its own. None or {}: every learner has the configs' values.
+
   With a sharded `layout` (adaptive_q/sharding.py), `learner` holds ONE device's learners (S / D)
   and the chunk runs under shard_map: device d updates learners [d S/D, (d+1) S/D) with their own
   keys, so each one draws what it draws unsharded (its floats agree up to rounding:
   tests/test_sharding.py).
   """
-  sample = learner.sampler
   sharded = layout is not None and layout.sharded
   sizes = tuple(runs) if runs is not None else (
       learner.num_seeds * (layout.num_devices if sharded else 1),)
@@ -73,12 +91,14 @@ def make_train_chunk(learner: Learner, replay_config: ReplayConfig, num_updates:
     first = jax.lax.axis_index(AXIS) * learner.num_seeds if sharded else 0
     local = first + jnp.arange(learner.num_seeds)
     run, index = jnp.asarray(run_of)[local], jnp.asarray(index_in_run)[local]
+    own_learner, own_replay = with_learner_values(
+        learner, replay_config, {k: jnp.asarray(v)[local] for k, v in (values or {}).items()})
 
     def body(state, step_keys):  # [R, 2]: each run's key of this step
       k_sample, k_update = (learner_keys(k, run, index)
                             for k in jnp.swapaxes(jax.vmap(jax.random.split)(step_keys), 0, 1))
-      batch, weights, from_online = sample(state, replay, k_sample, replay_config)
-      state, metrics = learner.step(state, batch, weights, k_update)
+      batch, weights, from_online = own_learner.sampler(state, replay, k_sample, own_replay)
+      state, metrics = own_learner.step(state, batch, weights, k_update)
       metrics["online_fraction"] = from_online.astype(jnp.float32)
       return state, metrics
     steps = jnp.swapaxes(jax.vmap(lambda k: jax.random.split(k, num_updates))(keys), 0, 1)
@@ -139,10 +159,11 @@ def merge_records(records: Sequence[dict]) -> dict:
 class Trainer:
   """Holds everything Algorithm 1 needs; `run` drives it and reports each iteration.
 
-  One run (S seeds of one config), or several runs packed into one program: the configs of one
-  env and method (config.check_packable: they differ in task, seed and num_seeds only), each with
-  its own dataset. Run r's learners are `slices[r]` of the learner axis; each has its own keys
-  (run r's from PRNGKey(its seed), as when it runs alone), W draws, dataset and online rows,
+  One run (S seeds of one config), or several runs packed into one program: configs of one env
+  and update rule (config.check_packable: they differ in task, seed, num_seeds, the preset's name
+  and the LEARNER_VALUES only), each with its own dataset. Run r's learners are `slices[r]` of
+  the learner axis; each has its own keys (run r's from PRNGKey(its seed), as when it runs
+  alone), p, W rule and CQL weight (config.learner_values), W draws, dataset and online rows,
   collector envs and evaluation episodes."""
 
   def __init__(self, config, env, dataset, normalize: Callable[[np.ndarray], np.ndarray],
@@ -154,7 +175,7 @@ class Trainer:
     self.configs = (config,) if isinstance(config, Config) else tuple(config)
     datasets = [dataset] * len(self.configs) if isinstance(dataset, Mapping) else list(dataset)
     check_packable(self.configs)
-    self.config = config = self.configs[0]  # agent, replay, schedule and env are every run's
+    self.config = config = self.configs[0]  # every run's agent, replay, ... but LEARNER_VALUES
     self.env, self.normalize = env, normalize
     sizes = [c.num_seeds for c in self.configs]
     self.layout = layout = layout or SeedLayout(sum(sizes))
@@ -179,7 +200,7 @@ class Trainer:
     device_learner = (make_learner(config.agent, spec.obs_dim, spec.act_dim, layout.seeds_per_device)
                       if layout.sharded else self.learner)
     self._chunk = make_train_chunk(device_learner, config.replay, s.updates_per_call, layout,
-                                   runs=sizes)
+                                   runs=sizes, values=learner_values(self.configs))
     self.updates, self.env_steps = 0, 0
     self.iteration = 0  # the iteration whose training was dispatched last
     self.pending = None  # its (chunks, info) as dispatched, then its training record

@@ -191,8 +191,9 @@ def run_packed(configs: Sequence[config_lib.Config], workdirs: Sequence[str],
                overwrite: bool = False, progress: bool = True, resume: bool = True,
                checkpoint_every: int = 1, num_devices: Optional[int] = None,
                deadline: Optional[float] = None, env_workers: int = 0) -> list[dict]:
-  """`run` for several runs of one env and method (config.check_packable: they differ in task,
-  seed and num_seeds only) whose learners share one compiled program, each on its own dataset
+  """`run` for several runs of one env and update rule (config.check_packable: they differ in
+  task, seed, num_seeds, the preset's name and config.LEARNER_VALUES only, e.g. the GCQL
+  ablations) whose learners share one compiled program, each on its own dataset
   (`dataset_paths[r]`, None: its task's; a file named by several runs is stored once). Run r
   writes the standard run directory to `workdirs[r]`, as it would alone, and its checkpoints are
   the ones it would write alone. Returns the summaries in order.
@@ -315,11 +316,12 @@ def _run_together(configs, records, checkpoints, infos, datasets, layout, backen
 
 
 def _pack_info(configs) -> list[dict]:
-  """config.json's `pack` of each packed run: the runs of its program (task, seed, num_seeds) and
-  its learners there [first, last + 1); nothing for a run alone."""
+  """config.json's `pack` of each packed run: the runs of its program (task, algo, seed,
+  num_seeds) and its learners there [first, last + 1); nothing for a run alone."""
   if len(configs) == 1:
     return [{}]
-  runs = [{"task": c.task, "seed": c.seed, "num_seeds": c.num_seeds} for c in configs]
+  runs = [{"task": c.task, "algo": c.algo, "seed": c.seed, "num_seeds": c.num_seeds}
+          for c in configs]
   ends = np.cumsum([c.num_seeds for c in configs]).tolist()
   return [{"pack": {"runs": runs, "learners": [end - c.num_seeds, end]}}
           for c, end in zip(configs, ends)]
@@ -382,8 +384,9 @@ def _drive(trainer: Trainer, records: list, checkpoints: list, written: list, ck
   """trainer.run with each run's records, TensorBoard events and checkpoints, the stop signal,
   the deadline and a progress bar."""
   config = trainer.config
-  tasks = "+".join(c.task for c in trainer.configs)
-  bar = ProgressBar(trainer, f"{tasks} {config.algo}") if progress else None
+  tasks, algos = ("+".join(dict.fromkeys(getattr(c, k) for c in trainer.configs))
+                  for k in ("task", "algo"))
+  bar = ProgressBar(trainer, f"{tasks} {algos}") if progress else None
   events = [TensorBoardEvents(r.workdir, len(w) * config.schedule.t_online)
             for r, w in zip(records, written)]
 

@@ -3,7 +3,10 @@ r"""Runs one method on one task for --num_seeds seeds: `python -m experiments.ru
 Several tasks of one env (`--config=hopper_random,hopper_medium`) pack their runs into one
 compiled program: each task's --num_seeds seeds train on its own dataset and write its own run
 directory (`--workdir` with `{task}`, e.g. --workdir=runs/{task}_gcql_s0), exactly the directory
-the task's run writes alone (BUILD.md "Packing runs").
+the task's run writes alone (BUILD.md "Packing runs"). So do methods of one update rule that differ
+only in p, the W rule and cql_alpha, each a --variant=NAME:ALGO[:FLAG=VALUE...] instead of --algo
+(`--variant=gcql:gcql --variant=gcql_wo:gcql_wo --variant=p0.3:gcql:online_prob=0.3
+--workdir=runs/{task}_{variant}_s0`).
 
 Every field of the agent, replay and schedule configs is also a flag (e.g. --online_prob=0.3,
 --t_initial=200000, --cql_alpha=5), and so is every knob of each learner's own section, named
@@ -21,6 +24,7 @@ from __future__ import annotations
 
 import logging
 import os
+import re
 import sys
 import time
 import typing
@@ -35,6 +39,11 @@ FLAGS = flags.FLAGS
 flags.DEFINE_list("config", None, "Task: <env>_<dataset>; several tasks of one env, "
                   "comma-separated, pack their runs into one program (one run directory each).")
 flags.DEFINE_enum("algo", "gcql", tuple(config_lib.ALGOS), "Method (a preset of the same learner).")
+flags.DEFINE_multi_string("variant", None, "NAME:ALGO[:FLAG=VALUE...]: a run per --config task of "
+                          "method ALGO with these config flags over the others, named NAME in "
+                          "--workdir's {variant}; several pack into one program (config."
+                          "check_packable: they may differ in p, the W rule and cql_alpha). "
+                          "Instead of --algo.")
 flags.DEFINE_enum("profile", "paper", tuple(config_lib.PROFILES), "paper: section 5.1; quick: CPU smoke.")
 flags.DEFINE_integer("seed", 0, "Base seed; seed s of --num_seeds derives from it.")
 flags.DEFINE_integer("num_seeds", 1, "Seeds run together (vmapped), sharded over --num_devices; "
@@ -87,26 +96,76 @@ _define_config_flags()
 __doc__ += "\n" + flag_help.knob_table() + "\n"  # --help prints the docstring, then the flags above
 
 
-def overrides_from_flags() -> dict:
-  """make_config's overrides from the config flags given; ValueError for a learner's own knob
-  when --algo (or --learner) runs another learner."""
-  values, learner = {}, FLAGS.learner or config_lib.preset_learner(FLAGS.algo)
-  for name, flag in config_lib.CONFIG_FLAGS.items():
-    value = FLAGS[name].value
-    if value is None:
-      continue
+def _typed(name: str, value):
+  """A config flag's parsed value as make_config takes it (a list flag's: a tuple of ints)."""
+  if not isinstance(value, list):
+    return value
+  try:
+    return tuple(int(v) for v in value)
+  except ValueError:
+    raise ValueError(f"--{name}={','.join(value)}: expected comma-separated integers, e.g. "
+                     f"--{name}=256,256") from None
+
+
+def given_flags() -> dict:
+  """{flag: value} of the config flags given on the command line."""
+  return {name: _typed(name, FLAGS[name].value) for name in config_lib.CONFIG_FLAGS
+          if FLAGS[name].value is not None}
+
+
+def overrides_for(algo: str, values: dict) -> dict:
+  """make_config's overrides from config flag values; ValueError for a learner's own knob when
+  `algo` (or the values' learner) runs another learner."""
+  learner = values.get("learner") or config_lib.preset_learner(algo)
+  for name in values:
+    flag = config_lib.CONFIG_FLAGS[name]
     if flag.learner is not None and flag.learner != learner:
       users = [a for a in config_lib.ALGOS if config_lib.preset_learner(a) == flag.learner]
       raise ValueError(f"--{name} is a knob of learner {flag.learner} (--algo={'|'.join(users)}), "
-                       f"but --algo={FLAGS.algo} runs learner {learner}; drop it or change --algo")
-    if isinstance(value, list):
-      try:
-        value = tuple(int(v) for v in value)
-      except ValueError:
-        raise ValueError(f"--{name}={','.join(value)}: expected comma-separated integers, e.g. "
-                         f"--{name}=256,256") from None
-    values[name] = value
+                       f"but --algo={algo} runs learner {learner}; drop it or change --algo")
   return config_lib.flag_overrides(values)
+
+
+VARIANT_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")  # a folder name
+
+
+def parse_variant(text: str) -> tuple[str, str, dict]:
+  """(name, algo, {flag: value}) of a --variant=NAME:ALGO[:FLAG=VALUE...]; each value parsed
+  by that config flag's own parser. ValueError naming the mistake."""
+  name, _, rest = text.partition(":")
+  algo, *assignments = rest.split(":")
+  if not VARIANT_NAME.fullmatch(name) or not algo:
+    raise ValueError(f"--variant={text} must look like NAME:ALGO[:FLAG=VALUE...], NAME a folder "
+                     "name, e.g. --variant=p0.3:gcql:online_prob=0.3")
+  if algo not in config_lib.ALGOS:
+    raise ValueError(f"--variant={text}: unknown algo {algo!r}; choose one of: "
+                     f"{', '.join(config_lib.ALGOS)}")
+  values = {}
+  for assignment in assignments:
+    flag, equals, value = assignment.partition("=")
+    if flag not in config_lib.CONFIG_FLAGS or not equals:
+      raise ValueError(f"--variant={text}: {assignment!r} is not FLAG=VALUE of a config flag "
+                       "(e.g. online_prob=0.3)")
+    try:
+      values[flag] = _typed(flag, FLAGS[flag].parser.parse(value))
+    except ValueError as e:
+      raise ValueError(f"--variant={text}: {flag}={value}: {e}") from None
+  return name, algo, values
+
+
+def variants() -> list[tuple[str, str, dict]]:
+  """(name, algo, {flag: value}) per --variant, or the one run of --algo named by it."""
+  if not FLAGS.variant:
+    return [(FLAGS.algo, FLAGS.algo, {})]
+  if FLAGS["algo"].present:
+    raise ValueError("--variant names each run's method; drop --algo")
+  out = [parse_variant(v) for v in FLAGS.variant]
+  names = [name for name, _, _ in out]
+  repeated = sorted({n for n in names if names.count(n) > 1})
+  if repeated:
+    raise ValueError(f"--variant names {', '.join(repeated)} more than once; give each its own "
+                     "name")
+  return out
 
 
 def fail(message: str) -> typing.NoReturn:
@@ -115,19 +174,28 @@ def fail(message: str) -> typing.NoReturn:
   sys.exit(1)
 
 
-def build_configs() -> list[config_lib.Config]:
-  """One config per --config task (their runs are packed into one program when several)."""
+def build_runs() -> list[tuple[str, config_lib.Config]]:
+  """(variant name, config) per run: each --config task x each --variant (or --algo); their
+  runs are packed into one program when several."""
   if not FLAGS.config:
     raise ValueError(f"--config is required; one of: {', '.join(config_lib.TASKS)}")
   repeated = sorted({t for t in FLAGS.config if FLAGS.config.count(t) > 1})
   if repeated:
     raise ValueError(f"--config names {', '.join(repeated)} more than once; name each task once "
                      "(--num_seeds gives each task its seeds)")
-  overrides = overrides_from_flags()
-  configs = [config_lib.make_config(task, FLAGS.algo, FLAGS.profile, FLAGS.seed, FLAGS.num_seeds,
-                                    overrides) for task in FLAGS.config]
-  config_lib.check_packable(configs)
-  return configs
+  given = given_flags()
+  columns = [(name, algo, overrides_for(algo, {**given, **own}))
+             for name, algo, own in variants()]
+  runs = [(name, config_lib.make_config(task, algo, FLAGS.profile, FLAGS.seed, FLAGS.num_seeds,
+                                        overrides))
+          for task in FLAGS.config for name, algo, overrides in columns]
+  config_lib.check_packable([c for _, c in runs])
+  return runs
+
+
+def build_configs() -> list[config_lib.Config]:
+  """One config per run (`build_runs`)."""
+  return [c for _, c in build_runs()]
 
 
 def build_config() -> config_lib.Config:
@@ -151,15 +219,18 @@ def dataset_paths(tasks: list[str]) -> list[typing.Optional[str]]:
   return [path or None for path in given]
 
 
-def workdirs(configs: list[config_lib.Config]) -> list[str]:
-  """Each run's directory: --workdir (default runs/{task}_<algo>_<profile>_s<seed>) with
-  '{task}' replaced by its task."""
-  c = configs[0]
-  template = FLAGS.workdir or os.path.join("runs", f"{{task}}_{c.algo}_{FLAGS.profile}_s{c.seed}")
-  if len(configs) > 1 and "{task}" not in template:
-    raise ValueError(f"--workdir={template} must contain {{task}} when --config names several "
-                     "tasks (each run writes its own directory), e.g. --workdir=runs/{task}_s0")
-  return [template.replace("{task}", config.task) for config in configs]
+def workdirs(runs: list[tuple[str, config_lib.Config]]) -> list[str]:
+  """Each run's directory: --workdir (default runs/{task}_<algo>_<profile>_s<seed>, with
+  --variant runs/{task}_{variant}_<profile>_s<seed>) with '{task}' and '{variant}' replaced."""
+  c = runs[0][1]
+  method = "{variant}" if FLAGS.variant else c.algo
+  template = FLAGS.workdir or os.path.join("runs", f"{{task}}_{method}_{FLAGS.profile}_s{c.seed}")
+  for key, flag, count in (("task", "--config", len(FLAGS.config)),
+                           ("variant", "--variant", len(runs) // len(FLAGS.config))):
+    if count > 1 and f"{{{key}}}" not in template:
+      raise ValueError(f"--workdir={template} must contain {{{key}}} when {flag} names several "
+                       f"(each run writes its own directory), e.g. --workdir=runs/{{{key}}}_s0")
+  return [template.replace("{task}", c.task).replace("{variant}", name) for name, c in runs]
 
 
 def deadline() -> typing.Optional[float]:
@@ -188,8 +259,10 @@ def main(argv):
   from adaptive_q import sharding
   sharding.initialize_distributed()  # before anything touches a JAX backend
   try:
-    configs = build_configs()
-    paths, dirs = dataset_paths(FLAGS.config), workdirs(configs)
+    runs = build_runs()
+    configs = [c for _, c in runs]
+    paths = [p for p in dataset_paths(FLAGS.config) for _ in range(len(runs) // len(FLAGS.config))]
+    dirs = workdirs(runs)
   except ValueError as e:
     fail(str(e))
   import jax
@@ -215,9 +288,9 @@ def main(argv):
     sys.exit(getattr(e, "exit_code", 1))
   except ValueError as e:  # runs that cannot be packed (one process, distinct workdirs)
     fail(str(e))
-  for config, summary, workdir in zip(configs, summaries, dirs):
+  for (name, config), summary, workdir in zip(runs, summaries, dirs):
     best, final = summary["max_normalized_score"], summary["final_normalized_score"]
-    print(f"{config.task} {config.algo} x{len(best['per_seed'])}: max normalized "
+    print(f"{config.task} {name} x{len(best['per_seed'])}: max normalized "
           f"{best['mean']:.1f} +- {best['std']:.1f}, final {final['mean']:.1f} +- "
           f"{final['std']:.1f} ({summary['wall_time']:.0f} s) -> {workdir}")
 

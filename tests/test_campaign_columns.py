@@ -44,7 +44,7 @@ def fake_run(path, seeds, done=True):
 
 def test_variants_are_columns_with_their_folders_flags_and_schedules(tmp_path):
   spec = write(tmp_path / "var.py", tasks=["hopper_random"], algos=["gcql"], seeds=2,
-               profile="quick", overrides=TINY,
+               profile="quick", overrides=TINY, pack_variants=False,  # one job per column
                variants={"gcql_p0.3": dict(algo="gcql", overrides={"online_prob": 0.3}),
                          "gcql_o1e2": dict(algo="gcql", overrides={"t_offline": 100})})
   c = campaign_spec.load_campaign(spec)
@@ -190,7 +190,8 @@ def test_dataset_builds_follow_each_columns_preset():
   datasets of its tasks that the campaign does not name."""
   c = campaign_spec.Campaign("ds", ("hopper_random", "hopper_medium"), ("gcql",), (0,), "quick", TINY,
                     variants={"online": ("redq_online", {"t_initial": 0}),
-                              "gcql_p0.3": ("gcql", {"online_prob": 0.3})})
+                              "gcql_p0.3": ("gcql", {"online_prob": 0.3})},
+                    pack_variants=False)  # a job per column
   assert [grid.dataset_builds(c, c.tasks, col) for col in c.columns] == [
       list(c.tasks), [], list(c.tasks)]
   named = dataclasses.replace(c, datasets={"hopper_random": "/named.hdf5"})

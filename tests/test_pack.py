@@ -203,8 +203,8 @@ def test_what_cannot_be_packed_is_refused():
   with pytest.raises(ValueError, match="need one env, got hopper, walker2d"):
     check_packable([config("hopper_random"), config("walker2d_random")])
   other = make_config("hopper_medium", "gcql", "quick", seed=3, num_seeds=2,
-                      overrides={**TINY, "agent": {**TINY["agent"], "cql_alpha": 5.0}})
-  with pytest.raises(ValueError, match="differ in agent.cql_alpha: 10.0 vs 5.0"):
+                      overrides={**TINY, "agent": {**TINY["agent"], "tau": 0.01}})
+  with pytest.raises(ValueError, match="differ in agent.tau: 0.005 vs 0.01"):
     check_packable([config("hopper_random"), other])
   check_packable([config("hopper_random", seed=0, num_seeds=1), config("hopper_medium")])
   with pytest.raises(ValueError, match="a worker pool holds the collector envs of one run"):

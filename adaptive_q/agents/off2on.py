@@ -46,7 +46,7 @@ from adaptive_q.agents.base import AgentBase, init_seeds, select_seeds
 from adaptive_q.agents.gcql import GCQLLearner, TrainState
 from adaptive_q.knobs import above, at_least, interval, knob
 from adaptive_q.networks import MLP
-from adaptive_q.replay import FIELDS, Sampler, rows_at
+from adaptive_q.replay import FIELDS, Sampler, per_learner, rows_at
 
 PRIORITY_MIN, PRIORITY_MAX = 1e-3, 1e3  # Off2On rlkit/torch/sac/ours.py: new_priority.clamp
 NO_POSITION = jnp.iinfo(jnp.int32).max  # a scatter index past the table: the write is dropped
@@ -220,7 +220,8 @@ class Off2OnLearner(AgentBase):
       raise ValueError(errors[0])
     batch_size, ratio_batch = replay_config.batch_size, self.rule.ratio_batch_size
 
-    def one(online_s, n, start, d, priorities, block_sums, num_rows, key):
+    def one(online_s, n, start, d, priorities, block_sums, num_rows, key, own):
+      c = dataclasses.replace(replay_config, **own)  # this learner's W where it is per learner
       k_rl, k_online, k_offline = jax.random.split(key, 3)
       limit = jnp.maximum(num_rows, d)
       positions = sample_proportional(priorities, block_sums, limit, k_rl, batch_size)
@@ -232,12 +233,12 @@ class Off2OnLearner(AgentBase):
                    ratio_online_actions=online["actions"],
                    ratio_offline_observations=offline["observations"],
                    ratio_offline_actions=offline["actions"])
-      w = jnp.where(n > 0, replay_config.weight_online, replay_config.weight_offline)
+      w = jnp.where(n > 0, c.weight_online, c.weight_offline)
       return batch, w.astype(jnp.float32), jnp.mean((positions >= d).astype(jnp.float32))
 
     batch, weights, online_fraction = jax.vmap(one)(
         replay.online, replay.num_online, replay.dataset_start, replay.dataset_size,
-        state.priorities, state.block_sums, state.num_rows, keys)
+        state.priorities, state.block_sums, state.num_rows, keys, per_learner(replay_config))
     total = replay.dataset_size + replay.num_online
     return dict(batch, num_rows=total, dataset_size=replay.dataset_size), weights, online_fraction
 

@@ -5,11 +5,12 @@
              rule `sample_oorb`
   host.py    NumPy RingBuffer / OnlineOfflineReplay, for staging batches on the host
 """
-from adaptive_q.replay.device import (FIELDS, DeviceReplay, ReplayConfig, Sampler,
+from adaptive_q.replay.device import (FIELDS, PER_LEARNER, DeviceReplay, ReplayConfig, Sampler,
                                       dataset_to_rows, offline_positions, online_positions,
-                                      rows_at, sample_device, sample_oorb, transitions_to_rows)
+                                      per_learner, rows_at, sample_device, sample_oorb,
+                                      transitions_to_rows)
 from adaptive_q.replay.host import OnlineOfflineReplay, RingBuffer
 
-__all__ = ["FIELDS", "DeviceReplay", "ReplayConfig", "Sampler", "dataset_to_rows",
-           "offline_positions", "online_positions", "rows_at", "sample_device", "sample_oorb",
-           "transitions_to_rows", "OnlineOfflineReplay", "RingBuffer"]
+__all__ = ["FIELDS", "PER_LEARNER", "DeviceReplay", "ReplayConfig", "Sampler", "dataset_to_rows",
+           "offline_positions", "online_positions", "per_learner", "rows_at", "sample_device",
+           "sample_oorb", "transitions_to_rows", "OnlineOfflineReplay", "RingBuffer"]

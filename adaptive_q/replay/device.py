@@ -149,29 +149,40 @@ def online_positions(num_online, online_capacity, u):
   return num_online - held + jnp.minimum((u * held).astype(jnp.int32), held - 1)
 
 
+PER_LEARNER = ("online_prob", "weight_online", "weight_offline")  # config.LEARNER_VALUES here
+
+
+def per_learner(config: ReplayConfig) -> dict:
+  """{field: [S]} of the PER_LEARNER fields that hold one value per learner: runs of other
+  values packed into one program (loop.make_train_chunk); a field of one value is not in it."""
+  return {k: getattr(config, k) for k in PER_LEARNER if jnp.ndim(getattr(config, k))}
+
+
 def sample_device(replay: DeviceReplay, keys, config: ReplayConfig):
   """One batch per learner [S, B, ...] (B = config.batch_size) with W [S] and from_online [S];
-  keys [S]; jittable."""
+  keys [S]; jittable. p and W may be [S] arrays (`per_learner`), each learner drawing with its
+  own."""
   batch_size = config.batch_size
 
-  def one(online_s, n, dataset_start, dataset_size, key):
+  def one(online_s, n, dataset_start, dataset_size, key, own):
+    c = dataclasses.replace(config, **own)  # this learner's p and W where they are per learner
     k_src, k_on, k_off = jax.random.split(key, 3)
-    from_online = (jax.random.uniform(k_src) < config.online_prob) & (n > config.t_start)
-    if config.online_prob <= 0:
+    from_online = (jax.random.uniform(k_src) < c.online_prob) & (n > c.t_start)
+    if "online_prob" not in own and c.online_prob <= 0:
       from_online = jnp.zeros((), bool)
     u_on, u_off = jax.random.uniform(k_on, (batch_size,)), jax.random.uniform(k_off, (batch_size,))
     on = rows_at(replay.dataset, online_s,
-                 dataset_size + online_positions(n, config.online_capacity, u_on), dataset_size,
+                 dataset_size + online_positions(n, c.online_capacity, u_on), dataset_size,
                  dataset_start)
     off = rows_at(replay.dataset, online_s,
-                  offline_positions(n, dataset_size, config.offline_capacity, u_off), dataset_size,
+                  offline_positions(n, dataset_size, c.offline_capacity, u_off), dataset_size,
                   dataset_start)
     batch = {k: jnp.where(from_online, on[k], off[k]) for k in FIELDS}
-    w = jnp.where(from_online, config.weight_online, config.weight_offline).astype(jnp.float32)
+    w = jnp.where(from_online, c.weight_online, c.weight_offline).astype(jnp.float32)
     return batch, w, from_online
 
   return jax.vmap(one)(replay.online, replay.num_online, replay.dataset_start,
-                       replay.dataset_size, keys)
+                       replay.dataset_size, keys, per_learner(config))
 
 
 class Sampler(Protocol):
@@ -179,7 +190,8 @@ class Sampler(Protocol):
 
   def __call__(self, state: Any, replay: DeviceReplay, keys, config: ReplayConfig):
     """(batch {field: [S, B, ...]}, W [S], from_online [S]) for the seeds' keys [S], B =
-    config.batch_size; jittable."""
+    config.batch_size; jittable. The PER_LEARNER fields of `config` may be [S] arrays
+    (`per_learner`): learner s then samples with its own value."""
 
 
 def sample_oorb(state, replay: DeviceReplay, keys, config: ReplayConfig):

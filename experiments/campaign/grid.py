@@ -19,7 +19,7 @@ import os
 import re
 
 from adaptive_q import config as config_lib
-from experiments.campaign.spec import Campaign
+from experiments.campaign.spec import RUN_FLAGS, Campaign
 
 
 @dataclasses.dataclass
@@ -197,10 +197,12 @@ def damaged_runs(campaign: Campaign, root: str) -> list[RunDir]:
 @dataclasses.dataclass
 class Job:
   tasks: tuple         # one task, or several of one env whose runs share one program
-  column: str          # an --algo preset, or a variant of one
+  columns: tuple       # --algo presets or variants of them; several share one program (their
+                       # configs differ only in config.LEARNER_VALUES)
   seed: int
-  num_seeds: int       # per task
-  workdir: str         # the run directory; with several tasks a template holding {task}
+  num_seeds: int       # per task and column
+  workdir: str         # the run directory; a template holding {task} with several tasks,
+                       # {variant} (the column) with several columns
   resume: bool         # continues unfinished run directories
   updates: int         # per learner, whole run
   updates_left: int
@@ -211,31 +213,57 @@ class Job:
   source: str          # where the throughput came from
 
   @property
+  def column(self) -> str:
+    """The column, or a pack's columns as one name (gcql_wo+gcql_wg)."""
+    return "+".join(self.columns)
+
+  @property
+  def runs(self) -> list[tuple[str, str]]:
+    """(task, column) of each run, in the order of the program's learners."""
+    return [(t, c) for t in self.tasks for c in self.columns]
+
+  @property
   def workdirs(self) -> list[str]:
-    """Each task's run directory."""
-    return [self.workdir.replace("{task}", t) for t in self.tasks]
+    """Each run's directory (`runs` order)."""
+    return [self.workdir.replace("{task}", t).replace("{variant}", c) for t, c in self.runs]
 
   @property
   def learners(self) -> int:
-    return len(self.tasks) * self.num_seeds
+    return len(self.tasks) * len(self.columns) * self.num_seeds
 
   def argv(self, campaign: Campaign, python: str = "python") -> list[str]:
-    args = [python, "-m", "experiments.run", f"--config={','.join(self.tasks)}",
-            f"--algo={campaign.algo_of(self.column)}", f"--profile={campaign.profile}",
-            f"--num_seeds={self.num_seeds}", f"--seed={self.seed}", f"--workdir={self.workdir}",
-            "--noprogress"]
+    """The experiments.run command: --algo and the column's flags, or for several columns one
+    --variant=<column>:<algo>[:<flag>=<value>...] each (its own config flags) beside the
+    campaign's flags and the run flags they share."""
+    if len(self.columns) == 1:
+      method, flag_values = [f"--algo={campaign.algo_of(self.column)}"], campaign.overrides_of(
+          self.column)
+    else:
+      method = [f"--variant={_variant_text(campaign, c)}" for c in self.columns]
+      shared = {k: v for k, v in campaign.overrides_of(self.columns[0]).items()
+                if k in RUN_FLAGS}
+      flag_values = {**campaign.overrides, **shared}
+    args = [python, "-m", "experiments.run", f"--config={','.join(self.tasks)}", *method,
+            f"--profile={campaign.profile}", f"--num_seeds={self.num_seeds}",
+            f"--seed={self.seed}", f"--workdir={self.workdir}", "--noprogress"]
     if any(t in campaign.datasets for t in self.tasks):  # '': that task's own dataset
       args += [f"--dataset_path={campaign.datasets.get(t, '')}" for t in self.tasks]
-    for name, value in sorted(campaign.overrides_of(self.column).items()):
+    for name, value in sorted(flag_values.items()):
       args.append(f"--{'' if value else 'no'}{name}" if isinstance(value, bool)
                   else f"--{name}={_flag_text(value)}")
     return args
 
 
+def _variant_text(campaign: Campaign, column: str) -> str:
+  """experiments.run's --variant of a column: <column>:<algo>[:<flag>=<value>...], its own
+  config flags (a variant's overrides but the run flags)."""
+  own = campaign.variants[column][1] if column in campaign.variants else {}
+  return ":".join([column, campaign.algo_of(column)] + [
+      f"{k}={_flag_text(v)}" for k, v in sorted(own.items()) if k not in RUN_FLAGS])
+
+
 def _flag_text(value) -> str:
   return ",".join(map(str, value)) if isinstance(value, (list, tuple)) else str(value)
-
-
 
 
 def dataset_builds(campaign: Campaign, tasks, column: str) -> list[str]:

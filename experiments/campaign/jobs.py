@@ -25,7 +25,7 @@ def _missing_datasets(campaign: Campaign, job: Job) -> int:
   from adaptive_q.data import registry
   size = lambda t: config_lib.dataset_transitions(t, campaign.profile)  # the file its runs read
   return sum(not registry.dataset_path(t, size(t)).exists()
-             for t in dataset_builds(campaign, job.tasks, job.column))
+             for t in dataset_builds(campaign, job.tasks, job.columns[0]))
 
 
 def _die_with_parent():

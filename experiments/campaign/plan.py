@@ -4,11 +4,13 @@ The plan is recomputed from the grid and the run directories found, so finished 
 planned again and an unfinished run directory is resumed by the same command. With pack_tasks
 (the default) one job may hold that run of several tasks of one env, sharing one compiled
 program (`--config=<task>,<task> --workdir=.../{task}/<column>/s...`), each writing its own
-run directory. Only the campaign's own cells are planned (grid.own_cells): a cell another
-campaign holds (reuse) is planned there, a column without a dataset once per env. Time
-estimates: startup_s + updates x (seconds per update of a program of all the job's learners, at
-its preset's speed in the bench table) / efficiency, plus dataset_s per task whose dataset is not
-on the machine (its first job builds it).
+run directory; with pack_variants (the default) so may several columns whose configs differ only
+in p, the W rule and cql_alpha (`--variant=<column>:<algo> ... --workdir=.../{variant}/s...`).
+Only the campaign's own cells are planned (grid.own_cells): a cell another campaign holds
+(reuse) is planned there, a column without a dataset once per env. Time estimates: startup_s +
+updates x (seconds per update of a program of all the job's learners, at its preset's speed in
+the bench table, the slowest of a pack's columns) / efficiency, plus dataset_s per task whose
+dataset is not on the machine (its first job builds it).
 """
 from __future__ import annotations
 
@@ -20,7 +22,7 @@ from adaptive_q import config as config_lib
 from experiments.campaign.grid import (Job, RunDir, campaign_dir, cell_states, cells, count_text,
                                        damage_text, damaged_runs, dataset_builds, own_cells,
                                        run_name, scan)
-from experiments.campaign.spec import Campaign, CampaignError
+from experiments.campaign.spec import RUN_FLAGS, Campaign, CampaignError
 from experiments.campaign.timing import TimeModel
 
 
@@ -34,44 +36,128 @@ def plan(campaign: Campaign, root: str, budget_s: float, model: TimeModel) -> li
   `pack_tasks` the tasks of one env with the same pending seeds as many per job as fit (one
   program; the time model counts all their learners). A task whose single learner does not fit
   becomes one job of as many pending seeds as reach their first checkpoint within `budget_s`,
-  continued across leases; CampaignError when one seed does not."""
+  continued across leases; CampaignError when one seed does not. With `pack_variants`, the
+  columns of one program (`column_groups`) of one env are planned that way too as if one column
+  of their runs together, and packed where that takes fewer GPU-seconds by the time model."""
   claimed = cells(campaign, scan(campaign, root))
-  unfinished = {id(r): r for r in claimed.values() if not (r.done or r.damaged)}.values()
-  groups = {}  # unfinished runs that can resume together: one env, column, seeds and checkpoint
-  for r in unfinished:
-    key = (_env(r.task) if campaign.pack_tasks else r.task, r.column, os.path.basename(r.path),
-           r.seeds, r.updates_done)
-    groups.setdefault(key, []).append(r)
-  make = lambda runs: _job(campaign, root, model, budget_s, [r.task for r in runs],
-                           runs[0].column, runs[0].seeds[0], len(runs[0].seeds), runs)
-  jobs = [make(part) for runs in groups.values() for part in _task_packs(runs, make)]
   own = own_cells(campaign)
   pending = {(t, a): _contiguous([s for s in campaign.seeds
                                   if (t, a, s) in own and (t, a, s) not in claimed])
              for t in campaign.tasks for a in campaign.columns}
-  packs = {}  # (task, column, seed group) -> the tasks of its job, decided at its first task
-  for task in campaign.tasks:
-    for column in campaign.columns:
-      for group in map(tuple, pending[(task, column)]):
-        if (task, column, group) not in packs:
-          bucket = [t for t in campaign.tasks if (t, column, group) not in packs
-                    and group in map(tuple, pending[(t, column)])
-                    and (t == task or campaign.pack_tasks and _env(t) == _env(task))]
-          for pack in _seed_group_packs(campaign, root, model, budget_s, bucket, column, group):
-            packs.update({(t, column, group): pack for t in pack})
-        pack = packs[(task, column, group)]
-        if pack[0] == task:  # a job at its first task's place: the plan without packing
-          jobs += _pending_jobs(campaign, root, model, budget_s, pack, column, list(group))
+  plan_of = lambda tasks, groups: _pending_plan(campaign, root, model, budget_s, pending, tasks,
+                                                groups)
+  alone = plan_of(campaign.tasks, [(c,) for c in campaign.columns])
+  chosen = []
+  for env in dict.fromkeys(map(_env, campaign.tasks)):
+    tasks = [t for t in campaign.tasks if _env(t) == env]
+    for group in column_groups(campaign, tasks[0]):
+      jobs = [j for j in alone if _env(j.tasks[0]) == env and j.columns[0] in group]
+      if len(group) > 1:
+        packed = plan_of(tasks, [group])
+        if sum(j.estimate_s for j in packed) < sum(j.estimate_s for j in jobs):
+          jobs = packed
+      chosen += jobs
+  where = {t: i for i, t in enumerate(campaign.tasks)}
+  column = {c: i for i, c in enumerate(campaign.columns)}  # the order of the plan without packing
+  return _resume_jobs(campaign, root, model, budget_s, claimed) + sorted(
+      chosen, key=lambda j: (where[j.tasks[0]], column[j.columns[0]], j.seed))
+
+
+def _pending_plan(campaign, root, model, budget_s, pending, tasks, groups) -> list[Job]:
+  """The jobs of the pending seeds of `tasks` x the columns of `groups` (tuples): each task's
+  columns of a group that have the same pending seeds are one unit, run together; with
+  pack_tasks, units of one env with the same columns and seeds as many per job as fit."""
+  units = {}  # (task, group) -> {seed group: its columns pending those seeds}
+  for task in tasks:
+    for group in groups:
+      by_seeds = units.setdefault((task, group), {})
+      for column in group:
+        for seeds in map(tuple, pending[(task, column)]):
+          by_seeds.setdefault(seeds, []).append(column)
+  packs, jobs = {}, []  # (task, columns, seed group) -> the tasks of its job, set at its first
+  for (task, group_of), by_seeds in units.items():
+    for seeds, columns in by_seeds.items():
+      columns = tuple(columns)
+      if (task, columns, seeds) not in packs:
+        bucket = [t for t in tasks if (t, columns, seeds) not in packs
+                  and tuple(units[(t, group_of)].get(seeds, ())) == columns
+                  and (t == task or campaign.pack_tasks and _env(t) == _env(task))]
+        for pack in _seed_group_packs(campaign, root, model, budget_s, bucket, columns, seeds):
+          packs.update({(t, columns, seeds): pack for t in pack})
+      pack = packs[(task, columns, seeds)]
+      if pack[0] == task:  # a job at its first task's place
+        jobs += _pending_jobs(campaign, root, model, budget_s, pack, columns, list(seeds))
   return jobs
+
+
+def column_groups(campaign: Campaign, task: str) -> list[tuple]:
+  """The campaign's columns in groups whose runs of `task` can share one program (configs that
+  differ only in config.LEARNER_VALUES, the same run flags), in column order; each column alone
+  unless pack_variants."""
+  if not campaign.pack_variants:
+    return [(c,) for c in campaign.columns]
+  groups = []
+  for column in campaign.columns:
+    fits = lambda g: _packable(campaign, task, g[0], column)
+    group = next((g for g in groups if fits(g)), None)
+    if group is None:
+      groups.append([column])
+    else:
+      group.append(column)
+  return [tuple(g) for g in groups]
+
+
+def _packable(campaign: Campaign, task: str, a: str, b: str) -> bool:
+  """Whether columns a and b of `task` can share one program."""
+  run_flags = lambda c: {k: v for k, v in campaign.overrides_of(c).items() if k in RUN_FLAGS}
+  try:
+    config_lib.check_packable([campaign.config(task, a), campaign.config(task, b)])
+  except ValueError:
+    return False
+  return run_flags(a) == run_flags(b)
+
+
+def _resume_jobs(campaign, root, model, budget_s, claimed) -> list[Job]:
+  """Jobs that resume the unfinished run directories: those of one env (one task without
+  pack_tasks), seeds and checkpoint together, as tasks x columns blocks: the columns of one
+  program (`column_groups`) a task holds together where one task's fits a budget, else each
+  column alone."""
+  unfinished = {id(r): r for r in claimed.values() if not (r.done or r.damaged)}.values()
+  lead = {(t, c): g[0] for t in campaign.tasks for g in column_groups(campaign, t) for c in g}
+  groups = {}  # unfinished runs that can resume together: one program, seeds and checkpoint
+  for r in unfinished:
+    key = (_env(r.task) if campaign.pack_tasks else r.task, lead[(r.task, r.column)],
+           os.path.basename(r.path), r.seeds, r.updates_done)
+    groups.setdefault(key, []).append(r)
+  make = lambda part: _job(campaign, root, model, budget_s, [rs[0].task for rs in part],
+                           [r.column for r in part[0]], part[0][0].seeds[0],
+                           len(part[0][0].seeds), [r for rs in part for r in rs])
+  jobs = []
+  for runs in groups.values():
+    by_task = {}  # task -> its runs (columns in campaign order)
+    for r in runs:
+      by_task.setdefault(r.task, []).append(r)
+    if any(len(rs) > 1 and not _fits(lambda: make([rs])) for rs in by_task.values()):
+      by_task = {(t, r.column): [r] for rs in by_task.values() for r in rs}
+    blocks = {}  # the same columns: tasks x columns
+    for rs in by_task.values():
+      blocks.setdefault(tuple(r.column for r in rs), []).append(rs)
+    jobs += [make(part) for of_tasks in blocks.values() for part in _task_packs(of_tasks, make)]
+  return jobs
+
+
+def _near_equal(items: list, size: int) -> list[list]:
+  """`items` in as few near-equal consecutive parts as hold at most `size` each."""
+  k = math.ceil(len(items) / size)
+  sizes = [len(items) // k + (i < len(items) % k) for i in range(k)]
+  return [items[sum(sizes[:i]):sum(sizes[:i + 1])] for i in range(k)]
 
 
 def _task_packs(items: list, make) -> list[list]:
   """`items` (tasks, or run directories of one seed range) in as few near-equal packs as the
   largest one `make(pack)` fits a lease with (not split); one per pack when even two do not."""
   size = next((m for m in range(len(items), 1, -1) if _fits(lambda: make(items[:m]))), 1)
-  k = math.ceil(len(items) / size)
-  sizes = [len(items) // k + (i < len(items) % k) for i in range(k)]
-  return [items[sum(sizes[:i]):sum(sizes[:i + 1])] for i in range(k)]
+  return _near_equal(items, size)
 
 
 def _fits(job) -> bool:
@@ -83,55 +169,76 @@ def _fits(job) -> bool:
     return False
 
 
-def _seed_group_packs(campaign, root, model, budget_s, tasks, column, group) -> list[list[str]]:
-  """`tasks` (one env, the same pending seeds `group`) in near-equal packs of as many as one
-  job of all their seeds fits; one per pack when one task's seeds alone do not fit."""
-  whole = lambda ts: _job(campaign, root, model, budget_s, ts, column, group[0], len(group))
+def _seed_group_packs(campaign, root, model, budget_s, tasks, columns, group) -> list[list[str]]:
+  """`tasks` (one env, the same pending columns and seeds `group`) in near-equal packs of as
+  many as one job of all their columns and seeds fits; one per pack when one task's alone do
+  not fit."""
+  whole = lambda ts: _job(campaign, root, model, budget_s, ts, columns, group[0], len(group))
   if len(tasks) == 1 or not _fits(lambda: whole(tasks[:1])):
     return [[t] for t in tasks]
   return _task_packs(tasks, whole)
 
 
-def _pending_jobs(campaign, root, model, budget_s, tasks, column, group) -> list[Job]:
-  """The jobs of the pending seeds `group` (contiguous) of `tasks`: one job of them all when
-  several tasks are packed; for one task, its seeds as many per job as fit (or as reach their
-  first checkpoint)."""
-  make = lambda ts, seed, n: _job(campaign, root, model, budget_s, ts, column, seed, n)
+def _pending_jobs(campaign, root, model, budget_s, tasks, columns, group) -> list[Job]:
+  """The jobs of the pending seeds `group` (contiguous) of `tasks` x `columns`: one job of them
+  all when several tasks are packed. For one task, each column's seeds as many per job as fit
+  (or, when one learner does not, as reach their first checkpoint), unless blocks of several
+  columns x seeds that each fit one budget take fewer GPU-seconds by the time model (a pack
+  never spans leases: its checkpoint would have to travel)."""
+  make = lambda cols, seed, n: _job(campaign, root, model, budget_s, tasks, cols, seed, n)
   if len(tasks) > 1:
-    return [make(tasks, group[0], len(group))]
-  splits = []  # for 1, 2, ... seeds while a process reaches its first checkpoint in time
-  for n in range(1, len(group) + 1):
+    return [make(columns, group[0], len(group))]
+  jobs = []
+  for column in columns:
+    size = _most(lambda n: make((column,), group[0], n), len(group))
+    if size == 0:
+      make((column,), group[0], 1)  # raises: one seed reaches no checkpoint
+    jobs += [make((column,), part[0], len(part)) for part in _near_equal(group, size)]
+  cost = lambda js: sum(j.estimate_s for j in js)
+  for k in range(2, len(columns) + 1):
+    for n in range(1, len(group) + 1):
+      blocks = [make(tuple(c), p[0], len(p)) for c in _near_equal(list(columns), k)
+                for p in _near_equal(group, n) if _fits(lambda: make(tuple(c), p[0], len(p)))]
+      if len(blocks) == math.ceil(len(columns) / k) * math.ceil(len(group) / n) and (
+          cost(blocks) < cost(jobs)):
+        jobs = blocks
+  return jobs
+
+
+def _most(make, count: int) -> int:
+  """The most items (of `count`) one job `make(m)` takes: the largest m whose job fits one
+  budget, else the largest whose process reaches its first checkpoint (0: not even one)."""
+  splits = []
+  for m in range(1, count + 1):
     try:
-      splits.append(make(tasks, group[0], n).split)
+      splits.append(make(m).split)
     except CampaignError:
-      if n == 1:
-        raise
       break
-  size = max((n for n, split in enumerate(splits, 1) if not split), default=len(splits))
-  k = math.ceil(len(group) / size)
-  sizes = [len(group) // k + (i < len(group) % k) for i in range(k)]
-  return [make(tasks, group[sum(sizes[:i])], n) for i, n in enumerate(sizes)]
+  return max((m for m, split in enumerate(splits, 1) if not split), default=len(splits))
 
 
-def _job(campaign, root, model, budget_s, tasks, column, seed, n,
+def _job(campaign, root, model, budget_s, tasks, columns, seed, n,
          runs: Optional[list[RunDir]] = None) -> Job:
-  """The job of `tasks` x seeds seed..seed+n-1 of a column (`runs`: their unfinished run
-  directories, one per task), timed for all its learners at its preset's measured speed;
-  dataset_s for each dataset it builds (dataset_builds: none the campaign names, none for a
-  column that reads none)."""
-  config = campaign.config(tasks[0], column, seed, n)
+  """The job of `tasks` x `columns` x seeds seed..seed+n-1 (`runs`: their unfinished run
+  directories, one per task and column), timed for all its learners at the slowest of its
+  columns' measured speeds; dataset_s for each dataset it builds (dataset_builds: none the
+  campaign names, none for a column that reads none)."""
+  columns = tuple(columns)
+  config = campaign.config(tasks[0], columns[0], seed, n)
   s, dtype = config.schedule, config.agent.compute_dtype
-  algo = rate_algo(campaign, model, tasks[0], column)
-  learners = len(tasks) * n
-  builds = model.dataset_s * len(dataset_builds(campaign, tasks, column))
+  learners = len(tasks) * len(columns) * n
+  algo = max((rate_algo(campaign, model, tasks[0], c) for c in columns),
+             key=lambda a: model.step_s(a, dtype, learners)[0])
+  builds = model.dataset_s * len(dataset_builds(campaign, tasks, columns[0]))
   updates = s.t_initial + s.online_steps // s.t_online * s.t_offline
   done = runs[0].updates_done if runs else 0
   first = s.t_offline if done else max(s.t_initial, s.t_offline)
   estimate = model.seconds(algo, dtype, learners, updates - done)
   segment = model.seconds(algo, dtype, learners, first)
+  what = f"{'+'.join(tasks)} {'+'.join(columns)} x{learners}"
   if segment + builds > budget_s:
     raise CampaignError(
-        f"budget_min={budget_s / 60:g} is too small for {'+'.join(tasks)} {column} x{learners}: a "
+        f"budget_min={budget_s / 60:g} is too small for {what}: a "
         f"process needs {(segment + builds) / 60:.1f} min to reach its first checkpoint "
         f"(startup, dataset and {first} updates); raise --budget_min or lower t_initial / "
         "t_offline")
@@ -141,10 +248,11 @@ def _job(campaign, root, model, budget_s, tasks, column, seed, n,
   name = os.path.basename(runs[0].path) if runs else run_name(seed, n)
   workdir = (runs[0].path if runs and len(runs) == 1 else
              os.path.join(campaign_dir(campaign, root), tasks[0] if len(tasks) == 1 else "{task}",
-                          column, name))
-  return Job(tuple(tasks), column, seed, n, workdir, runs is not None, updates, updates - done,
+                          columns[0] if len(columns) == 1 else "{variant}", name))
+  own_rate = len(columns) == 1 and algo == campaign.algo_of(columns[0])
+  return Job(tuple(tasks), columns, seed, n, workdir, runs is not None, updates, updates - done,
              estimate, segment, split, leases, model.step_s(algo, dtype, learners)[1]
-             + ("" if algo == campaign.algo_of(column) else f" (as {algo})"))
+             + ("" if own_rate else f" (as {algo})"))
 
 
 def rate_algo(campaign: Campaign, model: TimeModel, task: str, column: str) -> str:
@@ -183,8 +291,8 @@ def describe(campaign: Campaign, root: str, jobs: list[Job], model: TimeModel,
            f"min per job; cells: " + count_text(states),
            f"{'#':>3}  {'job':<40}{'learners':>9}{'updates left':>14}{'est min':>9}  throughput"]
   for i, j in enumerate(jobs, 1):
-    name = os.path.relpath(j.workdir, campaign_dir(campaign, root)).replace("{task}",
-                                                                            "+".join(j.tasks))
+    name = os.path.relpath(j.workdir, campaign_dir(campaign, root)).replace(
+        "{task}", "+".join(j.tasks)).replace("{variant}", j.column)
     lines.append(f"{i:>3}  {name + (' (resume)' if j.resume else ''):<40}{j.learners:>9}"
                  f"{j.updates_left:>14}{j.estimate_s / 60:>9.1f}  {j.source}"
                  + (f"; ~{j.leases} leases" if j.split else ""))
@@ -198,7 +306,7 @@ def describe(campaign: Campaign, root: str, jobs: list[Job], model: TimeModel,
                    "come back from each lease (pack takes it up to --max_checkpoint_mib)")
   total = sum(j.estimate_s for j in jobs) / 60
   builds = list(dict.fromkeys(t for j in jobs
-                              for t in dataset_builds(campaign, j.tasks, j.column)))
+                              for t in dataset_builds(campaign, j.tasks, j.columns[0])))
   datasets = (f"plus {model.dataset_s / 60:.1f} min for each of {len(builds)} datasets a machine "
               f"lacks ({', '.join(builds)})" if builds else "no dataset to build")
   lines.append(f"{len(jobs)} jobs, ~{total:.0f} GPU-min, {datasets}: about "
@@ -218,7 +326,7 @@ def leases_needed(campaign: Campaign, jobs: list[Job], budget_s: float, model: T
       n, left = n + j.leases, 0.0
       continue
     need = lambda: j.estimate_s + model.dataset_s * len(
-        set(dataset_builds(campaign, j.tasks, j.column)) - tasks)
+        set(dataset_builds(campaign, j.tasks, j.columns[0])) - tasks)
     if need() > left:
       n, left, tasks = n + 1, budget_s, set()
     left -= need()

@@ -1,10 +1,11 @@
 """A campaign file: experiments/campaigns/<name>.py (or a path to such a file), read and checked.
 
 get_config() returns {tasks, algos, seeds, profile, overrides} (optionally variants, reuse,
-datasets, pack_tasks); overrides are experiments.run flags for every job. Its columns are its
-algos (--algo presets) and its variants ({name: {algo, overrides}}: a preset with overrides of its
-own over the campaign's); `reuse` names campaigns whose cells this one reads (checked to run the
-same config and dataset). Every mistake is one CampaignError line naming the file.
+datasets, pack_tasks, pack_variants); overrides are experiments.run flags for every job. Its
+columns are its algos (--algo presets) and its variants ({name: {algo, overrides}}: a preset with
+overrides of its own over the campaign's); `reuse` names campaigns whose cells this one reads
+(checked to run the same config and dataset). Every mistake is one CampaignError line naming the
+file.
 """
 from __future__ import annotations
 
@@ -23,7 +24,7 @@ CAMPAIGN_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__fi
 RUN_FLAGS = ("env_backend", "dataset_mode", "precision", "checkpoint_every")
 _FIELDS = config_lib.CONFIG_FLAGS  # a campaign's config overrides, by experiments.run's flag names
 KEYS = ("tasks", "algos", "variants", "seeds", "profile", "overrides", "reuse", "datasets",
-        "pack_tasks")
+        "pack_tasks", "pack_variants")
 COLUMN_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")  # a variant's name is a folder name
 
 
@@ -43,6 +44,9 @@ class Campaign:
   pack_tasks: bool = True  # a job may pack several tasks of one env (their runs share a program)
   variants: dict = dataclasses.field(default_factory=dict)  # column -> (algo, its overrides)
   sources: tuple = ()      # the campaigns of `reuse`, loaded
+  # a job may pack columns whose runs differ only in p, the W rule and cql_alpha (config.
+  # LEARNER_VALUES) into one program; pending the lease's measurement (BUILD.md "Packing runs")
+  pack_variants: bool = True
 
   @property
   def columns(self) -> tuple:
@@ -160,14 +164,16 @@ def load_campaign(spec: str, _loading: tuple = ()) -> Campaign:
                tuple(raw.get("algos", ())), seeds, raw.get("profile", "paper"),
                dict(raw.get("overrides", {})),
                {t: os.path.abspath(p) for t, p in dict(raw.get("datasets", {})).items()},
-               raw.get("pack_tasks", True), variants)
+               raw.get("pack_tasks", True), variants, pack_variants=raw.get("pack_variants", True))
   checks = [(c.tasks, f"tasks: give at least one of {', '.join(config_lib.TASKS)}"),
             (c.columns, f"algos: give at least one of {', '.join(config_lib.ALGOS)} (or a "
                         "variant)"),
             (c.seeds and all(isinstance(s, int) and s >= 0 for s in c.seeds)
              and len(set(c.seeds)) == len(c.seeds), f"seeds={seeds!r} must be a count >= 1 or "
              "distinct integers >= 0"),
-            (isinstance(c.pack_tasks, bool), f"pack_tasks={c.pack_tasks!r} must be True or False")]
+            (isinstance(c.pack_tasks, bool), f"pack_tasks={c.pack_tasks!r} must be True or False"),
+            (isinstance(c.pack_variants, bool),
+             f"pack_variants={c.pack_variants!r} must be True or False")]
   for task, file in c.datasets.items():
     checks.append((task in c.tasks, f"datasets: {task!r} is not one of the campaign's tasks"))
     checks.append((os.path.exists(file), f"datasets: {task}: {file} does not exist"))
