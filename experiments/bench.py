@@ -3,6 +3,8 @@ r"""Update-throughput benchmark: `python -m experiments.bench --out=experiments/
 Measures, in one process on whatever device JAX has:
   fused     updates/s of the compiled chunk the loop uses (sampling on the device + K updates
             under one lax.scan), per method and number of seeds;
+  variant_pack  (--variant_pack) one program of several methods of one update (p, W, cql_alpha
+            per learner) against a program per method: seconds for the same learner-updates;
   naive     the same update through the plain path: one jitted update per Python step, each
             batch sampled from the NumPy OORB on the host and copied over;
   flops     XLA's FLOP count per update and the card's measured matmul rate;
@@ -25,7 +27,7 @@ from absl import app, flags
 
 from adaptive_q.agents import make_learner, make_update_fn
 from adaptive_q.agents.gcql import GCQLLearner
-from adaptive_q.config import make_config
+from adaptive_q.config import check_packable, learner_values, make_config
 from adaptive_q.kernels import fused_mlp
 from adaptive_q.loop import make_train_chunk
 from adaptive_q.replay import DeviceReplay, OnlineOfflineReplay
@@ -45,6 +47,10 @@ flags.DEFINE_integer("repeats", 3, "Timed calls after one warm-up call.")
 flags.DEFINE_integer("naive_updates", 300, "Updates timed on the naive path.")
 flags.DEFINE_integer("dataset_size", 1_000_000, "Synthetic dataset rows.")
 flags.DEFINE_string("profile", "paper", "Config profile (quick for a CPU smoke run).")
+flags.DEFINE_list("variant_pack", [], "Methods whose runs pack into one program (they differ only "
+                  "in p, the W rule and cql_alpha), timed as one program of all of them x "
+                  "--variant_seeds seeds against a program per method; empty: not timed.")
+flags.DEFINE_integer("variant_seeds", 3, "Seeds per method of --variant_pack.")
 flags.DEFINE_list("capacity_variants", ["default", "plain"],
                   "CQL block sizes timed for gcql with S > 1: default (0, ~S/2, ~3S/4, S), "
                   "plain ((0, S): the penalty for every seed, like a vmapped select), "
@@ -95,18 +101,17 @@ def compile_chunk(chunk, state, replay):
   return compiled, compile_s, (cost[0] if isinstance(cost, (list, tuple)) else cost) or {}
 
 
-def time_fused(config, num_seeds, rows, capacities=None):
-  spec_obs, spec_act = rows["observations"].shape[1], rows["actions"].shape[1]
-  learner = (GCQLLearner(config.agent, spec_obs, spec_act, num_seeds, capacities)
-             if config.agent.learner == "gcql" else make_learner(config.agent, spec_obs, spec_act,
-                                                                 num_seeds))
+def time_chunk(learner, replay_config, rows, values=None):
+  """(median seconds per call, the calls' seconds, compile seconds, XLA's cost analysis, the
+  last call's metrics) of the loop's chunk of FLAGS.updates updates for `learner`'s seeds, each
+  with 20K online rows (p is live: > T_s); `values`: make_train_chunk's per-learner values."""
+  num_seeds = learner.num_seeds
   replay = DeviceReplay.create(rows, num_seeds, 20_000)
   online = {k: np.stack([v[:20_000]] * num_seeds) for k, v in rows.items()}
-  replay = replay.add(online)  # 20K online rows per seed: p is live (> T_s)
-  chunk = make_train_chunk(learner, config.replay, FLAGS.updates)
+  replay = replay.add(online)
+  chunk = make_train_chunk(learner, replay_config, FLAGS.updates, values=values)
   state = learner.init(jax.random.PRNGKey(0))
   compiled, compile_s, cost = compile_chunk(chunk, state, replay)
-  flops = float(cost.get("flops", float("nan"))) / FLAGS.updates
   state, m = compiled(state, replay, jax.random.PRNGKey(1))
   _block(state)
   times = []
@@ -115,7 +120,16 @@ def time_fused(config, num_seeds, rows, capacities=None):
     state, m = compiled(state, replay, jax.random.PRNGKey(2 + i))
     _block(state)
     times.append(time.perf_counter() - t0)
-  sec = float(np.median(times))
+  return float(np.median(times)), times, compile_s, cost, m
+
+
+def time_fused(config, num_seeds, rows, capacities=None):
+  spec_obs, spec_act = rows["observations"].shape[1], rows["actions"].shape[1]
+  learner = (GCQLLearner(config.agent, spec_obs, spec_act, num_seeds, capacities)
+             if config.agent.learner == "gcql" else make_learner(config.agent, spec_obs, spec_act,
+                                                                 num_seeds))
+  sec, times, compile_s, cost, m = time_chunk(learner, config.replay, rows)
+  flops = float(cost.get("flops", float("nan"))) / FLAGS.updates
   cql_fraction = float(np.mean(m["conservative_weight"]))  # W is 0 or 1 in every preset
   model = model_flops(config.agent, config.replay.batch_size, spec_obs, spec_act, cql_fraction)
   return {"num_seeds": num_seeds, "capacities": list(getattr(learner, "capacities", ())),
@@ -125,6 +139,48 @@ def time_fused(config, num_seeds, rows, capacities=None):
           "updates_per_s_per_seed": FLAGS.updates / sec, "call_s": times, "compile_s": compile_s,
           "flops_per_step_all_seeds": flops,
           "online_fraction": float(np.mean(m["online_fraction"]))}
+
+
+def time_variant_pack(algos, num_seeds, rows):
+  """Issue 23's question: does one program of the methods `algos` x `num_seeds` seeds (their
+  p, W and cql_alpha per learner: config.learner_values) take fewer seconds per learner-update
+  than a program per method, timed one after another in this process? Compile seconds of
+  each, too (a job pays them once per program)."""
+  configs = [make_config("hopper_random", a, FLAGS.profile, num_seeds=num_seeds) for a in algos]
+  check_packable(configs)
+  obs, act = rows["observations"].shape[1], rows["actions"].shape[1]
+  learner = make_learner(configs[0].agent, obs, act, num_seeds * len(configs))
+  sec, times, compile_s, _, _ = time_chunk(learner, configs[0].replay, rows,
+                                           learner_values(configs))
+  pack = {"learners": learner.num_seeds, "call_s": times, "compile_s": compile_s,
+          "updates_per_s_total": learner.num_seeds * FLAGS.updates / sec}
+  separate = []
+  for algo, config in zip(algos, configs):
+    one_sec, one_times, one_compile, _, _ = time_chunk(
+        make_learner(config.agent, obs, act, num_seeds), config.replay, rows)
+    separate.append({"algo": algo, "learners": num_seeds, "call_s": one_times,
+                     "compile_s": one_compile,
+                     "updates_per_s_total": num_seeds * FLAGS.updates / one_sec})
+  separate_s = sum(float(np.median(r["call_s"])) for r in separate)
+  return {"algos": list(algos), "num_seeds": num_seeds, "updates_per_call": FLAGS.updates,
+          "pack": pack, "separate": separate,
+          # < 1: the pack takes fewer GPU-seconds for the same learner-updates
+          "pack_s_over_separate_s": sec / separate_s,
+          "pack_compile_s_over_separate": compile_s / sum(r["compile_s"] for r in separate)}
+
+
+def variant_case(rows) -> dict:
+  """time_variant_pack of --variant_pack, printed; a failure is its row with the error."""
+  try:
+    r = time_variant_pack(FLAGS.variant_pack, FLAGS.variant_seeds, rows)
+  except Exception as e:  # pylint: disable=broad-except
+    print(f"variant pack: FAILED {type(e).__name__}: {str(e)[:200]}", flush=True)
+    return {"algos": FLAGS.variant_pack, "error": f"{type(e).__name__}: {e}"[:2000]}
+  print(f"variant pack {'+'.join(r['algos'])} x{r['num_seeds']}: "
+        f"{r['pack']['updates_per_s_total']:.0f} upd/s total in one program; pack / separate "
+        f"seconds {r['pack_s_over_separate_s']:.2f}, compile {r['pack']['compile_s']:.0f} s vs "
+        f"{sum(x['compile_s'] for x in r['separate']):.0f} s", flush=True)
+  return r
 
 
 def time_naive(config, rows):
@@ -204,6 +260,9 @@ def main(argv):
                 f"compile {r['compile_s']:.0f}s, {r['model_flops_per_s'] / 1e12:.1f} TFLOP/s (model)",
                 flush=True)
           _write(out)  # after every case: a machine taken back keeps what was measured
+  if FLAGS.variant_pack:
+    out["variant_pack"] = variant_case(rows)
+    _write(out)
   if FLAGS.naive_updates:
     out["naive"] = time_naive(base, rows)
     fused1 = next((r for r in out["fused"] if r["algo"] == "gcql" and r["num_seeds"] == 1
@@ -224,7 +283,7 @@ def main(argv):
     out["peak_bytes_in_use"] = dev.memory_stats().get("peak_bytes_in_use")
   _write(out)
   print(json.dumps({k: v for k, v in out.items() if k not in ("fused", "agent")}, indent=1))
-  failed = [r for r in out["fused"] if "error" in r]
+  failed = [r for r in out["fused"] + [out.get("variant_pack", {})] if "error" in r]
   if failed:
     print(f"{len(failed)} of {len(out['fused'])} cases failed (their rows say why)", flush=True)
     sys.exit(1)

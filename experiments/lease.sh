@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # A whole lease in one chain (issues 13 and 14), each stage in order, in the background:
 #   1. the step profile (experiments/lease_profile.sh: XLA, pallas, acbed50 base, bf16)
-#   2. the update benchmark at 1, 5, 20, 25 learners x float32 / bfloat16 x xla / pallas
+#   2. the update benchmark at 1, 5, 20, 25 learners x float32 / bfloat16 x xla / pallas, then
+#      issue 23's variant pack: gcql, gcql_wo, gcql_wg, gcql_wc x 3 seeds as one program against
+#      a program per method (its `variant_pack` entry; about 2 more minutes, mostly 5 compiles)
 #   3. the env benchmark: sequential host, worker pool and MJX at 5 and 25 learners
 #   4. jobs of the queue's next campaign (`python -m experiments.paper next`: table1_random first,
 #      then table1, the figures, table1_awac) until the lease's minutes run out
@@ -29,7 +31,8 @@ if [ "$1" = start ]; then
   bash experiments/device.sh start chain bash -c "'bash experiments/lease_profile.sh > $J/prof.log 2>&1;
     python3 -m experiments.bench --algos=gcql --seeds=1,5,20,25 --dtypes=float32,bfloat16 \
       --cql_kernels=xla,pallas --capacity_variants=default --updates=500 --repeats=2 \
-      --naive_updates=0 --out=$J/bench/bench_updates.json > $J/bench/bench_updates.log 2>&1;
+      --naive_updates=0 --variant_pack=gcql,gcql_wo,gcql_wg,gcql_wc --variant_seeds=3 \
+      --out=$J/bench/bench_updates.json > $J/bench/bench_updates.log 2>&1;
     python3 -m experiments.bench_envs --parts=backends --envs=halfcheetah --backend_seeds=5,25 \
       --workers=4,8,15 --out=$J/bench/bench_envs.json > $J/bench/bench_envs.log 2>&1;
     for t in hopper_random walker2d_random halfcheetah_random; do while [ ! -f $J/data_\$t/rc ]; do sleep 2; done; done;
