@@ -138,7 +138,7 @@ def _resume_jobs(campaign, root, model, budget_s, claimed) -> list[Job]:
     for r in runs:
       by_task.setdefault(r.task, []).append(r)
     if any(len(rs) > 1 and not _fits(lambda: make([rs])) for rs in by_task.values()):
-      by_task = {(t, r.column): [r] for rs in by_task.values() for r in rs}
+      by_task = {(r.task, r.column): [r] for rs in by_task.values() for r in rs}
     blocks = {}  # the same columns: tasks x columns
     for rs in by_task.values():
       blocks.setdefault(tuple(r.column for r in rs), []).append(rs)
