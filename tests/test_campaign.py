@@ -363,7 +363,7 @@ def test_missing_datasets_are_the_files_the_campaigns_profile_reads(tmp_path, mo
   rows file, the paper profile's default one."""
   import types
   monkeypatch.setenv("ADAPTIVE_Q_DATA", str(tmp_path))
-  job = types.SimpleNamespace(tasks=("hopper_random",), column="gcql")
+  job = types.SimpleNamespace(tasks=("hopper_random",), columns=("gcql",))
   quick, paper = (campaign_spec.Campaign("c", ("hopper_random",), ("gcql",), (0,), p, {})
                   for p in ("quick", "paper"))
   assert [campaign_jobs._missing_datasets(c, job) for c in (quick, paper)] == [1, 1]
