@@ -197,11 +197,10 @@ def _pending_jobs(campaign, root, model, budget_s, tasks, columns, group) -> lis
   cost = lambda js: sum(j.estimate_s for j in js)
   for k in range(2, len(columns) + 1):
     for n in range(1, len(group) + 1):
-      blocks = [make(tuple(c), p[0], len(p)) for c in _near_equal(list(columns), k)
-                for p in _near_equal(group, n) if _fits(lambda: make(tuple(c), p[0], len(p)))]
-      if len(blocks) == math.ceil(len(columns) / k) * math.ceil(len(group) / n) and (
-          cost(blocks) < cost(jobs)):
-        jobs = blocks
+      shape = [(tuple(c), p) for c in _near_equal(list(columns), k) for p in _near_equal(group, n)]
+      if all(_fits(lambda: make(c, p[0], len(p))) for c, p in shape):
+        blocks = [make(c, p[0], len(p)) for c, p in shape]
+        jobs = blocks if cost(blocks) < cost(jobs) else jobs
   return jobs
 
 
