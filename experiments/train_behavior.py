@@ -186,9 +186,11 @@ class SnapshotRule:
   target, or past --max_wall_minutes.
   """
 
-  def __init__(self, trainer, backend, records, checkpoints, targets: dict, command: str):
+  def __init__(self, trainer, backend, records, checkpoints, targets: dict, command: str,
+               commit: str):
     self.trainer, self.backend, self.records = trainer, backend, records
     self.checkpoints, self.targets, self.command = checkpoints, targets, command
+    self.commit = commit  # of the code this process runs: read at its start, not at a snapshot
     self.env_name, self.seed = backend.spec.name, trainer.config.seed
     self.saved, self.best, self.best_any, self.written = {}, None, None, []
     self.resumed_at = None  # the iteration of the checkpoint resumed from: its boundary ran
@@ -293,7 +295,6 @@ class SnapshotRule:
     from adaptive_q.data import behavior
     from adaptive_q.envs.tasks import ENVS
     from adaptive_q.networks import LOG_STD_MAX
-    from adaptive_q.runner import git_commit
     env_name, spec, actor = self.env_name, self.backend.spec, self.trainer.learner.actor
     config = self.trainer.config
     mean_s, std_s, _ = stochastic or self._eval_stats(params, record["iteration"], False)
@@ -310,7 +311,7 @@ class SnapshotRule:
             "log_std_bounds": [actor.log_std_min, LOG_STD_MAX],
             "algorithm": "SAC (adaptive_q Learner: num_critics=2, num_target_critics=2, W=0, UTD 1)",
             "config": self.records.read_config()["config"], "command": self.command,
-            "commit": git_commit(), "versions": _versions()}
+            "commit": self.commit, "versions": _versions()}
     npz, js = behavior.save_policy(env_name, level, _one_seed(params), meta, _policy_dir())
     print(f"saved {level}: {npz} ({os.path.getsize(npz) / 1e3:.0f} KB), {js}; "
           f"stochastic eval {mean_s:.1f} +- {std_s:.1f}", flush=True)
@@ -405,8 +406,9 @@ def main(argv):
   targets = {"medium": _MEDIUM_FRACTION.value * ref, "expert": _EXPERT_FRACTION.value * ref}
   command = "python -m experiments.train_behavior " + " ".join(shlex.quote(a) for a in sys.argv[1:])
   records = RunRecords(workdir)
+  commit = git_commit()  # once: HEAD may move while a run of hours trains
   records.write_config({"config": to_dict(config), "targets": targets, "command": command,
-                        "commit": git_commit(), **_versions()})
+                        "commit": commit, **_versions()})
 
   backend = RecordingBackend(envs.make(env_name, backend="gymnasium"))
   spec = backend.spec
@@ -416,7 +418,7 @@ def main(argv):
            "next_observations": np.zeros((0, spec.obs_dim), np.float32),
            "terminals": np.zeros((0,), np.float32)}
   trainer = Trainer(config, backend, empty, lambda r: data.normalized_score(env_name, r))
-  rule = SnapshotRule(trainer, backend, records, checkpoints, targets, command)
+  rule = SnapshotRule(trainer, backend, records, checkpoints, targets, command, commit)
   if _RESUME.value:
     rule.restore(checkpoints.load_latest(warn=lambda msg: print(msg, file=sys.stderr, flush=True)))
     records.start_metrics(rule.written)

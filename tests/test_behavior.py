@@ -268,3 +268,25 @@ def test_rebuilding_from_the_shipped_policy_gives_the_same_file(monkeypatch, tmp
     assert path.parent == tmp_path / name and path.stat().st_size > 0
     digests.append(hashlib.sha256(path.read_bytes()).hexdigest())
   assert digests[0] == digests[1]
+
+
+def test_snapshots_record_the_commit_their_process_started_with(monkeypatch, tmp_path):
+  """A behaviour run trains for hours while HEAD may move: its config.json and every policy it
+  saves name the commit read once at its start, not HEAD at the snapshot."""
+  from absl import flags
+  from adaptive_q import runner
+  from experiments import train_behavior
+  heads = iter(["a" * 40, "b" * 40, "c" * 40])  # each later read of HEAD sees a new commit
+  monkeypatch.setattr(runner, "git_commit", lambda *a: next(heads))
+  d = tmp_path / "run"
+  flags.FLAGS.unparse_flags()
+  flags.FLAGS(["train_behavior", "--env=hopper", "--max_steps=1000", "--eval_every=1000",
+               "--eval_episodes=2", "--hidden_dims=32,32", "--medium_fraction=1e-6",
+               f"--policy_dir={d}/pol", f"--workdir={d}/wd", f"--checkpoint_dir={d}/ck"])
+  try:
+    train_behavior.main(["train_behavior"])
+  finally:
+    flags.FLAGS.unparse_flags()
+  config = json.load(open(d / "wd" / "config.json"))
+  policy = json.load(open(d / "pol" / "hopper_medium.json"))
+  assert config["commit"] == policy["commit"] == "a" * 40
