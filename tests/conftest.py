@@ -6,7 +6,40 @@ The cache is ~/.cache/adaptive_q_jax unless JAX_COMPILATION_CACHE_DIR names anot
 subprocess would otherwise recompile the same few dozen small programs (about 2 s a process).
 """
 import os
+import sys
+
+import pytest
+from absl import flags
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.expanduser("~/.cache/adaptive_q_jax"))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+# The tests run small programs for a few steps, so compiling is most of their time. XLA's CPU
+# backend at optimisation level 1 compiles them about twice as fast and still runs them fast
+# (tests/test_learner.py cold: 149 CPU s at the default level, 58 s at 1; level 0 runs MJX
+# physics 90 times slower). Every comparison in the suite is between programs compiled alike, or
+# against NumPy or Gymnasium within rounding, so the level changes no verdict.
+os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_backend_optimization_level=1".strip()
+
+
+@pytest.fixture(autouse=True)
+def _forget_cli_flags():
+  """A test that imports an `experiments` command line (run, make_datasets, train_behavior) gets
+  its absl flags registered on the process's one FLAGS, and several of those modules define the
+  same names (--profile, --seed, --workdir). After each test, the flags it registered leave FLAGS
+  and the modules that registered them leave sys.modules, so that the next test may import
+  another of them in this process, in whatever order the tests run."""
+  flags_before, modules_before = set(flags.FLAGS), set(sys.modules)
+  yield
+  new_flags = set(flags.FLAGS) - flags_before
+  if not new_flags:
+    return
+  flags.FLAGS.unparse_flags()
+  for name in new_flags:
+    delattr(flags.FLAGS, name)
+  for name in set(sys.modules) - modules_before:
+    if name.startswith("experiments."):
+      package, _, attr = name.rpartition(".")
+      sys.modules.pop(name)
+      if package in sys.modules:
+        sys.modules[package].__dict__.pop(attr, None)

@@ -43,7 +43,8 @@ TINY = {"agent": dict(hidden_dims=(32, 32), cql_num_actions=4),
                          updates_per_call=1, eval_episodes=1),
         "replay": dict(batch_size=32, online_capacity=150, t_start=50)}
 SHORT = {**TINY, "schedule": dict(TINY["schedule"], online_steps=100)}  # keeps checkpoint 0
-ENV = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={DEVICES}",
+ENV = {**os.environ, "XLA_FLAGS": f"{os.environ.get('XLA_FLAGS', '')} "
+                                  f"--xla_force_host_platform_device_count={DEVICES}",
        "JAX_PLATFORMS": "cpu"}
 EXACT = ("iteration", "updates", "env_steps", "online_fraction", "conservative_weight")
 TRAINING = ("critic_loss", "bellman_loss", "cql_penalty", "actor_loss", "alpha", "q_mean",
@@ -273,7 +274,7 @@ def test_two_processes_split_the_seeds(tiny_dataset, sharded, sharded_first, tmp
   procs = [subprocess.Popen(
       [sys.executable, "-m", "experiments.run", *args], cwd=REPO, stdout=subprocess.PIPE,
       stderr=subprocess.PIPE, text=True,
-      env={**ENV, "XLA_FLAGS": "--xla_force_host_platform_device_count=2",
+      env={**ENV, "XLA_FLAGS": ENV["XLA_FLAGS"].replace(f"count={DEVICES}", "count=2"),
            "JAX_CPU_COLLECTIVES_IMPLEMENTATION": "gloo", "JAX_NUM_PROCESSES": "2",
            "JAX_COORDINATOR_ADDRESS": f"localhost:{port}", "JAX_PROCESS_ID": str(p)})
       for p in range(2)]
