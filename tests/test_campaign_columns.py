@@ -208,6 +208,18 @@ def test_dataset_builds_follow_each_columns_preset():
   assert "no dataset to build" in planner.describe(c, "/nonexistent", online, MODEL, 1000)
 
 
+def test_the_plan_tables_job_column_fits_its_longest_name():
+  """A packed job's name can pass 40 characters: the column widens, so each row's learner count
+  still ends where the header's "learners" does."""
+  c = campaign_spec.Campaign("wide", ("hopper_random", "hopper_medium"), (), (0,), "quick", TINY,
+                             variants={"gcql_p0.3_alpha3": ("gcql", {"online_prob": 0.3})})
+  jobs = planner.plan(c, "/nonexistent", 1000, MODEL)
+  header, row = planner.describe(c, "/nonexistent", jobs, MODEL, 1000).splitlines()[1:3]
+  end = header.index("learners") + len("learners")
+  assert row.startswith("  1  hopper_random+hopper_medium/gcql_p0.3_alpha3/s0  ")
+  assert row[:end].split()[-1] == "2" and row[end] == " "
+
+
 def torn(path):
   """A run directory whose config.json was cut mid-write."""
   os.makedirs(path)

@@ -284,15 +284,17 @@ def describe(campaign: Campaign, root: str, jobs: list[Job], model: TimeModel,
              budget_s: float) -> str:
   """The plan as a table, a note per job that needs several leases, and the commands."""
   states = list(cell_states(campaign, root).values())
+  names = [os.path.relpath(j.workdir, campaign_dir(campaign, root)).replace(
+      "{task}", "+".join(j.tasks)).replace("{variant}", j.column)
+      + (" (resume)" if j.resume else "") for j in jobs]
+  width = max([40] + [len(n) + 2 for n in names])  # a packed job's name can be long
   lines = [f"campaign {campaign.name}: {len(campaign.tasks)} tasks x {len(campaign.columns)} "
            f"{'algos' if not campaign.variants else 'columns'} x "
            f"{len(campaign.seeds)} seeds, profile {campaign.profile}, at most {budget_s / 60:g} "
            f"min per job; cells: " + count_text(states),
-           f"{'#':>3}  {'job':<40}{'learners':>9}{'updates left':>14}{'est min':>9}  throughput"]
-  for i, j in enumerate(jobs, 1):
-    name = os.path.relpath(j.workdir, campaign_dir(campaign, root)).replace(
-        "{task}", "+".join(j.tasks)).replace("{variant}", j.column)
-    lines.append(f"{i:>3}  {name + (' (resume)' if j.resume else ''):<40}{j.learners:>9}"
+           f"{'#':>3}  {'job':<{width}}{'learners':>9}{'updates left':>14}{'est min':>9}  throughput"]
+  for i, (j, name) in enumerate(zip(jobs, names), 1):
+    lines.append(f"{i:>3}  {name:<{width}}{j.learners:>9}"
                  f"{j.updates_left:>14}{j.estimate_s / 60:>9.1f}  {j.source}"
                  + (f"; ~{j.leases} leases" if j.split else ""))
   for i, j in enumerate(jobs, 1):
