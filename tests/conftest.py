@@ -22,13 +22,9 @@ os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_backend_optimization_level=1".strip()
 
 
-@pytest.fixture(autouse=True)
-def _forget_cli_flags():
-  """A test that imports an `experiments` command line (run, make_datasets, train_behavior) gets
-  its absl flags registered on the process's one FLAGS, and several of those modules define the
-  same names (--profile, --seed, --workdir). After each test, the flags it registered leave FLAGS
-  and the modules that registered them leave sys.modules, so that the next test may import
-  another of them in this process, in whatever order the tests run."""
+def _forget_new_cli_flags():
+  """A generator for a fixture: after its scope, the absl flags registered during it leave FLAGS,
+  and the `experiments` modules imported during it leave sys.modules."""
   flags_before, modules_before = set(flags.FLAGS), set(sys.modules)
   yield
   new_flags = set(flags.FLAGS) - flags_before
@@ -43,3 +39,20 @@ def _forget_cli_flags():
       sys.modules.pop(name)
       if package in sys.modules:
         sys.modules[package].__dict__.pop(attr, None)
+
+
+@pytest.fixture(autouse=True)
+def _forget_cli_flags():
+  """A test that imports an `experiments` command line (run, make_datasets, train_behavior) gets
+  its absl flags registered on the process's one FLAGS, and several of those modules define the
+  same names (--profile, --seed, --workdir). After each test, the flags it registered leave FLAGS
+  and the modules that registered them leave sys.modules, so that the next test may import
+  another of them in this process, in whatever order the tests run."""
+  yield from _forget_new_cli_flags()
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _forget_module_cli_flags():
+  """The same after each test module, for flags a module-scoped fixture registered (autouse
+  fixtures are set up before the other fixtures of their scope)."""
+  yield from _forget_new_cli_flags()
