@@ -22,6 +22,7 @@ from experiments.campaign import spec as campaign_spec
 from experiments.campaign import timing
 from experiments.campaign import jobs as campaign_jobs
 from experiments.campaign import plan as planner
+from tests import campaign_cli
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TINY = dict(hidden_dims=[32, 32], batch_size=32, t_initial=50, t_online=100, t_offline=50,
@@ -86,10 +87,12 @@ def tree(root) -> dict:
   return out
 
 
-def cli(*args, env=None):
+cli = campaign_cli.campaign  # in this process; one refusal below goes through a real process
+
+
+def real_cli(*args):
   return subprocess.run([sys.executable, "-m", "experiments.campaign", *args], cwd=REPO,
-                        capture_output=True, text=True, timeout=300,
-                        env=dict(os.environ, **(env or {})))
+                        capture_output=True, text=True, timeout=300)
 
 
 def one_line(out) -> str:
@@ -204,7 +207,7 @@ def test_campaign_file_and_flag_mistakes_in_one_line(tmp_path, data):
       campaign_spec.load_campaign(spec)
     assert str(e.value).startswith(f"{spec}: ") and message in str(e.value), (name, e.value)
     assert "\n" not in str(e.value) and not re.search(r"_campaign_\d", str(e.value))
-  line = one_line(cli("plan", f"--campaign={tmp_path / 'syntax.py'}"))
+  line = one_line(real_cli("plan", f"--campaign={tmp_path / 'syntax.py'}"))
   assert line.startswith(f"CampaignError: {tmp_path / 'syntax.py'}: SyntaxError")
 
   spec = write_campaign(tmp_path / "tiny.py", data)

@@ -15,31 +15,37 @@ from experiments.campaign.timing import DEFAULT_BENCH, TimeModel
 FLAGS = flags.FLAGS
 
 
-def define_flags():
-  """The command line's flags (defined only when run as a program: experiments.report has
-  --campaign and --out too)."""
-  flags.DEFINE_string("campaign", None, "A name in experiments/campaigns/ or a path to a .py file.")
-  flags.DEFINE_string("results_root", "experiments/results", "Campaign folders go here.")
-  flags.DEFINE_float("budget_min", 20.0, "GPU-minutes one job may take (a lease's usable time).")
+def define_flags(flag_values: flags.FlagValues = FLAGS):
+  """The command line's flags on `flag_values` (defined only when run as a program:
+  experiments.report has --campaign and --out too; tests/campaign_cli.py runs main on flags of
+  its own)."""
+  on = dict(flag_values=flag_values)
+  flags.DEFINE_string("campaign", None, "A name in experiments/campaigns/ or a path to a .py "
+                      "file.", **on)
+  flags.DEFINE_string("results_root", "experiments/results", "Campaign folders go here.", **on)
+  flags.DEFINE_float("budget_min", 20.0, "GPU-minutes one job may take (a lease's usable "
+                     "time).", **on)
   flags.DEFINE_float("minutes", None, "run: stop before a job that would not fit this many minutes "
-                     "(default --budget_min).")
+                     "(default --budget_min).", **on)
   flags.DEFINE_string("bench", DEFAULT_BENCH, "Throughput table (experiments.bench output); '' "
-                      "for none.")
+                      "for none.", **on)
   flags.DEFINE_multi_string("updates_per_s", [], "ALGO:S=RATE: updates/s of all S seeds together "
-                            "(float32), overriding the table (repeatable).")
+                            "(float32), overriding the table (repeatable).", **on)
   flags.DEFINE_float("efficiency", 0.75, "Run throughput / bench throughput (the short protocol's "
                      "454 vs the bench's 593 updates/s per seed: env steps and evaluation; "
-                     "experiments/results/short_protocol_h200_2026-12-13).")
+                     "experiments/results/short_protocol_h200_2026-12-13).", **on)
   flags.DEFINE_float("startup_s", 90.0, "Seconds per process before training: imports, dataset "
-                     "load, compilation (a margin over the short protocol's first record).")
-  flags.DEFINE_float("dataset_s", 150.0, "Seconds to build a missing 1M-row dataset (an estimate).")
-  flags.DEFINE_enum("executor", "local", ("local", "slurm"), "submit: submitit executor.")
-  flags.DEFINE_string("slurm_partition", None, "submit --executor=slurm: the partition.")
-  flags.DEFINE_string("out", None, "pack: the archive to write.")
-  flags.DEFINE_string("logs", None, "pack: a folder of job logs to include (device.sh's /tmp/aq).")
+                     "load, compilation (a margin over the short protocol's first record).", **on)
+  flags.DEFINE_float("dataset_s", 150.0, "Seconds to build a missing 1M-row dataset (an "
+                     "estimate).", **on)
+  flags.DEFINE_enum("executor", "local", ("local", "slurm"), "submit: submitit executor.", **on)
+  flags.DEFINE_string("slurm_partition", None, "submit --executor=slurm: the partition.", **on)
+  flags.DEFINE_string("out", None, "pack: the archive to write.", **on)
+  flags.DEFINE_string("logs", None, "pack: a folder of job logs to include (device.sh's "
+                      "/tmp/aq).", **on)
   flags.DEFINE_float("max_checkpoint_mib", 8.0, "pack: include an unfinished run's newest "
-                     "checkpoint only when it is at most this big.")
-  flags.DEFINE_string("archive", None, "collect: an archive written by pack.")
+                     "checkpoint only when it is at most this big.", **on)
+  flags.DEFINE_string("archive", None, "collect: an archive written by pack.", **on)
 
 
 

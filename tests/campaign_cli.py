@@ -1,0 +1,36 @@
+"""`python -m experiments.campaign COMMAND FLAGS...` run in the test's process: the same
+cli.main on the same flags, parsed from their defaults, without a new process's imports (about
+3 CPU s each: jax). Tests that assert what only a process shows (--help, a killed campaign, the
+one-line error of the program itself) start one instead."""
+import contextlib
+import io
+import os
+import subprocess
+import sys
+from unittest import mock
+
+from absl import flags
+
+from experiments.campaign import cli
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def campaign(*args, env=None) -> subprocess.CompletedProcess:
+  """The command's exit status, stdout and stderr as subprocess.run(capture_output=True,
+  text=True) gives them, run from the repository root with `env`'s variables set (the jobs it
+  starts inherit them). The flags live on a FlagValues of the call's own (the process's FLAGS
+  may hold experiments.report's --campaign and --out)."""
+  own = flags.FlagValues()
+  cli.define_flags(own)
+  argv = ["campaign", *args]
+  stdout, stderr = io.StringIO(), io.StringIO()
+  with (mock.patch.object(cli, "FLAGS", own), mock.patch.dict(os.environ, env or {}),
+        mock.patch.object(sys, "argv", argv), contextlib.chdir(REPO),
+        contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr)):
+    try:
+      cli.main(own(argv))
+      rc = 0
+    except SystemExit as e:
+      rc = 0 if e.code is None else e.code
+  return subprocess.CompletedProcess(argv, rc, stdout.getvalue(), stderr.getvalue())
