@@ -20,6 +20,7 @@ from experiments.campaign import spec as campaign_spec
 from experiments.campaign import timing
 from experiments.campaign import jobs as campaign_jobs
 from experiments.campaign import plan as planner
+from tests import campaign_cli
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TINY = dict(hidden_dims=[32, 32], batch_size=32, t_initial=50, t_online=100, t_offline=50,
@@ -64,6 +65,9 @@ def setup(tmp_path_factory):
 
 
 def cli(env, *args, timeout=300):
+  """The command in a process of its own: where the process is what is checked (--help, the
+  program's one-line error) and where it starts jobs (forked with a preexec_fn, unsafe in this
+  process once JAX runs threads here); campaign_cli.campaign runs the others in this one."""
   return subprocess.run([sys.executable, "-m", "experiments.campaign", *args], cwd=REPO, env=env,
                         capture_output=True, text=True, timeout=timeout)
 
@@ -168,11 +172,15 @@ def _wait_for(ready, what, safety_net_s=1800):
 
 
 def test_campaign_run_kill_resume_pack_collect_report(setup, tmp_path, monkeypatch, capsys):
-  spec, env = setup
+  """A campaign of one task x gcql, redq (2 seeds: a job each) run and killed during the second
+  job, packed on the "device", collected, resumed, collected again and reported."""
+  env = setup[1]
+  spec = write_campaign(tmp_path / "tiny.py", tasks=("hopper_random",), datasets={
+      "hopper_random": os.path.join(env["ADAPTIVE_Q_DATA"], "hopper_random_tiny.hdf5")})
   root, here = str(tmp_path / "device"), str(tmp_path / "repo")
   common = [f"--campaign={spec}", f"--results_root={root}", BUDGET, *RATES]
-  out = cli(env, "plan", *common)
-  assert out.returncode == 0 and out.stdout.count("python -m experiments.run") == 4, out.stderr
+  out = campaign_cli.campaign("plan", *common, env=env)
+  assert out.returncode == 0 and out.stdout.count("python -m experiments.run") == 2, out.stderr
   first, second = (f"{root}/tiny/hopper_random/{a}/s0-1" for a in ("gcql", "redq"))
 
   # Kill the campaign (and with it its job) once the second job has its first checkpoint.
@@ -187,7 +195,7 @@ def test_campaign_run_kill_resume_pack_collect_report(setup, tmp_path, monkeypat
   _wait_for(lambda: not _running(job_pid), "the job outlived the campaign")  # PDEATHSIG
   campaign = campaign_spec.load_campaign(spec)
   states = grid.cell_states(campaign, root)
-  assert [list(states.values()).count(k) for k in ("done", "partial", "pending")] == [2, 2, 4]
+  assert [list(states.values()).count(k) for k in ("done", "partial", "pending")] == [2, 2, 0]
   assert not os.path.exists(f"{second}/summary.json")
   done_bytes = open(f"{first}/summary.json", "rb").read()
   done_mtime = os.stat(f"{first}/summary.json").st_mtime_ns
@@ -216,39 +224,40 @@ def test_campaign_run_kill_resume_pack_collect_report(setup, tmp_path, monkeypat
   assert any("experiments.campaign run" in c for c in provenance[0]["commands"])
 
   # Too little time for the next job (the resumed one, 1 s + 100 updates x 0.125 s): stop
-  # before it, exit 75, nothing started.
+  # before it, exit 75, nothing started (the log's last entry is the stop).
   jobs = planner.plan(campaign, root, 21, MODEL)
-  assert [(j.workdir, j.resume, j.updates_left) for j in jobs[:2]] == [
-      (second, True, 100), (f"{root}/tiny/hopper_medium/gcql/s0-1", False, 150)]
+  assert [(j.workdir, j.resume, j.updates_left) for j in jobs] == [(second, True, 100)]
   monkeypatch.setenv("ADAPTIVE_Q_DATA", env["ADAPTIVE_Q_DATA"])
   assert campaign_jobs.execute(campaign, root, jobs, MODEL, minutes=13.4 / 60) == 75
   assert "stopping before " + second in capsys.readouterr().out
-  assert not os.path.exists(f"{root}/tiny/hopper_medium")
+  last = json.loads(open(f"{root}/tiny/campaign_log.jsonl").readlines()[-1])
+  assert (last["event"], last["before"]) == ("stop", [second])
 
   # Resume: the unfinished job continues from its checkpoint, the finished one is not rerun.
   out = cli(env, "run", *common, f"--minutes={10 * SCALE}")
   assert out.returncode == 0, out.stdout + out.stderr
   started = [line for line in out.stdout.splitlines() if line.startswith("[")]
-  assert len(started) == 3 and out.stdout.count("rc=0") == 3 and f"--workdir={second}" in started[0]
+  assert len(started) == 1 and out.stdout.count("rc=0") == 1 and f"--workdir={second}" in started[0]
   assert open(f"{first}/summary.json", "rb").read() == done_bytes
   assert os.stat(f"{first}/summary.json").st_mtime_ns == done_mtime
   assert [r["iteration"] for r in json.load(open(f"{second}/config.json"))["resumes"]] == [0]
   assert set(grid.cell_states(campaign, root).values()) == {"done"}
   assert planner.plan(campaign, root, 21, MODEL) == []
 
-  # Collect again: the rest is added, the resumed run replaces its unfinished copy, the finished
-  # run is unchanged; a finished run that differs here is refused, not overwritten.
+  # Collect again: the resumed run replaces its unfinished copy, the finished run is unchanged
+  # (collect adding runs new here: the first collect); a finished run that differs here is
+  # refused, not overwritten.
   archive = str(tmp_path / "all.tgz")
   campaign_archive.pack(f"{root}/tiny", archive)
   out = campaign_archive.collect(archive, here)
   assert out["updated"] == ["hopper_random/redq/s0-1"]
   assert out["unchanged"] == ["hopper_random/gcql/s0-1"]
-  assert len(out["added"]) == 2 and not out["refused"]
+  assert not out["added"] and not out["refused"]
   assert not os.path.exists(f"{here}/tiny/hopper_random/redq/s0-1/checkpoints")
-  tampered = f"{here}/tiny/hopper_medium/gcql/s0-1/summary.json"
+  tampered = f"{here}/tiny/hopper_random/gcql/s0-1/summary.json"
   open(tampered, "w").write("{}")
-  out = cli(env, "collect", f"--archive={archive}", f"--results_root={here}")
-  assert out.returncode == 1 and "refused: hopper_medium/gcql/s0-1" in out.stdout
+  out = campaign_cli.campaign("collect", f"--archive={archive}", f"--results_root={here}")
+  assert out.returncode == 1 and "refused: hopper_random/gcql/s0-1" in out.stdout
   assert open(tampered).read() == "{}"
   os.remove(tampered)
   campaign_archive.collect(archive, here)
@@ -259,7 +268,7 @@ def test_campaign_run_kill_resume_pack_collect_report(setup, tmp_path, monkeypat
   assert out.returncode == 0, out.stderr
   report = open(f"{here}/tiny/report.md").read()
   rows = [line for line in report.splitlines() if line.startswith("| hopper_")]
-  assert len(rows) == 4 and all("| 2 | 3 |" in r for r in rows)
+  assert len(rows) == 2 and all("| 2 | 3 |" in r for r in rows)
   scores = np.array([json.loads(l)["normalized_score"] for l in open(f"{second}/metrics.jsonl")])
   best, final = scores.max(0), scores[-1]
   row = next(r for r in rows if r.startswith("| hopper_random | redq |"))
@@ -352,9 +361,9 @@ def test_packed_campaign_job_killed_resumes_per_cell(setup, tmp_path):
   for run in runs:
     assert len(json.load(open(f"{run}/config.json"))["resumes"]) == 1
     assert "hopper_medium gcql x1: max normalized" in open(f"{run}/log.txt").read()
-  out = cli(env, "status", f"--campaign={spec}", f"--results_root={root}")
+  out = campaign_cli.campaign("status", f"--campaign={spec}", f"--results_root={root}")
   assert "2 done, 0 partial, 0 pending" in out.stdout
-  out = cli(env, "run", *common)
+  out = campaign_cli.campaign("run", *common, env=env)
   assert out.returncode == 0 and "rc=" not in out.stdout
 
 
