@@ -122,13 +122,19 @@ def paper_model():
   return timing.TimeModel.from_flags(os.path.join(REPO, timing.DEFAULT_BENCH), [], 0.75, 90, 150)
 
 
-def test_the_queue_runs_table1_then_the_figures_cheapest_first(tmp_path):
+@pytest.fixture(scope="module")
+def empty_queue(tmp_path_factory):
+  """(results root with no runs, the paper's time model, the queue built there)."""
+  root, model = str(tmp_path_factory.mktemp("empty") / "results"), paper_model()
+  return root, model, queue.build(layout.QUEUE, root, 20 * 60, model)
+
+
+def test_the_queue_runs_table1_then_the_figures_cheapest_first(empty_queue):
   """table1_random, table1, the figures by their planned GPU-hours (ties in the paper's order),
   table1_awac; the hours are the sums of the plans' job estimates."""
-  model = paper_model()
-  entries = queue.build(layout.QUEUE, str(tmp_path), 20 * 60, model)
+  root, model, entries = empty_queue
   for e in entries:
-    jobs = planner.plan(e.campaign, str(tmp_path), 20 * 60, model)
+    jobs = planner.plan(e.campaign, root, 20 * 60, model)
     assert e.hours == pytest.approx(sum(j.estimate_s for j in jobs) / 3600)
     assert e.count("pending") == len(grid.own_cells(e.campaign))
   hours = {e.campaign.name: e.hours for e in entries}
@@ -141,10 +147,9 @@ def test_the_queue_runs_table1_then_the_figures_cheapest_first(tmp_path):
       "table1_random/hopper_random/gcql/s0")
 
 
-def test_the_page_renders_with_no_runs(tmp_path):
-  model = paper_model()
-  root, out = str(tmp_path / "results"), str(tmp_path / "paper")
-  entries = queue.build(layout.QUEUE, root, 20 * 60, model)
+def test_the_page_renders_with_no_runs(empty_queue, tmp_path):
+  root, model, entries = empty_queue
+  out = str(tmp_path / "paper")
   text = page.render(list(layout.PAPER), entries, root, out, 20, model)
   assert open(f"{out}/README.md").read() == text
   rows = [line for line in text.splitlines() if line.startswith("| walker2d-random | ")]
@@ -250,12 +255,13 @@ def test_two_tiny_campaigns_run_into_the_page(tmp_path):
 
 
 def test_next_prints_the_campaign_a_lease_runs(tmp_path):
-  """table1_random first; once its 45 cells are done (finished run directories), table1."""
+  """table1_random first; once its 45 cells are done (finished run directories), table1 (the
+  command once, then the queue it reads in this process)."""
   root = tmp_path / "results"
-  cli = lambda: subprocess.run([sys.executable, "-m", "experiments.paper", "next",
-                                f"--results_root={root}"], cwd=REPO, capture_output=True,
-                               text=True, timeout=300)
-  assert cli().stdout == "table1_random\n"
+  out = subprocess.run([sys.executable, "-m", "experiments.paper", "next",
+                        f"--results_root={root}"], cwd=REPO, capture_output=True, text=True,
+                       timeout=300)
+  assert (out.returncode, out.stdout) == (0, "table1_random\n"), out.stderr
   for task in ("hopper_random", "walker2d_random", "halfcheetah_random"):
     for algo in ("gcql", "cql", "redq"):
       run = root / "table1_random" / task / algo / "s0-4"
@@ -263,8 +269,8 @@ def test_next_prints_the_campaign_a_lease_runs(tmp_path):
       (run / "config.json").write_text(json.dumps({"config": {
           "seed": 0, "num_seeds": 5, "schedule": {"online_steps": 90_000, "t_online": 1000}}}))
       (run / "summary.json").write_text("{}")
-  out = cli()
-  assert (out.returncode, out.stdout) == (0, "table1\n"), out.stderr
+  first = queue.next_job(queue.lazy(layout.QUEUE, str(root), 20 * 60, paper_model()))
+  assert first[0].campaign.name == "table1"
 
 
 def test_a_bad_bench_table_is_one_line(tmp_path):
