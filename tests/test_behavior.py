@@ -5,6 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from absl import app, flags
 
 from adaptive_q import data
 from adaptive_q.data import behavior, generate, registry
@@ -189,19 +190,31 @@ def test_recording_backend_keeps_d4rl_buffer(tmp_path, actor_and_params):
     np.testing.assert_array_equal(back[k], v, err_msg=k)
 
 
+def _behavior_main(d, *args):
+  """experiments.train_behavior's main, in this process, on its command line with `args` and a
+  run in folder `d` -> its exit status (0, or sys.exit's: 2 is "medium target not reached").
+  The tests check what the run writes, its exit status and its app.UsageError messages, not
+  absl's handling of them, so the command need not be a process of its own."""
+  from experiments import train_behavior
+  flags.FLAGS.unparse_flags()
+  flags.FLAGS(["train_behavior", "--env=hopper", "--eval_every=1000", "--eval_episodes=2",
+               "--hidden_dims=32,32", f"--policy_dir={d}/pol", f"--workdir={d}/wd",
+               f"--checkpoint_dir={d}/ck", *args])
+  try:
+    train_behavior.main(["train_behavior"])
+  except SystemExit as e:
+    return e.code
+  finally:
+    flags.FLAGS.unparse_flags()
+  return 0
+
+
 def _train_behavior(tmp_path, name, rule, fraction):
-  import os
-  import subprocess
-  import sys
   d = tmp_path / name
-  out = subprocess.run(
-      [sys.executable, "-m", "experiments.train_behavior", "--env=hopper", "--max_steps=1000",
-       "--eval_every=1000", "--eval_episodes=2", "--hidden_dims=32,32", f"--medium_rule={rule}",
-       f"--medium_fraction={fraction}", f"--policy_dir={d}/pol", f"--workdir={d}/wd",
-       f"--checkpoint_dir={d}/ck"], cwd=os.path.dirname(os.path.dirname(__file__)),
-      capture_output=True, text=True, timeout=300)
+  rc = _behavior_main(d, "--max_steps=1000", f"--medium_rule={rule}",
+                      f"--medium_fraction={fraction}")
   path = d / "pol" / "hopper_medium.json"
-  return out.returncode, (json.load(open(path)) if path.exists() else None)
+  return rc, (json.load(open(path)) if path.exists() else None)
 
 
 def test_medium_rule_tests_the_return_it_names(tmp_path):
@@ -222,39 +235,31 @@ def test_medium_rule_tests_the_return_it_names(tmp_path):
   assert max(det, sto) >= meta["target_return"] > min(det, sto)
 
 
-def _behavior_cli(d, *args):
-  import os
-  import subprocess
-  import sys
-  return subprocess.run(
-      [sys.executable, "-m", "experiments.train_behavior", "--env=hopper", "--eval_every=1000",
-       "--eval_episodes=2", "--hidden_dims=32,32", "--medium_fraction=0.9",
-       f"--policy_dir={d}/pol", f"--workdir={d}/wd", f"--checkpoint_dir={d}/ck", *args],
-      cwd=os.path.dirname(os.path.dirname(__file__)), capture_output=True, text=True, timeout=300)
-
-
-def test_behaviour_run_resumes_from_the_trainers_checkpoint(tmp_path):
+def test_behaviour_run_resumes_from_the_trainers_checkpoint(tmp_path, capsys):
   """A behaviour run stopped at its budget and resumed with a larger one (--resume --max_steps)
   records what one run records: Trainer.run's checkpoint holds the trainer, the recorded buffer
   and the snapshot rule's state. A fresh start over checkpoints, and the pickle checkpoint of
   before issue 17, are refused naming the fix."""
   records = lambda d: [{k: v for k, v in r.items() if k not in ("wall_time", "sec_per_10k_steps")}
                        for r in map(json.loads, open(d / "wd" / "metrics.jsonl"))]
-  assert _behavior_cli(tmp_path / "one", "--max_steps=2000").returncode == 2  # target not reached
+  behavior_cli = lambda d, *args: _behavior_main(d, "--medium_fraction=0.9", *args)
+  assert behavior_cli(tmp_path / "one", "--max_steps=2000") == 2  # target not reached
   split = tmp_path / "split"
-  assert _behavior_cli(split, "--max_steps=1000").returncode == 2
+  assert behavior_cli(split, "--max_steps=1000") == 2
   assert [p.name for p in (split / "ck").iterdir()] == ["iter_000001"]
-  out = _behavior_cli(split, "--max_steps=1000")
-  assert out.returncode != 0 and "holds checkpoints of a behaviour run; pass --resume" in out.stderr
-  out = _behavior_cli(split, "--max_steps=2000", "--resume")
-  assert out.returncode == 2 and "resumed from" in out.stdout, out.stderr
+  with pytest.raises(app.UsageError, match="holds checkpoints of a behaviour run; pass --resume"):
+    behavior_cli(split, "--max_steps=1000")
+  capsys.readouterr()
+  assert behavior_cli(split, "--max_steps=2000", "--resume") == 2
+  assert "resumed from" in capsys.readouterr().out
   assert records(split) == records(tmp_path / "one") and len(records(split)) == 2
   old = tmp_path / "old"
   (old / "ck").mkdir(parents=True)
   (old / "ck" / "checkpoint.pkl").write_bytes(b"")
-  out = _behavior_cli(old, "--max_steps=1000", "--resume")
-  assert out.returncode != 0 and "checkpoint.pkl is the pickle checkpoint of train_behavior " \
-      "before issue 17, which this version does not read; resume it with the commit" in out.stderr
+  with pytest.raises(app.UsageError, match="checkpoint.pkl is the pickle checkpoint of "
+                     "train_behavior before issue 17, which this version does not read; resume "
+                     "it with the commit"):
+    behavior_cli(old, "--max_steps=1000", "--resume")
 
 
 def test_rebuilding_from_the_shipped_policy_gives_the_same_file(monkeypatch, tmp_path):
@@ -273,20 +278,11 @@ def test_rebuilding_from_the_shipped_policy_gives_the_same_file(monkeypatch, tmp
 def test_snapshots_record_the_commit_their_process_started_with(monkeypatch, tmp_path):
   """A behaviour run trains for hours while HEAD may move: its config.json and every policy it
   saves name the commit read once at its start, not HEAD at the snapshot."""
-  from absl import flags
   from adaptive_q import runner
-  from experiments import train_behavior
   heads = iter(["a" * 40, "b" * 40, "c" * 40])  # each later read of HEAD sees a new commit
   monkeypatch.setattr(runner, "git_commit", lambda *a: next(heads))
   d = tmp_path / "run"
-  flags.FLAGS.unparse_flags()
-  flags.FLAGS(["train_behavior", "--env=hopper", "--max_steps=1000", "--eval_every=1000",
-               "--eval_episodes=2", "--hidden_dims=32,32", "--medium_fraction=1e-6",
-               f"--policy_dir={d}/pol", f"--workdir={d}/wd", f"--checkpoint_dir={d}/ck"])
-  try:
-    train_behavior.main(["train_behavior"])
-  finally:
-    flags.FLAGS.unparse_flags()
+  assert _behavior_main(d, "--max_steps=1000", "--medium_fraction=1e-6") == 0
   config = json.load(open(d / "wd" / "config.json"))
   policy = json.load(open(d / "pol" / "hopper_medium.json"))
   assert config["commit"] == policy["commit"] == "a" * 40
