@@ -1,4 +1,6 @@
 """End to end: the quick profile through experiments.run, and the files it writes."""
+import contextlib
+import io
 import json
 import os
 import re
@@ -30,11 +32,20 @@ def quick_config(seed=3):
   return make_config("hopper_random", "gcql", "quick", seed=seed, num_seeds=2, overrides=QUICK)
 
 
-def test_quick_profile_writes_consistent_metrics(tiny_dataset, tmp_path, capsys):
+@pytest.fixture(scope="module")
+def quick_run(tiny_dataset, tmp_path_factory):
+  """One run of quick_config() with its progress bar -> (workdir, summary, its stderr)."""
+  workdir = str(tmp_path_factory.mktemp("quick") / "run")
+  err = io.StringIO()
+  with contextlib.redirect_stderr(err):
+    summary = runner.run(quick_config(), workdir, profile="quick", env_backend="gymnasium",
+                         dataset_path=tiny_dataset)
+  return workdir, summary, err.getvalue()
+
+
+def test_quick_profile_writes_consistent_metrics(quick_run, tiny_dataset, capsys):
+  workdir, summary, _ = quick_run
   config = quick_config()
-  workdir = str(tmp_path / "run")
-  summary = runner.run(config, workdir, profile="quick", env_backend="gymnasium",
-                       dataset_path=tiny_dataset, progress=False)
   records = [json.loads(line) for line in open(f"{workdir}/metrics.jsonl")]
   assert [r["iteration"] for r in records] == [0, 1, 2, 3, 4, 5]
   assert [r["env_steps"] for r in records] == [0, 100, 200, 300, 400, 500]
@@ -102,10 +113,8 @@ def tensorboard_scalars(folder) -> dict[str, dict[int, float]]:
   return out
 
 
-def test_progress_bar_counts_updates_and_env_steps(tiny_dataset, tmp_path, capsys):
-  runner.run(quick_config(), str(tmp_path / "run"), env_backend="gymnasium",
-             dataset_path=tiny_dataset)
-  frames = capsys.readouterr().err.replace("\r", "\n").splitlines()
+def test_progress_bar_counts_updates_and_env_steps(quick_run):
+  frames = quick_run[2].replace("\r", "\n").splitlines()
   # 100 pre-training updates, then 5 iterations of 100, in chunks of 50
   seen = [re.search(r"\| (\d+)/600 .*phase=([\w-]+)", f).groups() for f in frames
           if "phase=" in f]
