@@ -100,15 +100,16 @@ def assert_same_as_reference(workdir, reference):
 
 
 def test_sigkilled_run_resumes_bit_exactly(tiny_dataset, reference, tmp_path):
+  """The CLI killed mid-run (and a record torn), then resumed in this process with
+  quick_config(): the config.json the CLI wrote is this config (else ConfigMismatch), and the
+  run ends bit-exactly as the reference. (The SIGTERM test resumes through the CLI itself.)"""
   workdir = str(tmp_path / "run")
   rc, _ = start_and_signal(workdir, tiny_dataset, signal.SIGKILL, after_records=2)
   assert rc == -signal.SIGKILL and not os.path.exists(f"{workdir}/summary.json")
   assert len(metrics(workdir)) < LAST + 1
   with open(f"{workdir}/metrics.jsonl", "a") as f:
     f.write('{"iteration": 7, "upd')  # a record torn by the kill
-  out = subprocess.run(cli_args(workdir, tiny_dataset), cwd=REPO, capture_output=True, text=True,
-                       timeout=300)
-  assert out.returncode == 0, out.stderr
+  run_inprocess(workdir, tiny_dataset)
   assert_same_as_reference(workdir, reference)
   saved = json.load(open(f"{workdir}/config.json"))
   assert saved["config"] == json.load(open(f"{reference}/config.json"))["config"]
