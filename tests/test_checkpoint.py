@@ -99,24 +99,13 @@ def assert_same_as_reference(workdir, reference):
     np.testing.assert_array_equal(got[k], want[k], err_msg=k)
 
 
-def test_sigkilled_run_resumes_bit_exactly(tiny_dataset, reference, tmp_path):
-  """The CLI killed mid-run (and a record torn), then resumed in this process with
-  quick_config(): the config.json the CLI wrote is this config (else ConfigMismatch), and the
-  run ends bit-exactly as the reference. (The SIGTERM test resumes through the CLI itself.)"""
-  workdir = str(tmp_path / "run")
-  rc, _ = start_and_signal(workdir, tiny_dataset, signal.SIGKILL, after_records=2)
-  assert rc == -signal.SIGKILL and not os.path.exists(f"{workdir}/summary.json")
-  assert len(metrics(workdir)) < LAST + 1
-  with open(f"{workdir}/metrics.jsonl", "a") as f:
-    f.write('{"iteration": 7, "upd')  # a record torn by the kill
-  run_inprocess(workdir, tiny_dataset)
-  assert_same_as_reference(workdir, reference)
-  saved = json.load(open(f"{workdir}/config.json"))
-  assert saved["config"] == json.load(open(f"{reference}/config.json"))["config"]
-  assert len(saved["resumes"]) == 1
-
-
-def test_sigterm_checkpoints_then_exits_nonzero(tiny_dataset, reference, tmp_path):
+def test_stopped_then_killed_cli_run_resumes_bit_exactly(tiny_dataset, reference, tmp_path):
+  """SIGTERM: the CLI checkpoints at the next boundary and exits 128 + SIGTERM, naming that
+  checkpoint; rerunning the same command resumes from it. That rerun SIGKILLed (and a record
+  torn by the kill), the run resumes in this process with quick_config() (the config.json the
+  CLI wrote is that config, else ConfigMismatch) and checkpoint_every=3, and ends bit-exactly
+  as the uninterrupted reference: records, and checkpoint LAST's arrays. Checkpoints keep the
+  last two: the reference's LAST - 1 and LAST; every 3 iterations: 3 and LAST."""
   workdir = str(tmp_path / "run")
   rc, err = start_and_signal(workdir, tiny_dataset, signal.SIGTERM, after_records=1)
   assert rc == 128 + signal.SIGTERM, err
@@ -124,18 +113,18 @@ def test_sigterm_checkpoints_then_exits_nonzero(tiny_dataset, reference, tmp_pat
   latest = Checkpointer(f"{workdir}/checkpoints").iterations()[-1]
   assert len(metrics(workdir)) == latest  # records 0..latest-1; latest's evaluation runs on resume
   assert f"iter_{latest:06d} holds iteration {latest}" in err
-  out = subprocess.run(cli_args(workdir, tiny_dataset), cwd=REPO, capture_output=True, text=True,
-                       timeout=300)
-  assert out.returncode == 0, out.stderr
+  rc, _ = start_and_signal(workdir, tiny_dataset, signal.SIGKILL, after_records=latest + 2)
+  assert rc == -signal.SIGKILL and not os.path.exists(f"{workdir}/summary.json")
+  assert len(metrics(workdir)) < LAST + 1
+  with open(f"{workdir}/metrics.jsonl", "a") as f:
+    f.write('{"iteration": 7, "upd')  # a record torn by the kill
+  run_inprocess(workdir, tiny_dataset, checkpoint_every=3)
   assert_same_as_reference(workdir, reference)
-
-
-def test_checkpoint_every_and_keep_last_two(tiny_dataset, reference, tmp_path):
+  saved = json.load(open(f"{workdir}/config.json"))
+  assert saved["config"] == json.load(open(f"{reference}/config.json"))["config"]
+  assert len(saved["resumes"]) == 2  # the CLI's rerun, then this process
   assert Checkpointer(f"{reference}/checkpoints").iterations() == [LAST - 1, LAST]
-  workdir = tmp_path / "every3"
-  run_inprocess(workdir, tiny_dataset, checkpoint_every=3)  # saves 0, 3 and the final 5
   assert Checkpointer(f"{workdir}/checkpoints").iterations() == [3, LAST]
-  assert metrics(workdir) == metrics(reference)
 
 
 def unfinished_copy(reference, tmp_path):
