@@ -1,4 +1,6 @@
 """End to end: the quick profile through experiments.run, and the files it writes."""
+import contextlib
+import io
 import json
 import os
 import re
@@ -9,7 +11,7 @@ import sys
 import numpy as np
 import pytest
 
-from adaptive_q.config import ALGOS, make_config
+from adaptive_q.config import ALGOS, check_packable, make_config
 from adaptive_q.data import generate_random, normalized_score, write_d4rl
 from adaptive_q.records import ResultsExist
 from adaptive_q import runner
@@ -30,11 +32,20 @@ def quick_config(seed=3):
   return make_config("hopper_random", "gcql", "quick", seed=seed, num_seeds=2, overrides=QUICK)
 
 
-def test_quick_profile_writes_consistent_metrics(tiny_dataset, tmp_path, capsys):
+@pytest.fixture(scope="module")
+def quick_run(tiny_dataset, tmp_path_factory):
+  """One run of quick_config() with its progress bar -> (workdir, summary, its stderr)."""
+  workdir = str(tmp_path_factory.mktemp("quick") / "run")
+  err = io.StringIO()
+  with contextlib.redirect_stderr(err):
+    summary = runner.run(quick_config(), workdir, profile="quick", env_backend="gymnasium",
+                         dataset_path=tiny_dataset)
+  return workdir, summary, err.getvalue()
+
+
+def test_quick_profile_writes_consistent_metrics(quick_run, tiny_dataset, capsys):
+  workdir, summary, _ = quick_run
   config = quick_config()
-  workdir = str(tmp_path / "run")
-  summary = runner.run(config, workdir, profile="quick", env_backend="gymnasium",
-                       dataset_path=tiny_dataset, progress=False)
   records = [json.loads(line) for line in open(f"{workdir}/metrics.jsonl")]
   assert [r["iteration"] for r in records] == [0, 1, 2, 3, 4, 5]
   assert [r["env_steps"] for r in records] == [0, 100, 200, 300, 400, 500]
@@ -102,10 +113,8 @@ def tensorboard_scalars(folder) -> dict[str, dict[int, float]]:
   return out
 
 
-def test_progress_bar_counts_updates_and_env_steps(tiny_dataset, tmp_path, capsys):
-  runner.run(quick_config(), str(tmp_path / "run"), env_backend="gymnasium",
-             dataset_path=tiny_dataset)
-  frames = capsys.readouterr().err.replace("\r", "\n").splitlines()
+def test_progress_bar_counts_updates_and_env_steps(quick_run):
+  frames = quick_run[2].replace("\r", "\n").splitlines()
   # 100 pre-training updates, then 5 iterations of 100, in chunks of 50
   seen = [re.search(r"\| (\d+)/600 .*phase=([\w-]+)", f).groups() for f in frames
           if "phase=" in f]
@@ -188,21 +197,47 @@ TINY = {"agent": dict(hidden_dims=(32, 32)),
         "replay": dict(batch_size=32, online_capacity=100, t_start=50)}
 
 
-@pytest.mark.parametrize("algo", sorted(ALGOS))
-def test_every_algo_runs_end_to_end(algo, tiny_dataset, tmp_path):
+def tiny_config(algo):
+  """`algo` on TINY for one trained iteration (after a warm-up one, where it takes random steps)."""
   overrides = {k: dict(v) for k, v in TINY.items()}
-  iterations = 1
   if not make_config("hopper_random", algo).replay.use_dataset:
     overrides["schedule"]["t_initial"] = 0
-  if make_config("hopper_random", algo).schedule.random_steps:  # one warm-up, one trained iteration
-    iterations = 2
+  if make_config("hopper_random", algo).schedule.random_steps:
     overrides["schedule"].update(random_steps=100, online_steps=200)
-  config = make_config("hopper_random", algo, "quick", num_seeds=1, overrides=overrides)
-  summary = runner.run(config, str(tmp_path / algo), env_backend="gymnasium",
-                       dataset_path=tiny_dataset, progress=False)
-  assert summary["evaluations"] == iterations + 1 and summary["env_steps"] == 100 * iterations
-  assert summary["updates"] == overrides["schedule"]["t_initial"] + 50  # one iteration trains
-  assert np.isfinite(summary["final_normalized_score"]["mean"])
+  return make_config("hopper_random", algo, "quick", num_seeds=1, overrides=overrides)
+
+
+def packable_groups(algos) -> list[list[str]]:
+  """`algos` in groups whose tiny configs may share one compiled program (check_packable)."""
+  groups = []
+  for algo in algos:
+    for group in groups:
+      try:
+        check_packable([tiny_config(group[0]), tiny_config(algo)])
+      except ValueError:
+        continue
+      group.append(algo)
+      break
+    else:
+      groups.append([algo])
+  return groups
+
+
+@pytest.mark.parametrize("algos", packable_groups(sorted(ALGOS)), ids="+".join)
+def test_every_algo_runs_end_to_end(algos, tiny_dataset, tmp_path):
+  """Every preset trains, collects and evaluates to a finite score with its schedule's counts.
+  Presets that differ only in per-learner values (the GCQL ablations and REDQ; TD3BC and
+  TD3BCGC) run packed into one program, as experiments.run --variant packs them, so that it
+  compiles once (tests/test_pack.py: a packed run is its run alone); the others run alone."""
+  configs = [tiny_config(algo) for algo in algos]
+  summaries = runner.run_packed(configs, [str(tmp_path / algo) for algo in algos],
+                                [tiny_dataset] * len(algos), env_backend="gymnasium",
+                                progress=False)
+  for config, summary in zip(configs, summaries):
+    iterations = 2 if config.schedule.random_steps else 1  # one warm-up, one trained iteration
+    assert summary["evaluations"] == iterations + 1 and summary["env_steps"] == 100 * iterations
+    assert summary["updates"] == config.schedule.t_initial + 50  # one iteration trains
+    assert np.isfinite(summary["final_normalized_score"]["mean"]), config.algo
 
 
 def test_no_tensorboard_events_without_tensorboardx(tmp_path, monkeypatch):
