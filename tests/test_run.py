@@ -11,7 +11,7 @@ import sys
 import numpy as np
 import pytest
 
-from adaptive_q.config import ALGOS, check_packable, make_config
+from adaptive_q.config import ALGOS, make_config
 from adaptive_q.data import generate_random, normalized_score, write_d4rl
 from adaptive_q.records import ResultsExist
 from adaptive_q import runner
@@ -197,47 +197,21 @@ TINY = {"agent": dict(hidden_dims=(32, 32)),
         "replay": dict(batch_size=32, online_capacity=100, t_start=50)}
 
 
-def tiny_config(algo):
-  """`algo` on TINY for one trained iteration (after a warm-up one, where it takes random steps)."""
+@pytest.mark.parametrize("algo", sorted(ALGOS))
+def test_every_algo_runs_end_to_end(algo, tiny_dataset, tmp_path):
   overrides = {k: dict(v) for k, v in TINY.items()}
+  iterations = 1
   if not make_config("hopper_random", algo).replay.use_dataset:
     overrides["schedule"]["t_initial"] = 0
-  if make_config("hopper_random", algo).schedule.random_steps:
+  if make_config("hopper_random", algo).schedule.random_steps:  # one warm-up, one trained iteration
+    iterations = 2
     overrides["schedule"].update(random_steps=100, online_steps=200)
-  return make_config("hopper_random", algo, "quick", num_seeds=1, overrides=overrides)
-
-
-def packable_groups(algos) -> list[list[str]]:
-  """`algos` in groups whose tiny configs may share one compiled program (check_packable)."""
-  groups = []
-  for algo in algos:
-    for group in groups:
-      try:
-        check_packable([tiny_config(group[0]), tiny_config(algo)])
-      except ValueError:
-        continue
-      group.append(algo)
-      break
-    else:
-      groups.append([algo])
-  return groups
-
-
-@pytest.mark.parametrize("algos", packable_groups(sorted(ALGOS)), ids="+".join)
-def test_every_algo_runs_end_to_end(algos, tiny_dataset, tmp_path):
-  """Every preset trains, collects and evaluates to a finite score with its schedule's counts.
-  Presets that differ only in per-learner values (the GCQL ablations and REDQ; TD3BC and
-  TD3BCGC) run packed into one program, as experiments.run --variant packs them, so that it
-  compiles once (tests/test_pack.py: a packed run is its run alone); the others run alone."""
-  configs = [tiny_config(algo) for algo in algos]
-  summaries = runner.run_packed(configs, [str(tmp_path / algo) for algo in algos],
-                                [tiny_dataset] * len(algos), env_backend="gymnasium",
-                                progress=False)
-  for config, summary in zip(configs, summaries):
-    iterations = 2 if config.schedule.random_steps else 1  # one warm-up, one trained iteration
-    assert summary["evaluations"] == iterations + 1 and summary["env_steps"] == 100 * iterations
-    assert summary["updates"] == config.schedule.t_initial + 50  # one iteration trains
-    assert np.isfinite(summary["final_normalized_score"]["mean"]), config.algo
+  config = make_config("hopper_random", algo, "quick", num_seeds=1, overrides=overrides)
+  summary = runner.run(config, str(tmp_path / algo), env_backend="gymnasium",
+                       dataset_path=tiny_dataset, progress=False)
+  assert summary["evaluations"] == iterations + 1 and summary["env_steps"] == 100 * iterations
+  assert summary["updates"] == overrides["schedule"]["t_initial"] + 50  # one iteration trains
+  assert np.isfinite(summary["final_normalized_score"]["mean"])
 
 
 def test_no_tensorboard_events_without_tensorboardx(tmp_path, monkeypatch):
