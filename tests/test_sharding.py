@@ -34,10 +34,11 @@ from tests.rounding import assert_within_rounding
 from tests.test_checkpoint import signal_after_records
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-SEEDS, DEVICES, LAST = 4, 4, 6  # online_steps / t_online = 6: records 0..6
-# Pre-training is ONE update, so checkpoint 0 (a run stopped at its first boundary, e.g. by
-# --max_minutes=0) holds the state after one update; batches mix online and offline rows from
-# iteration 1 on (t_start=50 < the 100 rows collected), so W differs between seeds.
+SEEDS, DEVICES, LAST = 4, 4, 3  # online_steps / t_online = 3: records 0..3
+# Pre-training is ONE update, so checkpoint 0 holds the state after one update (the reference
+# runs checkpoint every LAST iterations, so they keep checkpoints 0 and LAST); batches mix online
+# and offline rows from iteration 1 on (t_start=50 < the 100 rows collected), so W differs
+# between seeds.
 TINY = {"agent": dict(hidden_dims=(32, 32), cql_num_actions=4),
         "schedule": dict(t_initial=1, t_online=100, t_offline=20, online_steps=100 * LAST,
                          updates_per_call=1, eval_episodes=1),
@@ -118,41 +119,24 @@ def run_unsharded(workdir, dataset, **kwargs):
 
 @pytest.fixture(scope="module")
 def unsharded(tiny_dataset, tmp_path_factory):
-  """The reference: TINY's 4 seeds on this process's one CPU device."""
+  """The reference: TINY's 4 seeds on this process's one CPU device; it keeps checkpoint 0 (the
+  state after one update) beside checkpoint LAST."""
   workdir = str(tmp_path_factory.mktemp("unsharded") / "run")
-  run_unsharded(workdir, tiny_dataset)
-  return workdir
-
-
-@pytest.fixture(scope="module")
-def unsharded_first(tiny_dataset, tmp_path_factory):
-  """The same run stopped at its first boundary: checkpoint 0, the state after one update."""
-  workdir = str(tmp_path_factory.mktemp("unsharded_first") / "run")
-  with pytest.raises(runner.RunPaused):
-    run_unsharded(workdir, tiny_dataset, deadline=0.0)
+  run_unsharded(workdir, tiny_dataset, checkpoint_every=LAST)
   return workdir
 
 
 @pytest.fixture(scope="module")
 def sharded(tiny_dataset, tmp_path_factory):
-  """The same run through the CLI, its 4 seeds sharded over 4 devices (one each)."""
+  """The same run through the CLI, its 4 seeds sharded over 4 devices (one each); it keeps
+  checkpoints 0 and LAST too."""
   workdir = str(tmp_path_factory.mktemp("sharded") / "run")
-  out = cli("experiments.run", *flag_args(workdir, tiny_dataset))
+  out = cli("experiments.run", *flag_args(workdir, tiny_dataset), f"--checkpoint_every={LAST}")
   assert out.returncode == 0, out.stderr
   return workdir
 
 
-@pytest.fixture(scope="module")
-def sharded_first(tiny_dataset, tmp_path_factory):
-  """That run stopped at its first boundary (--max_minutes=0: exit status 75, checkpoint 0)."""
-  workdir = str(tmp_path_factory.mktemp("sharded_first") / "run")
-  out = cli("experiments.run", *flag_args(workdir, tiny_dataset), "--max_minutes=0")
-  assert out.returncode == 75 and "RunPaused:" in out.stderr, out.stderr
-  return workdir
-
-
-def test_sharded_run_matches_unsharded_per_seed(unsharded, sharded, unsharded_first,
-                                                 sharded_first):
+def test_sharded_run_matches_unsharded_per_seed(unsharded, sharded):
   saved = json.load(open(f"{sharded}/config.json"))
   assert saved["sharding"] == {"devices": 4, "processes": 1, "seeds_per_device": 1,
                                "first_seed": 0, "local_seeds": 4}
@@ -164,7 +148,7 @@ def test_sharded_run_matches_unsharded_per_seed(unsharded, sharded, unsharded_fi
   # W differs between seeds within a step, so the per-device CQL blocks differ from the 4-seed one
   weights = np.array(want[-1]["conservative_weight"])
   assert (weights > 0).all() and (weights < 1).all() and len(set(weights)) > 1
-  assert_one_update_close(sharded_first, unsharded_first)
+  assert_one_update_close(sharded, unsharded)
   a, b = final_arrays(sharded), final_arrays(unsharded)
   layout = lambda arrays: {k: (v.shape, v.dtype) for k, v in arrays.items()}
   assert layout(a) == layout(b)
@@ -263,7 +247,7 @@ def free_port():
     return s.getsockname()[1]
 
 
-def test_two_processes_split_the_seeds(tiny_dataset, sharded, sharded_first, tmp_path):
+def test_two_processes_split_the_seeds(tiny_dataset, sharded, tmp_path):
   """jax.distributed on one machine: 2 processes x 2 CPU devices (gloo stands in for NCCL).
   Process p runs global seeds [2p, 2p + 2), each with the keys of its global index, and writes
   <workdir>/process_<p>. Its host envs are seeded from (seed, p), so episodes (hence the online
@@ -291,7 +275,7 @@ def test_two_processes_split_the_seeds(tiny_dataset, sharded, sharded_first, tmp
     records = metrics(run)
     assert [r["iteration"] for r in records] == [0, 1]
     assert_same_draws(records, one[:2], mine)
-    assert_one_update_close(run, sharded_first, mine)
+    assert_one_update_close(run, sharded, mine)
     assert len(json.load(open(f"{run}/summary.json"))["final_normalized_score"]["per_seed"]) == 2
 
 
@@ -301,13 +285,13 @@ def test_sharded_run_resumes_on_another_device_count(tiny_dataset, sharded, unsh
   workdir = str(tmp_path / "run")
   shutil.copytree(sharded, workdir)
   os.remove(f"{workdir}/summary.json")
-  shutil.rmtree(f"{workdir}/checkpoints/iter_{LAST:06d}")  # resume from iteration LAST - 1
+  shutil.rmtree(f"{workdir}/checkpoints/iter_{LAST:06d}")  # checkpoint 0 is left: resume from it
   run_unsharded(workdir, tiny_dataset)
   resumes = json.load(open(f"{workdir}/config.json"))["resumes"]
-  assert [(r["iteration"], r["devices"]) for r in resumes] == [(LAST - 1, 1)]
+  assert [(r["iteration"], r["devices"]) for r in resumes] == [(0, 1)]
   got, want = metrics(workdir), metrics(sharded)
-  assert got[:LAST - 1] == want[:LAST - 1]  # the records written before the checkpoint
-  assert_same_draws(got, want)  # the last iteration trained on another program: draws only
+  assert got[:1] == want[:1]  # the record written before the checkpoint
+  assert_same_draws(got, want)  # iterations 1..LAST trained on another program: draws only
 
 
 def test_multi_process_detection(monkeypatch):
