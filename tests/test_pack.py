@@ -31,8 +31,8 @@ from tests.test_checkpoint import signal_after_records
 from tests.test_sharding import assert_one_update_close, assert_same_draws
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-# Pre-training is ONE update, so checkpoint 0 of a run stopped at its first boundary
-# (`first_update`) holds the state after one update; batches mix online and offline rows from
+# Pre-training is ONE update, so checkpoint 0 holds the state after one update (`run` checkpoints
+# every LAST iterations: 0 and LAST are kept); batches mix online and offline rows from
 # iteration 1 on (t_start=50 < the 100 rows collected).
 TINY = {"agent": dict(hidden_dims=(32, 32), cql_num_actions=4),
         "schedule": dict(t_initial=1, t_online=100, t_offline=20, online_steps=300,
@@ -58,9 +58,11 @@ def config(task, algo="gcql", seed=3, num_seeds=2):
 
 
 def run(configs, workdirs, datasets, **kwargs):
+  """runner.run_packed, keeping checkpoints 0 (the first update) and LAST."""
   return runner.run_packed(configs, [str(w) for w in workdirs],
                            [datasets[c.task] for c in configs], profile="quick",
-                           env_backend="gymnasium", progress=False, **kwargs)
+                           env_backend="gymnasium", progress=False, checkpoint_every=LAST,
+                           **kwargs)
 
 
 def metrics(workdir):
@@ -87,17 +89,11 @@ def packed(datasets, tmp_path_factory):
   return {t: str(root / t) for t in TASKS}
 
 
-def first_update(configs, workdirs, datasets):
-  """The runs stopped at their first boundary (a deadline already passed): checkpoint 0."""
-  with pytest.raises(runner.RunPaused):
-    run(configs, workdirs, datasets, deadline=0.0)
-
-
-def assert_packed_equals_alone(packed, alone, packed_first, alone_first):
-  """A packed run against the same run alone: draws exact, the first update within rounding,
-  the checkpoint layout and key of its last iteration identical."""
+def assert_packed_equals_alone(packed, alone):
+  """A packed run against the same run alone: draws exact, the first update (checkpoint 0)
+  within rounding, the checkpoint layout and key of its last iteration identical."""
   assert_same_draws(metrics(packed), metrics(alone))
-  assert_one_update_close(packed_first, alone_first)
+  assert_one_update_close(packed, alone)
   got, want = final_arrays(packed), final_arrays(alone)
   assert {k: (v.shape, v.dtype) for k, v in got.items()} == {
       k: (v.shape, v.dtype) for k, v in want.items()}
@@ -108,15 +104,13 @@ def test_packed_redq_runs_equal_their_runs_alone(datasets, tmp_path):
   """Runs of other seeds and seed counts in one program: each one's records equal its run
   alone's, and its checkpoint is the one it writes alone (names, shapes, dtypes, key)."""
   configs = [config(TASKS[0], "redq", seed=0, num_seeds=1), config(TASKS[1], "redq")]
-  dirs = {w: [tmp_path / w / c.task for c in configs] for w in ("packed", "first")}
-  summaries = run(configs, dirs["packed"], datasets)
-  first_update(configs, dirs["first"], datasets)
+  dirs = [tmp_path / "packed" / c.task for c in configs]
+  summaries = run(configs, dirs, datasets)
   assert [len(s["max_normalized_score"]["per_seed"]) for s in summaries] == [1, 2]
-  for c, packed, packed_first in zip(configs, dirs["packed"], dirs["first"]):
-    alone, alone_first = tmp_path / "alone" / c.task, tmp_path / "alone_first" / c.task
+  for c, packed in zip(configs, dirs):
+    alone = tmp_path / "alone" / c.task
     run([c], [alone], datasets)
-    first_update([c], [alone_first], datasets)
-    assert_packed_equals_alone(packed, alone, packed_first, alone_first)
+    assert_packed_equals_alone(packed, alone)
     saved, solo = (json.load(open(d / "config.json")) for d in (packed, alone))
     assert saved["config"] == solo["config"]
     assert saved["dataset"]["path"] == datasets[c.task]
@@ -129,12 +123,9 @@ def test_packed_redq_runs_equal_their_runs_alone(datasets, tmp_path):
 def test_packed_gcql_learner_equals_its_run_alone(datasets, packed, tmp_path):
   """The same with the CQL penalty (W = 1 on the offline batches, so the CQL block gathers
   another number of learners packed); the two packed runs learn from their own datasets."""
-  packed_first = [tmp_path / "packed_first" / t for t in TASKS]
-  first_update([config(t) for t in TASKS], packed_first, datasets)
-  alone, alone_first = tmp_path / TASKS[1], tmp_path / "alone_first" / TASKS[1]
+  alone = tmp_path / TASKS[1]
   run([config(TASKS[1])], [alone], datasets)
-  first_update([config(TASKS[1])], [alone_first], datasets)
-  assert_packed_equals_alone(packed[TASKS[1]], alone, packed_first[1], alone_first)
+  assert_packed_equals_alone(packed[TASKS[1]], alone)
   weights = np.array(metrics(alone)[-1]["conservative_weight"])
   assert (weights > 0).all() and (weights < 1).all()
   assert metrics(packed[TASKS[0]])[0]["critic_loss"] != metrics(alone)[0]["critic_loss"]
