@@ -231,13 +231,23 @@ def test_sweep_writes_one_run_directory_per_point(tiny_dataset, sharded, tmp_pat
   assert statuses == ["done before", "done before"]
 
 
-def test_sweep_rejects_unknown_names_and_bad_points(tiny_dataset, tmp_path):
+def test_sweep_rejects_unknown_names_and_bad_points(tiny_dataset, tmp_path, capsys):
+  """What the sweep checks before any point runs (its main in this process: no device needed)."""
+  from absl import app, flags
+  from experiments import sweep
   root = str(tmp_path / "sweep")
-  out = cli("experiments.sweep", *flag_args(root, tiny_dataset), "--sweep=online_probability=0.1")
-  assert out.returncode != 0 and "not a flag of experiments.run" in out.stderr
-  out = cli("experiments.sweep", *flag_args(root, tiny_dataset), "--sweep=online_prob=0.5,1.5")
-  assert out.returncode != 0
-  assert "sweep point online_prob=1.5: invalid config: online_prob=1.5 must be in [0, 1]" in out.stderr
+
+  def main(*args):
+    flags.FLAGS.unparse_flags()
+    flags.FLAGS(["sweep", *flag_args(root, tiny_dataset), *args])
+    sweep.main([])
+  with pytest.raises(app.UsageError, match="not a flag of experiments.run"):
+    main("--sweep=online_probability=0.1")
+  with pytest.raises(SystemExit) as e:
+    main("--sweep=online_prob=0.5,1.5")
+  assert e.value.code != 0
+  assert ("sweep point online_prob=1.5: invalid config: online_prob=1.5 must be in [0, 1]"
+          in capsys.readouterr().err)
   assert not os.path.exists(f"{root}/online_prob=0.5")  # nothing ran
 
 
