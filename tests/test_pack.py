@@ -140,25 +140,38 @@ def cli_args(workdirs, datasets):
           "--noprogress", *(f"--{k}={v}" for k, v in values.items())]
 
 
-def test_killed_packed_cli_run_resumes_bit_exactly(datasets, packed, tmp_path):
+def run_command(argv):
+  """experiments.run's main in this process on the command line `argv` (its flags are reset
+  after the test, tests/conftest.py): its exit status."""
+  from absl import flags
+  from experiments import run as run_cli
+  flags.FLAGS.unparse_flags()
+  flags.FLAGS(["run", *argv])
+  try:
+    run_cli.main([])
+  except SystemExit as e:
+    return e.code
+  return 0
+
+
+def test_killed_packed_cli_run_resumes_bit_exactly(datasets, packed, tmp_path, capsys):
+  """The command SIGKILLed after 2 records, then the same command again (its main in this
+  process) resumes it; once more, it finds both runs finished."""
   template = str(tmp_path / "{task}")
   last = str(tmp_path / TASKS[-1] / "metrics.jsonl")
   rc, _ = signal_after_records(cli_args(template, datasets), last, signal.SIGKILL, 2)
   assert rc == -signal.SIGKILL
   assert not any(os.path.exists(tmp_path / t / "summary.json") for t in TASKS)
-  out = subprocess.run(cli_args(template, datasets), cwd=REPO, capture_output=True, text=True,
-                       timeout=300)
-  assert out.returncode == 0, out.stderr
-  assert [line.split(":")[0] for line in out.stdout.splitlines()] == [
+  assert run_command(cli_args(template, datasets)[3:]) == 0
+  assert [line.split(":")[0] for line in capsys.readouterr().out.splitlines()] == [
       f"{t} gcql x2" for t in TASKS]
   for t in TASKS:
     assert metrics(tmp_path / t) == metrics(packed[t])
     assert_same_arrays(final_arrays(tmp_path / t), final_arrays(packed[t]))
     assert len(json.load(open(tmp_path / t / "config.json"))["resumes"]) == 1
   summary = open(tmp_path / TASKS[0] / "summary.json", "rb").read()
-  out = subprocess.run(cli_args(template, datasets), cwd=REPO, capture_output=True, text=True,
-                       timeout=300)
-  assert out.returncode == 0 and out.stderr.count("already holds this finished run") == 2
+  assert run_command(cli_args(template, datasets)[3:]) == 0
+  assert capsys.readouterr().err.count("already holds this finished run") == 2
   assert open(tmp_path / TASKS[0] / "summary.json", "rb").read() == summary
 
 
