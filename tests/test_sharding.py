@@ -99,6 +99,16 @@ def cli(module, *args, timeout=600):
                         capture_output=True, text=True, timeout=timeout)
 
 
+def sweep_main(*args):
+  """experiments.sweep's main in this process on the command line `args` (its flags are reset
+  after the test, tests/conftest.py): for what the sweep does before and without training."""
+  from absl import flags
+  from experiments import sweep
+  flags.FLAGS.unparse_flags()
+  flags.FLAGS(["sweep", *args])
+  sweep.main([])
+
+
 def metrics(workdir):
   with open(os.path.join(workdir, "metrics.jsonl")) as f:
     return [{k: v for k, v in json.loads(line).items() if k != "wall_time"} for line in f]
@@ -225,26 +235,19 @@ def test_sweep_writes_one_run_directory_per_point(tiny_dataset, sharded, tmp_pat
   # the point with experiments.run's values is that run, bit for bit
   assert metrics(f"{root}/online_prob=0.5") == metrics(sharded)
   assert metrics(f"{root}/online_prob=0.2") != metrics(sharded)
-  again = cli("experiments.sweep", *args, "--sweep=online_prob=0.5,0.2", f"--seeds={SEEDS}")
-  assert again.returncode == 0, again.stderr
+  sweep_main(*args, "--sweep=online_prob=0.5,0.2", f"--seeds={SEEDS}")  # run again, here
   statuses = [p["status"] for p in json.load(open(f"{root}/sweep.json"))["points"]]
   assert statuses == ["done before", "done before"]
 
 
 def test_sweep_rejects_unknown_names_and_bad_points(tiny_dataset, tmp_path, capsys):
-  """What the sweep checks before any point runs (its main in this process: no device needed)."""
-  from absl import app, flags
-  from experiments import sweep
+  """What the sweep checks before any point runs (sweep_main: no device needed)."""
+  from absl import app
   root = str(tmp_path / "sweep")
-
-  def main(*args):
-    flags.FLAGS.unparse_flags()
-    flags.FLAGS(["sweep", *flag_args(root, tiny_dataset), *args])
-    sweep.main([])
   with pytest.raises(app.UsageError, match="not a flag of experiments.run"):
-    main("--sweep=online_probability=0.1")
+    sweep_main(*flag_args(root, tiny_dataset), "--sweep=online_probability=0.1")
   with pytest.raises(SystemExit) as e:
-    main("--sweep=online_prob=0.5,1.5")
+    sweep_main(*flag_args(root, tiny_dataset), "--sweep=online_prob=0.5,1.5")
   assert e.value.code != 0
   assert ("sweep point online_prob=1.5: invalid config: online_prob=1.5 must be in [0, 1]"
           in capsys.readouterr().err)
