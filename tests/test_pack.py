@@ -17,7 +17,6 @@ import json
 import os
 import shutil
 import signal
-import subprocess
 import sys
 
 import numpy as np
@@ -30,7 +29,6 @@ from adaptive_q.data import generate_random, write_d4rl
 from tests.test_checkpoint import signal_after_records
 from tests.test_sharding import assert_one_update_close, assert_same_draws
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # Pre-training is ONE update, so checkpoint 0 holds the state after one update (`run` checkpoints
 # every LAST iterations: 0 and LAST are kept); batches mix online and offline rows from
 # iteration 1 on (t_start=50 < the 100 rows collected).
@@ -203,7 +201,7 @@ def test_packed_runs_resume_from_their_common_checkpoint(datasets, packed, tmp_p
     run([config(t) for t in TASKS], dirs.values(), datasets)
 
 
-def test_what_cannot_be_packed_is_refused():
+def test_what_cannot_be_packed_is_refused(capsys):
   with pytest.raises(ValueError, match="need one env, got hopper, walker2d"):
     check_packable([config("hopper_random"), config("walker2d_random")])
   other = make_config("hopper_medium", "gcql", "quick", seed=3, num_seeds=2,
@@ -214,7 +212,5 @@ def test_what_cannot_be_packed_is_refused():
   with pytest.raises(ValueError, match="a worker pool holds the collector envs of one run"):
     runner.run_packed([config(t) for t in TASKS], ["/nowhere/a", "/nowhere/b"],
                       env_backend="gymnasium", env_workers=2)
-  cli = lambda *a: subprocess.run([sys.executable, "-m", "experiments.run", *a], cwd=REPO,
-                                  capture_output=True, text=True, timeout=120)
-  out = cli("--config=hopper_random,hopper_medium", "--workdir=/tmp/one_dir")
-  assert out.returncode == 1 and "must contain {task} when --config names several" in out.stderr
+  assert run_command(["--config=hopper_random,hopper_medium", "--workdir=/tmp/one_dir"]) == 1
+  assert "must contain {task} when --config names several" in capsys.readouterr().err
