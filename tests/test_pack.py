@@ -17,7 +17,6 @@ import json
 import os
 import shutil
 import signal
-import subprocess
 import sys
 
 import numpy as np
@@ -30,9 +29,8 @@ from adaptive_q.data import generate_random, write_d4rl
 from tests.test_checkpoint import signal_after_records
 from tests.test_sharding import assert_one_update_close, assert_same_draws
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-# Pre-training is ONE update, so checkpoint 0 of a run stopped at its first boundary
-# (`first_update`) holds the state after one update; batches mix online and offline rows from
+# Pre-training is ONE update, so checkpoint 0 holds the state after one update (`run` checkpoints
+# every LAST iterations: 0 and LAST are kept); batches mix online and offline rows from
 # iteration 1 on (t_start=50 < the 100 rows collected).
 TINY = {"agent": dict(hidden_dims=(32, 32), cql_num_actions=4),
         "schedule": dict(t_initial=1, t_online=100, t_offline=20, online_steps=300,
@@ -58,9 +56,11 @@ def config(task, algo="gcql", seed=3, num_seeds=2):
 
 
 def run(configs, workdirs, datasets, **kwargs):
+  """runner.run_packed, keeping checkpoints 0 (the first update) and LAST."""
   return runner.run_packed(configs, [str(w) for w in workdirs],
                            [datasets[c.task] for c in configs], profile="quick",
-                           env_backend="gymnasium", progress=False, **kwargs)
+                           env_backend="gymnasium", progress=False, checkpoint_every=LAST,
+                           **kwargs)
 
 
 def metrics(workdir):
@@ -87,17 +87,11 @@ def packed(datasets, tmp_path_factory):
   return {t: str(root / t) for t in TASKS}
 
 
-def first_update(configs, workdirs, datasets):
-  """The runs stopped at their first boundary (a deadline already passed): checkpoint 0."""
-  with pytest.raises(runner.RunPaused):
-    run(configs, workdirs, datasets, deadline=0.0)
-
-
-def assert_packed_equals_alone(packed, alone, packed_first, alone_first):
-  """A packed run against the same run alone: draws exact, the first update within rounding,
-  the checkpoint layout and key of its last iteration identical."""
+def assert_packed_equals_alone(packed, alone):
+  """A packed run against the same run alone: draws exact, the first update (checkpoint 0)
+  within rounding, the checkpoint layout and key of its last iteration identical."""
   assert_same_draws(metrics(packed), metrics(alone))
-  assert_one_update_close(packed_first, alone_first)
+  assert_one_update_close(packed, alone)
   got, want = final_arrays(packed), final_arrays(alone)
   assert {k: (v.shape, v.dtype) for k, v in got.items()} == {
       k: (v.shape, v.dtype) for k, v in want.items()}
@@ -108,15 +102,13 @@ def test_packed_redq_runs_equal_their_runs_alone(datasets, tmp_path):
   """Runs of other seeds and seed counts in one program: each one's records equal its run
   alone's, and its checkpoint is the one it writes alone (names, shapes, dtypes, key)."""
   configs = [config(TASKS[0], "redq", seed=0, num_seeds=1), config(TASKS[1], "redq")]
-  dirs = {w: [tmp_path / w / c.task for c in configs] for w in ("packed", "first")}
-  summaries = run(configs, dirs["packed"], datasets)
-  first_update(configs, dirs["first"], datasets)
+  dirs = [tmp_path / "packed" / c.task for c in configs]
+  summaries = run(configs, dirs, datasets)
   assert [len(s["max_normalized_score"]["per_seed"]) for s in summaries] == [1, 2]
-  for c, packed, packed_first in zip(configs, dirs["packed"], dirs["first"]):
-    alone, alone_first = tmp_path / "alone" / c.task, tmp_path / "alone_first" / c.task
+  for c, packed in zip(configs, dirs):
+    alone = tmp_path / "alone" / c.task
     run([c], [alone], datasets)
-    first_update([c], [alone_first], datasets)
-    assert_packed_equals_alone(packed, alone, packed_first, alone_first)
+    assert_packed_equals_alone(packed, alone)
     saved, solo = (json.load(open(d / "config.json")) for d in (packed, alone))
     assert saved["config"] == solo["config"]
     assert saved["dataset"]["path"] == datasets[c.task]
@@ -129,12 +121,9 @@ def test_packed_redq_runs_equal_their_runs_alone(datasets, tmp_path):
 def test_packed_gcql_learner_equals_its_run_alone(datasets, packed, tmp_path):
   """The same with the CQL penalty (W = 1 on the offline batches, so the CQL block gathers
   another number of learners packed); the two packed runs learn from their own datasets."""
-  packed_first = [tmp_path / "packed_first" / t for t in TASKS]
-  first_update([config(t) for t in TASKS], packed_first, datasets)
-  alone, alone_first = tmp_path / TASKS[1], tmp_path / "alone_first" / TASKS[1]
+  alone = tmp_path / TASKS[1]
   run([config(TASKS[1])], [alone], datasets)
-  first_update([config(TASKS[1])], [alone_first], datasets)
-  assert_packed_equals_alone(packed[TASKS[1]], alone, packed_first[1], alone_first)
+  assert_packed_equals_alone(packed[TASKS[1]], alone)
   weights = np.array(metrics(alone)[-1]["conservative_weight"])
   assert (weights > 0).all() and (weights < 1).all()
   assert metrics(packed[TASKS[0]])[0]["critic_loss"] != metrics(alone)[0]["critic_loss"]
@@ -149,25 +138,38 @@ def cli_args(workdirs, datasets):
           "--noprogress", *(f"--{k}={v}" for k, v in values.items())]
 
 
-def test_killed_packed_cli_run_resumes_bit_exactly(datasets, packed, tmp_path):
+def run_command(argv):
+  """experiments.run's main in this process on the command line `argv` (its flags are reset
+  after the test, tests/conftest.py): its exit status."""
+  from absl import flags
+  from experiments import run as run_cli
+  flags.FLAGS.unparse_flags()
+  flags.FLAGS(["run", *argv])
+  try:
+    run_cli.main([])
+  except SystemExit as e:
+    return e.code
+  return 0
+
+
+def test_killed_packed_cli_run_resumes_bit_exactly(datasets, packed, tmp_path, capsys):
+  """The command SIGKILLed after 2 records, then the same command again (its main in this
+  process) resumes it; once more, it finds both runs finished."""
   template = str(tmp_path / "{task}")
   last = str(tmp_path / TASKS[-1] / "metrics.jsonl")
   rc, _ = signal_after_records(cli_args(template, datasets), last, signal.SIGKILL, 2)
   assert rc == -signal.SIGKILL
   assert not any(os.path.exists(tmp_path / t / "summary.json") for t in TASKS)
-  out = subprocess.run(cli_args(template, datasets), cwd=REPO, capture_output=True, text=True,
-                       timeout=300)
-  assert out.returncode == 0, out.stderr
-  assert [line.split(":")[0] for line in out.stdout.splitlines()] == [
+  assert run_command(cli_args(template, datasets)[3:]) == 0
+  assert [line.split(":")[0] for line in capsys.readouterr().out.splitlines()] == [
       f"{t} gcql x2" for t in TASKS]
   for t in TASKS:
     assert metrics(tmp_path / t) == metrics(packed[t])
     assert_same_arrays(final_arrays(tmp_path / t), final_arrays(packed[t]))
     assert len(json.load(open(tmp_path / t / "config.json"))["resumes"]) == 1
   summary = open(tmp_path / TASKS[0] / "summary.json", "rb").read()
-  out = subprocess.run(cli_args(template, datasets), cwd=REPO, capture_output=True, text=True,
-                       timeout=300)
-  assert out.returncode == 0 and out.stderr.count("already holds this finished run") == 2
+  assert run_command(cli_args(template, datasets)[3:]) == 0
+  assert capsys.readouterr().err.count("already holds this finished run") == 2
   assert open(tmp_path / TASKS[0] / "summary.json", "rb").read() == summary
 
 
@@ -199,7 +201,7 @@ def test_packed_runs_resume_from_their_common_checkpoint(datasets, packed, tmp_p
     run([config(t) for t in TASKS], dirs.values(), datasets)
 
 
-def test_what_cannot_be_packed_is_refused():
+def test_what_cannot_be_packed_is_refused(capsys):
   with pytest.raises(ValueError, match="need one env, got hopper, walker2d"):
     check_packable([config("hopper_random"), config("walker2d_random")])
   other = make_config("hopper_medium", "gcql", "quick", seed=3, num_seeds=2,
@@ -210,7 +212,5 @@ def test_what_cannot_be_packed_is_refused():
   with pytest.raises(ValueError, match="a worker pool holds the collector envs of one run"):
     runner.run_packed([config(t) for t in TASKS], ["/nowhere/a", "/nowhere/b"],
                       env_backend="gymnasium", env_workers=2)
-  cli = lambda *a: subprocess.run([sys.executable, "-m", "experiments.run", *a], cwd=REPO,
-                                  capture_output=True, text=True, timeout=120)
-  out = cli("--config=hopper_random,hopper_medium", "--workdir=/tmp/one_dir")
-  assert out.returncode == 1 and "must contain {task} when --config names several" in out.stderr
+  assert run_command(["--config=hopper_random,hopper_medium", "--workdir=/tmp/one_dir"]) == 1
+  assert "must contain {task} when --config names several" in capsys.readouterr().err
