@@ -5,11 +5,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from absl import app, flags
+from absl import app
 
 from adaptive_q import data
 from adaptive_q.data import behavior, generate, registry
 from adaptive_q.networks import TanhGaussianActor
+from tests import in_process
 
 OBS_DIM, ACT_DIM = 11, 3  # hopper
 
@@ -191,22 +192,13 @@ def test_recording_backend_keeps_d4rl_buffer(tmp_path, actor_and_params):
 
 
 def _behavior_main(d, *args):
-  """experiments.train_behavior's main, in this process, on its command line with `args` and a
-  run in folder `d` -> its exit status (0, or sys.exit's: 2 is "medium target not reached").
-  The tests check what the run writes, its exit status and its app.UsageError messages, not
-  absl's handling of them, so the command need not be a process of its own."""
-  from experiments import train_behavior
-  flags.FLAGS.unparse_flags()
-  flags.FLAGS(["train_behavior", "--env=hopper", "--eval_every=1000", "--eval_episodes=2",
-               "--hidden_dims=32,32", f"--policy_dir={d}/pol", f"--workdir={d}/wd",
-               f"--checkpoint_dir={d}/ck", *args])
-  try:
-    train_behavior.main(["train_behavior"])
-  except SystemExit as e:
-    return e.code
-  finally:
-    flags.FLAGS.unparse_flags()
-  return 0
+  """experiments.train_behavior in this process on a hopper run in folder `d` with `args` -> its
+  exit status (2 is "medium target not reached"). The tests check what the run writes, its exit
+  status and its app.UsageError messages, not absl's handling of them, so the command need not
+  be a process of its own."""
+  return in_process.main("train_behavior", "--env=hopper", "--eval_every=1000",
+                         "--eval_episodes=2", "--hidden_dims=32,32", f"--policy_dir={d}/pol",
+                         f"--workdir={d}/wd", f"--checkpoint_dir={d}/ck", *args)
 
 
 def _train_behavior(tmp_path, name, rule, fraction):

@@ -20,7 +20,7 @@ from experiments.campaign import spec as campaign_spec
 from experiments.campaign import timing
 from experiments.campaign import jobs as campaign_jobs
 from experiments.campaign import plan as planner
-from tests import campaign_cli
+from tests import in_process
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TINY = dict(hidden_dims=[32, 32], batch_size=32, t_initial=50, t_online=100, t_offline=50,
@@ -67,7 +67,7 @@ def setup(tmp_path_factory):
 def cli(env, *args, timeout=300):
   """The command in a process of its own: where the process is what is checked (--help, the
   program's one-line error) and where it starts jobs (forked with a preexec_fn, unsafe in this
-  process once JAX runs threads here); campaign_cli.campaign runs the others in this one."""
+  process once JAX runs threads here); in_process.campaign runs the others in this one."""
   return subprocess.run([sys.executable, "-m", "experiments.campaign", *args], cwd=REPO, env=env,
                         capture_output=True, text=True, timeout=timeout)
 
@@ -179,7 +179,7 @@ def test_campaign_run_kill_resume_pack_collect_report(setup, tmp_path, monkeypat
       "hopper_random": os.path.join(env["ADAPTIVE_Q_DATA"], "hopper_random_tiny.hdf5")})
   root, here = str(tmp_path / "device"), str(tmp_path / "repo")
   common = [f"--campaign={spec}", f"--results_root={root}", BUDGET, *RATES]
-  out = campaign_cli.campaign("plan", *common, env=env)
+  out = in_process.campaign("plan", *common, env=env)
   assert out.returncode == 0 and out.stdout.count("python -m experiments.run") == 2, out.stderr
   first, second = (f"{root}/tiny/hopper_random/{a}/s0-1" for a in ("gcql", "redq"))
 
@@ -256,7 +256,7 @@ def test_campaign_run_kill_resume_pack_collect_report(setup, tmp_path, monkeypat
   assert not os.path.exists(f"{here}/tiny/hopper_random/redq/s0-1/checkpoints")
   tampered = f"{here}/tiny/hopper_random/gcql/s0-1/summary.json"
   open(tampered, "w").write("{}")
-  out = campaign_cli.campaign("collect", f"--archive={archive}", f"--results_root={here}")
+  out = in_process.campaign("collect", f"--archive={archive}", f"--results_root={here}")
   assert out.returncode == 1 and "refused: hopper_random/gcql/s0-1" in out.stdout
   assert open(tampered).read() == "{}"
   os.remove(tampered)
@@ -361,9 +361,9 @@ def test_packed_campaign_job_killed_resumes_per_cell(setup, tmp_path):
   for run in runs:
     assert len(json.load(open(f"{run}/config.json"))["resumes"]) == 1
     assert "hopper_medium gcql x1: max normalized" in open(f"{run}/log.txt").read()
-  out = campaign_cli.campaign("status", f"--campaign={spec}", f"--results_root={root}")
+  out = in_process.campaign("status", f"--campaign={spec}", f"--results_root={root}")
   assert "2 done, 0 partial, 0 pending" in out.stdout
-  out = campaign_cli.campaign("run", *common, env=env)
+  out = in_process.campaign("run", *common, env=env)
   assert out.returncode == 0 and "rc=" not in out.stdout
 
 

@@ -22,7 +22,7 @@ from experiments.campaign import spec as campaign_spec
 from experiments.campaign import timing
 from experiments.campaign import jobs as campaign_jobs
 from experiments.campaign import plan as planner
-from tests import campaign_cli
+from tests import in_process
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TINY = dict(hidden_dims=[32, 32], batch_size=32, t_initial=50, t_online=100, t_offline=50,
@@ -87,7 +87,7 @@ def tree(root) -> dict:
   return out
 
 
-cli = campaign_cli.campaign  # in this process; one refusal below goes through a real process
+cli = in_process.campaign  # in this process; one refusal below goes through a real process
 
 
 def real_cli(*args):

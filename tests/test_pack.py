@@ -26,6 +26,7 @@ from adaptive_q import runner
 from adaptive_q.checkpoint import Checkpointer, CheckpointError
 from adaptive_q.config import check_packable, make_config
 from adaptive_q.data import generate_random, write_d4rl
+from tests import in_process
 from tests.test_checkpoint import signal_after_records
 from tests.test_sharding import assert_one_update_close, assert_same_draws
 
@@ -129,27 +130,14 @@ def test_packed_gcql_learner_equals_its_run_alone(datasets, packed, tmp_path):
   assert metrics(packed[TASKS[0]])[0]["critic_loss"] != metrics(alone)[0]["critic_loss"]
 
 
-def cli_args(workdirs, datasets):
+def run_args(workdirs, datasets):
+  """experiments.run's flags for the packed TINY runs of TASKS."""
   values = {k: ",".join(map(str, v)) if isinstance(v, tuple) else v
             for section in TINY.values() for k, v in section.items()}
-  return [sys.executable, "-m", "experiments.run", f"--config={','.join(TASKS)}",
+  return [f"--config={','.join(TASKS)}",
           "--profile=quick", "--seed=3", "--num_seeds=2", "--env_backend=gymnasium",
           *(f"--dataset_path={datasets[t]}" for t in TASKS), f"--workdir={workdirs}",
           "--noprogress", *(f"--{k}={v}" for k, v in values.items())]
-
-
-def run_command(argv):
-  """experiments.run's main in this process on the command line `argv` (its flags are reset
-  after the test, tests/conftest.py): its exit status."""
-  from absl import flags
-  from experiments import run as run_cli
-  flags.FLAGS.unparse_flags()
-  flags.FLAGS(["run", *argv])
-  try:
-    run_cli.main([])
-  except SystemExit as e:
-    return e.code
-  return 0
 
 
 def test_killed_packed_cli_run_resumes_bit_exactly(datasets, packed, tmp_path, capsys):
@@ -157,10 +145,11 @@ def test_killed_packed_cli_run_resumes_bit_exactly(datasets, packed, tmp_path, c
   process) resumes it; once more, it finds both runs finished."""
   template = str(tmp_path / "{task}")
   last = str(tmp_path / TASKS[-1] / "metrics.jsonl")
-  rc, _ = signal_after_records(cli_args(template, datasets), last, signal.SIGKILL, 2)
+  command = [sys.executable, "-m", "experiments.run", *run_args(template, datasets)]
+  rc, _ = signal_after_records(command, last, signal.SIGKILL, 2)
   assert rc == -signal.SIGKILL
   assert not any(os.path.exists(tmp_path / t / "summary.json") for t in TASKS)
-  assert run_command(cli_args(template, datasets)[3:]) == 0
+  assert in_process.main("run", *run_args(template, datasets)) == 0
   assert [line.split(":")[0] for line in capsys.readouterr().out.splitlines()] == [
       f"{t} gcql x2" for t in TASKS]
   for t in TASKS:
@@ -168,7 +157,7 @@ def test_killed_packed_cli_run_resumes_bit_exactly(datasets, packed, tmp_path, c
     assert_same_arrays(final_arrays(tmp_path / t), final_arrays(packed[t]))
     assert len(json.load(open(tmp_path / t / "config.json"))["resumes"]) == 1
   summary = open(tmp_path / TASKS[0] / "summary.json", "rb").read()
-  assert run_command(cli_args(template, datasets)[3:]) == 0
+  assert in_process.main("run", *run_args(template, datasets)) == 0
   assert capsys.readouterr().err.count("already holds this finished run") == 2
   assert open(tmp_path / TASKS[0] / "summary.json", "rb").read() == summary
 
@@ -212,5 +201,6 @@ def test_what_cannot_be_packed_is_refused(capsys):
   with pytest.raises(ValueError, match="a worker pool holds the collector envs of one run"):
     runner.run_packed([config(t) for t in TASKS], ["/nowhere/a", "/nowhere/b"],
                       env_backend="gymnasium", env_workers=2)
-  assert run_command(["--config=hopper_random,hopper_medium", "--workdir=/tmp/one_dir"]) == 1
+  assert in_process.main("run", "--config=hopper_random,hopper_medium",
+                         "--workdir=/tmp/one_dir") == 1
   assert "must contain {task} when --config names several" in capsys.readouterr().err

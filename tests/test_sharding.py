@@ -30,6 +30,7 @@ from adaptive_q import runner
 from adaptive_q.checkpoint import Checkpointer
 from adaptive_q.config import make_config
 from adaptive_q.data import generate_random, write_d4rl
+from tests import in_process
 from tests.rounding import assert_within_rounding
 from tests.test_checkpoint import signal_after_records
 
@@ -97,16 +98,6 @@ def flag_args(workdir, dataset, *extra, num_seeds=SEEDS, overrides=TINY):
 def cli(module, *args, timeout=600):
   return subprocess.run([sys.executable, "-m", module, *args], cwd=REPO, env=ENV,
                         capture_output=True, text=True, timeout=timeout)
-
-
-def sweep_main(*args):
-  """experiments.sweep's main in this process on the command line `args` (its flags are reset
-  after the test, tests/conftest.py): for what the sweep does before and without training."""
-  from absl import flags
-  from experiments import sweep
-  flags.FLAGS.unparse_flags()
-  flags.FLAGS(["sweep", *args])
-  sweep.main([])
 
 
 def metrics(workdir):
@@ -235,20 +226,20 @@ def test_sweep_writes_one_run_directory_per_point(tiny_dataset, sharded, tmp_pat
   # the point with experiments.run's values is that run, bit for bit
   assert metrics(f"{root}/online_prob=0.5") == metrics(sharded)
   assert metrics(f"{root}/online_prob=0.2") != metrics(sharded)
-  sweep_main(*args, "--sweep=online_prob=0.5,0.2", f"--seeds={SEEDS}")  # run again, here
+  assert in_process.main("sweep", *args, "--sweep=online_prob=0.5,0.2",
+                         f"--seeds={SEEDS}") == 0  # run again, here
   statuses = [p["status"] for p in json.load(open(f"{root}/sweep.json"))["points"]]
   assert statuses == ["done before", "done before"]
 
 
 def test_sweep_rejects_unknown_names_and_bad_points(tiny_dataset, tmp_path, capsys):
-  """What the sweep checks before any point runs (sweep_main: no device needed)."""
+  """What the sweep checks before any point runs (in this process: no device needed)."""
   from absl import app
   root = str(tmp_path / "sweep")
   with pytest.raises(app.UsageError, match="not a flag of experiments.run"):
-    sweep_main(*flag_args(root, tiny_dataset), "--sweep=online_probability=0.1")
-  with pytest.raises(SystemExit) as e:
-    sweep_main(*flag_args(root, tiny_dataset), "--sweep=online_prob=0.5,1.5")
-  assert e.value.code != 0
+    in_process.main("sweep", *flag_args(root, tiny_dataset), "--sweep=online_probability=0.1")
+  assert in_process.main("sweep", *flag_args(root, tiny_dataset),
+                         "--sweep=online_prob=0.5,1.5") != 0
   assert ("sweep point online_prob=1.5: invalid config: online_prob=1.5 must be in [0, 1]"
           in capsys.readouterr().err)
   assert not os.path.exists(f"{root}/online_prob=0.5")  # nothing ran

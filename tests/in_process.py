@@ -1,8 +1,9 @@
-"""`python -m experiments.campaign COMMAND FLAGS...` run in the test's process: the same
-cli.main on the same flags, parsed from their defaults, without a new process's imports (about
-3 CPU s each: jax). Tests that assert what only a process shows (--help, a killed campaign, the
-one-line error of the program itself) start one instead."""
+"""Command lines run in the test's process: `python -m experiments.<module> ARGS...`'s main on
+the same flags, parsed from their defaults, without a new process's imports (about 3 CPU s each:
+jax). Tests that assert what only a process shows (--help, the program's one-line error, a
+signal, several devices, jobs it forks) start one instead."""
 import contextlib
+import importlib
 import io
 import os
 import subprocess
@@ -14,6 +15,22 @@ from absl import flags
 from experiments.campaign import cli
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def main(module: str, *args) -> int:
+  """experiments.<module>'s main on the process's FLAGS parsed from `args` (tests/conftest.py
+  forgets that module's flags after the test) -> its exit status: 0, or sys.exit's code. What
+  main raises otherwise (app.UsageError) reaches the caller."""
+  cli = importlib.import_module(f"experiments.{module}")
+  flags.FLAGS.unparse_flags()
+  flags.FLAGS([module, *args])
+  try:
+    cli.main([module])
+  except SystemExit as e:
+    return 0 if e.code is None else e.code
+  finally:
+    flags.FLAGS.unparse_flags()
+  return 0
 
 
 def campaign(*args, env=None) -> subprocess.CompletedProcess:
