@@ -199,8 +199,14 @@ def test_a_stopped_worker_is_one_clear_error():
 # puts multiprocessing's exit handler, which SIGTERMs daemonic children and joins them without a
 # timeout, before weakref's at interpreter exit: a pool shut down by weakref's hook deadlocked
 # there, as its workers ignore SIGTERM.
+#
+# A terminal's Ctrl-C reaches a process whose SIGINT is Python's default handler. A process
+# started with SIGINT ignored (pytest run as a background job of a non-interactive shell, `cmd &`,
+# and so its xdist workers and their children) keeps it ignored, as Python installs its handler
+# only over SIG_DFL: the parent restores the handler a terminal's process has.
 PARENT = """
-import tempfile, time
+import signal, tempfile, time
+signal.signal(signal.SIGINT, signal.default_int_handler)
 scratch = tempfile.TemporaryDirectory()
 from adaptive_q.envs.gymnasium_backend import GymnasiumBackend
 backend = GymnasiumBackend("hopper", num_workers=2)
