@@ -2,6 +2,7 @@
 within a time budget (`campaign run`), or as a submitit job array (`campaign submit`)."""
 from __future__ import annotations
 
+import functools
 import json
 import math
 import os
@@ -28,13 +29,17 @@ def _missing_datasets(campaign: Campaign, job: Job) -> int:
              for t in dataset_builds(campaign, job.tasks, job.columns[0]))
 
 
-def _die_with_parent():
-  """In the child: SIGKILL when the campaign process dies (a killed campaign kills its job)."""
+def _death_signal():
+  """A preexec_fn that makes the child SIGKILLed when the campaign process dies (a killed
+  campaign kills its job), or None where prctl is not there (not Linux). prctl is looked up
+  here, in the parent: a child forked from a process with threads must not load libraries or
+  import before its exec, so it only calls the function."""
   try:
     import ctypes
-    ctypes.CDLL(None).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG (Linux)
+    prctl = ctypes.CDLL(None, use_errno=True).prctl
   except (OSError, AttributeError):
-    pass
+    return None
+  return functools.partial(prctl, 1, signal.SIGKILL)  # PR_SET_PDEATHSIG
 
 
 def _start(argv: list[str], log_paths: list[str], **popen) -> subprocess.Popen:
@@ -96,7 +101,7 @@ def execute(campaign: Campaign, root: str, jobs: list[Job], model: TimeModel,
       print(f"[{i}/{len(jobs)}] python {' '.join(argv[1:])}", flush=True)
       t0 = time.time()
       logs = [os.path.join(w, "log.txt") for w in job.workdirs]
-      child[0] = _start(argv, logs, start_new_session=True, preexec_fn=_die_with_parent)
+      child[0] = _start(argv, logs, start_new_session=True, preexec_fn=_death_signal())
       rc = _tee(child[0], logs)
       child[0] = None
       rc = 128 - rc if rc < 0 else rc
