@@ -130,7 +130,8 @@ def time_fused(config, num_seeds, rows, capacities=None):
                                                                  num_seeds))
   sec, times, compile_s, cost, m = time_chunk(learner, config.replay, rows)
   flops = float(cost.get("flops", float("nan"))) / FLAGS.updates
-  cql_fraction = float(np.mean(m["conservative_weight"]))  # W is 0 or 1 in every preset
+  # W is 0 or 1 in every preset; AWAC has no conservative term (no W among its metrics)
+  cql_fraction = float(np.mean(m["conservative_weight"])) if "conservative_weight" in m else 0.0
   model = model_flops(config.agent, config.replay.batch_size, spec_obs, spec_act, cql_fraction)
   return {"num_seeds": num_seeds, "capacities": list(getattr(learner, "capacities", ())),
           "model_flops_per_update": model, "cql_fraction": cql_fraction,
@@ -138,7 +139,7 @@ def time_fused(config, num_seeds, rows, capacities=None):
           "updates_per_s_total": num_seeds * FLAGS.updates / sec,
           "updates_per_s_per_seed": FLAGS.updates / sec, "call_s": times, "compile_s": compile_s,
           "flops_per_step_all_seeds": flops,
-          "online_fraction": float(np.mean(m["online_fraction"]))}
+          "online_fraction": float(np.mean(m["online_fraction"])) if "online_fraction" in m else None}
 
 
 def time_variant_pack(algos, num_seeds, rows):
