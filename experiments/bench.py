@@ -139,7 +139,7 @@ def time_fused(config, num_seeds, rows, capacities=None):
           "updates_per_s_total": num_seeds * FLAGS.updates / sec,
           "updates_per_s_per_seed": FLAGS.updates / sec, "call_s": times, "compile_s": compile_s,
           "flops_per_step_all_seeds": flops,
-          "online_fraction": float(np.mean(m["online_fraction"])) if "online_fraction" in m else None}
+          "online_fraction": float(np.mean(m["online_fraction"]))}
 
 
 def time_variant_pack(algos, num_seeds, rows):

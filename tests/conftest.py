@@ -17,7 +17,8 @@ os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 # The tests run small programs for a few steps, so compiling is most of their time. XLA's CPU
 # backend at optimisation level 1 compiles them faster and still runs them fast
 # (tests/test_learner.py cold: 119 CPU s at the default level, 73 s at 1; level 0 runs the MJX
-# parity program 125 times slower; experiments/results/test_suite_cpu_2026-12-24/xla_levels_3c07188.txt). Every comparison in the suite is between programs compiled alike, or
+# parity program 125 times slower: experiments/results/test_suite_cpu_2026-12-24/
+# xla_levels_3c07188.txt). Every comparison in the suite is between programs compiled alike, or
 # against NumPy or Gymnasium within rounding, so the level changes no verdict.
 os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_backend_optimization_level=1".strip()
 

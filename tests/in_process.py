@@ -21,11 +21,11 @@ def main(module: str, *args) -> int:
   """experiments.<module>'s main on the process's FLAGS parsed from `args` (tests/conftest.py
   forgets that module's flags after the test) -> its exit status: 0, or sys.exit's code. What
   main raises otherwise (app.UsageError) reaches the caller."""
-  cli = importlib.import_module(f"experiments.{module}")
+  program = importlib.import_module(f"experiments.{module}")
   flags.FLAGS.unparse_flags()
   flags.FLAGS([module, *args])
   try:
-    cli.main([module])
+    program.main([module])
   except SystemExit as e:
     return 0 if e.code is None else e.code
   finally:

@@ -23,6 +23,7 @@ from experiments.campaign import grid
 from experiments.campaign import plan as planner
 from experiments.campaign import spec as campaign_spec
 from experiments.campaign import timing
+from tests import in_process
 from tests.test_pack import final_arrays, metrics
 from tests.test_sharding import assert_one_update_close, assert_same_draws
 
@@ -184,7 +185,7 @@ def test_a_stopped_variant_pack_resumes_as_one_job(tmp_path):
     campaign_spec.load_campaign(bad)
 
 
-def test_a_variant_pack_equals_its_runs_alone(tmp_path, run_flags, capsys):
+def test_a_variant_pack_equals_its_runs_alone(tmp_path, capsys):
   """The tiny campaign's one job of two columns, by its command (experiments.run's main in this
   process): stopped at its first boundary (--max_minutes=0, as a lease's end stops it), then
   resumed by the same command; each column's run alone. Per learner: every draw (batch sources,
@@ -199,12 +200,7 @@ def test_a_variant_pack_equals_its_runs_alone(tmp_path, run_flags, capsys):
   root = str(tmp_path / "results")
   job, = planner.plan(c, root, 200, MODEL)
 
-  def command(*extra):
-    try:
-      run_flags(*job.argv(c)[3:], *extra).main([])
-    except SystemExit as e:
-      return e.code
-    return 0
+  command = lambda *extra: in_process.main("run", *job.argv(c)[3:], *extra)
   assert command("--max_minutes=0") == runner.RunPaused.EXIT_CODE  # checkpoint 0: one update
   alone = [tmp_path / "alone" / column for column in job.columns]
   for column, workdir in zip(job.columns, alone):  # checkpoints 0 and 3 are the ones kept

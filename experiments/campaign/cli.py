@@ -17,7 +17,7 @@ FLAGS = flags.FLAGS
 
 def define_flags(flag_values: flags.FlagValues = FLAGS):
   """The command line's flags on `flag_values` (defined only when run as a program:
-  experiments.report has --campaign and --out too; tests/campaign_cli.py runs main on flags of
+  experiments.report has --campaign and --out too; tests/in_process.py runs main on flags of
   its own)."""
   on = dict(flag_values=flag_values)
   flags.DEFINE_string("campaign", None, "A name in experiments/campaigns/ or a path to a .py "
