@@ -59,32 +59,30 @@ class Critic:
   def apply_tiled(self, params, obs, actions):
     """Q of K actions per state: obs [B, obs_dim], actions [B, K, act_dim] -> [C, B, K].
 
-    The same function as `apply` on the tiled observations, computed without tiling them: the
-    first layer on [s; a] is s @ W_s (once per state) + a @ W_a (per action), and the small
-    a @ W_a is a sum of act_dim broadcast products that XLA fuses with the bias and ReLU.
-    With kernel "pallas" the B x K rows [s; a] are built and scored by `fused_critic_q`.
+    The same function as `apply` on the B x K rows [s; a]. With kernel "xla" the first layer is
+    one matmul of the rows [s; a; 1] (15 columns on hopper, shared by the critics) with [W; b]:
+    its backward is one pass over the [C, B K, H] gradient of that layer, where a bias, a state
+    and a per-action-dimension term are one pass each (the activations of these rows are the
+    largest tensors of the update).
+    With kernel "pallas" the rows are scored by `fused_critic_q`.
     """
+    b, k, _ = actions.shape
+    rows = jnp.concatenate([jnp.repeat(obs, k, axis=0), actions.reshape(b * k, -1)], axis=-1)
     if self.kernel == "pallas":
-      b, k, _ = actions.shape
-      rows = jnp.concatenate([jnp.repeat(obs, k, axis=0), actions.reshape(b * k, -1)], axis=-1)
       return fused_critic_q(params, rows, self.dtype).reshape(-1, b, k)
-    d, o = self.dtype, obs.shape[-1]
-    depth = len(self.hidden_dims)
+    d, depth = self.dtype, len(self.hidden_dims)
+    rows = jnp.concatenate([rows, jnp.ones((b * k, 1), rows.dtype)], axis=-1).astype(d)
 
     def one(p):
-      kernel, bias = p["Dense_0"]["kernel"].astype(d), p["Dense_0"]["bias"].astype(d)
-      act = actions.astype(d)
-      h = (obs.astype(d) @ kernel[:o] + bias)[:, None, :]
-      for j in range(actions.shape[-1]):
-        h = h + act[..., j:j + 1] * kernel[o + j]
-      h = nn.relu(h)
+      first = p["Dense_0"]
+      h = nn.relu(rows @ jnp.concatenate([first["kernel"], first["bias"][None]]).astype(d))
       for i in range(1, depth + 1):
         layer = p[f"Dense_{i}"]
         h = h @ layer["kernel"].astype(d) + layer["bias"].astype(d)
         h = nn.relu(h) if i < depth else h
       return h[..., 0].astype(jnp.float32)
 
-    return jax.vmap(one)(params)
+    return jax.vmap(one)(params).reshape(-1, b, k)
 
 
 def numpy_mlp(params, x: np.ndarray) -> np.ndarray:

@@ -13,8 +13,13 @@ Why the CQL term is computed the way it is: it costs ~5x the rest of the update,
 draws its own W. Under a plain `vmap` a per-seed `cond` becomes a `select` that computes the
 penalty for every seed at every step. Here the seeds that need it (W > 0) are gathered into a
 block of static size `c` and only that block runs the penalty; `lax.switch` picks the smallest
-capacity c in `capacities` that holds all of them (0 when no seed needs it). Gradients flow back
-through the gather as a scatter-add, so each seed's update is exactly its own.
+capacity c in `capacities` that holds all of them (0 when no seed needs it). Each branch takes
+the gradient of its own block (`jax.value_and_grad` inside the branch) and scatter-adds it into
+the [S, ...] critic gradient, so each seed's update is exactly its own, and every branch returns
+the same small tree: (soft maximum [S, N], critic gradient). Differentiating *through* the
+switch instead makes each branch return the residuals of every other branch, zero-filled (up to
+[S, N, B, 3K, 256] activations per block size): 30 % of the update at S=20 on an H100
+(shared/notes/gpu_profile_2026-12-24.md, section 1.4), and none of it is ever read.
 """
 from __future__ import annotations
 
@@ -113,25 +118,38 @@ class GCQLLearner(AgentBase):
     return losses.cql_logsumexp(q_rand, q_pi, q_next, pi_log_prob, next_log_prob, self.act_dim,
                                 c.cql_temperature)
 
-  def _cql_gaps(self, critic_s, actor_s, batch_s, weights, keys, q_data_s):
-    """Summed CQL(H) gap per seed [S], computed only for seeds with W > 0 (see module doc)."""
+  def _cql_soft_max_grads(self, critic_s, actor_s, batch_s, weights, keys):
+    """CQL(H)'s soft maximum per seed and critic [S, N] (0 where W = 0) and the critic gradient
+    of its weighted sum, sum_s W_s cql_alpha_s sum_i soft_{s, i}, computed only for the seeds
+    with W > 0 (see the module doc). The data term of the gap, - E[Q(s, a)], is left to the
+    caller, which computes Q(s, a) for every seed anyway."""
     needed = weights > 0
     order = jnp.argsort(jnp.logical_not(needed), stable=True)  # seeds with W > 0 first
+    scale = jnp.where(needed, weights * self.config.cql_alpha, 0.0)  # cql_alpha may be [S]
+    num_critics = jax.tree.leaves(critic_s)[0].shape[1]
 
     def block(size):
-      def run(critic_s, q_data_s):
+      def run(critic_s):
+        soft_s = jnp.zeros((self.num_seeds, num_critics), jnp.float32)
+        grads_s = jax.tree.map(jnp.zeros_like, critic_s)
         if size == 0:
-          return jnp.zeros((self.num_seeds,), jnp.float32)
+          return soft_s, grads_s
         idx = order[:size]
-        soft = jax.vmap(self._cql_soft_max)(_take(critic_s, idx), _take(actor_s, idx),
-                                            _take(batch_s, idx), keys[idx])
-        gap = jax.vmap(losses.cql_gap)(soft, q_data_s[idx]).sum(-1)
-        return jnp.zeros((self.num_seeds,), jnp.float32).at[idx].add(gap * needed[idx])
+
+        def weighted_soft_max(critic_block):
+          soft = jax.vmap(self._cql_soft_max)(critic_block, _take(actor_s, idx),
+                                              _take(batch_s, idx), keys[idx])
+          return jnp.sum(scale[idx, None] * soft), soft
+
+        (_, soft), grads = jax.value_and_grad(weighted_soft_max, has_aux=True)(
+            _take(critic_s, idx))
+        soft_s = soft_s.at[idx].add(jnp.where(needed[idx, None], soft, 0.0))
+        return soft_s, jax.tree.map(lambda z, g: z.at[idx].add(g), grads_s, grads)
       return run
 
     caps = jnp.asarray(self.capacities)
     branch = jnp.searchsorted(caps, needed.sum())
-    return jax.lax.switch(branch, [block(c) for c in self.capacities], critic_s, q_data_s)
+    return jax.lax.switch(branch, [block(c) for c in self.capacities], critic_s)
 
   def _actor_loss(self, actor_params, critic_params, log_alpha, obs, key):
     action, log_prob = self.actor.sample(actor_params, obs, key)
@@ -139,6 +157,21 @@ class GCQLLearner(AgentBase):
     return losses.sac_actor_loss(q, log_prob, jnp.exp(log_alpha)), log_prob
 
   # ---- one update of all seeds --------------------------------------------------------------
+  def _critic_grads(self, state: TrainState, batch, weights, targets, keys):
+    """Gradient of eq. 3 summed over the S seeds w.r.t. the critics [S, ...], and per seed the
+    Bellman loss, the penalty W cql_alpha CQL(H) (summed over critics) and the mean Q(s, a)."""
+    soft, cql_grads = self._cql_soft_max_grads(state.critic, state.actor, batch, weights, keys)
+
+    def critic_loss(critic_s):
+      q_data = jax.vmap(self.critic.apply)(critic_s, batch["observations"], batch["actions"])
+      bellman = jax.vmap(losses.ensemble_bellman_loss)(q_data, targets)
+      gaps = jax.vmap(losses.cql_gap)(soft, q_data).sum(-1)  # soft: a constant here
+      penalty = weights * self.config.cql_alpha * gaps
+      return jnp.sum(bellman + penalty), (bellman, penalty, q_data.mean(axis=(1, 2)))
+
+    grads, aux = jax.grad(critic_loss, has_aux=True)(state.critic)
+    return jax.tree.map(jnp.add, grads, cql_grads), aux
+
   def step(self, state: TrainState, batch, weights, keys):
     """One GCQL update of S seeds. batch: dict of [S, B, ...]; weights: W per seed [S];
     keys: one PRNG key per seed [S] (see `seed_keys`)."""
@@ -147,14 +180,8 @@ class GCQLLearner(AgentBase):
     keys = jax.vmap(lambda k: jax.random.split(k, 3), out_axes=1)(keys)  # [3, S]
     targets = jax.vmap(self._target)(state, batch, keys[0])
 
-    def critic_loss(critic_s):
-      q_data = jax.vmap(self.critic.apply)(critic_s, batch["observations"], batch["actions"])
-      bellman = jax.vmap(losses.ensemble_bellman_loss)(q_data, targets)
-      gaps = self._cql_gaps(critic_s, state.actor, batch, weights, keys[1], q_data)
-      penalty = weights * cfg.cql_alpha * gaps
-      return jnp.sum(bellman + penalty), (bellman, penalty, q_data.mean(axis=(1, 2)))
-
-    critic_grads, (bellman, penalty, q_mean) = jax.grad(critic_loss, has_aux=True)(state.critic)
+    critic_grads, (bellman, penalty, q_mean) = self._critic_grads(state, batch, weights, targets,
+                                                                  keys[1])
     updates, critic_opt_state = jax.vmap(critic_opt.update)(critic_grads, state.critic_opt)
     critic = optax.apply_updates(state.critic, updates)
 
