@@ -3,10 +3,10 @@
 A run of S seeds on D devices (every visible device by default, S a multiple of D) keeps, per
 device, S / D seeds' learner state and online replay rows; the dataset is replicated. The train
 chunk (loop.make_train_chunk) runs under `jax.shard_map` with a per-device learner of S / D seeds:
-each device gathers its own CQL block (`GCQLLearner._cql_gaps` picks a block size from how many of
-ITS seeds have W > 0, a count that is local to the device), and builds its seeds' keys with
-`seed_keys(key, S / D, first_seed=device index * S / D)`, so every seed draws the same numbers as
-in an unsharded run. Nothing crosses devices inside a chunk.
+each device gathers its own CQL block (`GCQLLearner._cql_soft_max_grads` picks a block size
+from how many of ITS seeds have W > 0, a count that is local to the device), and builds its
+seeds' keys with `seed_keys(key, S / D, first_seed=device index * S / D)`, so every seed draws
+the same numbers as in an unsharded run. Nothing crosses devices inside a chunk.
 
 Several hosts (processes): `initialize_distributed` calls `jax.distributed.initialize()` when the
 environment describes a multi-process job (JAX_COORDINATOR_ADDRESS, or SLURM / Open MPI with more
