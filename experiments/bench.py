@@ -5,6 +5,9 @@ Measures, in one process on whatever device JAX has:
             under one lax.scan), per method and number of seeds;
   variant_pack  (--variant_pack) one program of several methods of one update (p, W, cql_alpha
             per learner) against a program per method: seconds for the same learner-updates;
+  base      (--base_algos) the fused chunk of a reference commit's step (experiments/baseline.sh;
+            default d9295fe), rows with code "base" timed just before the current step's rows
+            ("current") of the same case, in this process;
   naive     the same update through the plain path: one jitted update per Python step, each
             batch sampled from the NumPy OORB on the host and copied over;
   flops     XLA's FLOP count per update and the card's measured matmul rate;
@@ -26,11 +29,9 @@ import numpy as np
 from absl import app, flags
 
 from adaptive_q.agents import make_learner, make_update_fn
-from adaptive_q.agents.gcql import GCQLLearner
 from adaptive_q.config import check_packable, learner_values, make_config
-from adaptive_q.kernels import fused_mlp
-from adaptive_q.loop import make_train_chunk
-from adaptive_q.replay import DeviceReplay, OnlineOfflineReplay
+from adaptive_q.replay import OnlineOfflineReplay
+from experiments import baseline
 
 FLAGS = flags.FLAGS
 flags.DEFINE_string("out", None, "Write the results as JSON here.")
@@ -55,6 +56,11 @@ flags.DEFINE_list("capacity_variants", ["default", "plain"],
                   "CQL block sizes timed for gcql with S > 1: default (0, ~S/2, ~3S/4, S), "
                   "plain ((0, S): the penalty for every seed, like a vmapped select), "
                   "exact ((0, 1, ..., S)).")
+flags.DEFINE_list("base_algos", [], "Methods whose cases are also timed on the reference "
+                  "commit's step (rows with code=base, beside code=current), read from "
+                  "--baseline_dir; empty: none.")
+flags.DEFINE_string("baseline_dir", baseline.DEFAULT_DIR, "Where experiments/baseline.sh wrote "
+                    "the reference step (adaptive_q_base and REF).")
 
 
 def kernel_variants() -> list[tuple[str, object]]:
@@ -101,15 +107,17 @@ def compile_chunk(chunk, state, replay):
   return compiled, compile_s, (cost[0] if isinstance(cost, (list, tuple)) else cost) or {}
 
 
-def time_chunk(learner, replay_config, rows, values=None):
+def time_chunk(learner, replay_config, rows, values=None, step=None):
   """(median seconds per call, the calls' seconds, compile seconds, XLA's cost analysis, the
   last call's metrics) of the loop's chunk of FLAGS.updates updates for `learner`'s seeds, each
-  with 20K online rows (p is live: > T_s); `values`: make_train_chunk's per-learner values."""
+  with 20K online rows (p is live: > T_s); `values`: make_train_chunk's per-learner values;
+  `step`: the experiments.baseline.Step whose replay and chunk run (default: the current)."""
+  step = step or baseline.current()
   num_seeds = learner.num_seeds
-  replay = DeviceReplay.create(rows, num_seeds, 20_000)
+  replay = step.DeviceReplay.create(rows, num_seeds, 20_000)
   online = {k: np.stack([v[:20_000]] * num_seeds) for k, v in rows.items()}
   replay = replay.add(online)
-  chunk = make_train_chunk(learner, replay_config, FLAGS.updates, values=values)
+  chunk = step.make_train_chunk(learner, replay_config, FLAGS.updates, values=values)
   state = learner.init(jax.random.PRNGKey(0))
   compiled, compile_s, cost = compile_chunk(chunk, state, replay)
   state, m = compiled(state, replay, jax.random.PRNGKey(1))
@@ -123,12 +131,15 @@ def time_chunk(learner, replay_config, rows, values=None):
   return float(np.median(times)), times, compile_s, cost, m
 
 
-def time_fused(config, num_seeds, rows, capacities=None):
+def time_fused(config, num_seeds, rows, capacities=None, step=None):
+  """The fused chunk's row of `config` at `num_seeds` seeds, on `step`'s code (default: the
+  current; a config of that step's make_config)."""
+  step = step or baseline.current()
   spec_obs, spec_act = rows["observations"].shape[1], rows["actions"].shape[1]
-  learner = (GCQLLearner(config.agent, spec_obs, spec_act, num_seeds, capacities)
-             if config.agent.learner == "gcql" else make_learner(config.agent, spec_obs, spec_act,
-                                                                 num_seeds))
-  sec, times, compile_s, cost, m = time_chunk(learner, config.replay, rows)
+  learner = (step.GCQLLearner(config.agent, spec_obs, spec_act, num_seeds, capacities)
+             if config.agent.learner == "gcql" else step.make_learner(config.agent, spec_obs,
+                                                                      spec_act, num_seeds))
+  sec, times, compile_s, cost, m = time_chunk(learner, config.replay, rows, step=step)
   flops = float(cost.get("flops", float("nan"))) / FLAGS.updates
   # W is 0 or 1 in every preset; AWAC has no conservative term (no W among its metrics)
   cql_fraction = float(np.mean(m["conservative_weight"])) if "conservative_weight" in m else 0.0
@@ -221,6 +232,28 @@ def matmul_rate(dtype, n=8192):
   return 5 * 2 * n ** 3 / (time.perf_counter() - t0)
 
 
+def fused_case(step, tag, num_seeds, capacities, rows) -> dict:
+  """time_fused of one case (`tag`: algo, compute_dtype, cql_kernel, pallas_tiles, code) on
+  `step`'s code, printed; a failure (a kernel the card's compiler refuses, memory) is its row
+  with the error, and costs only that row."""
+  algo, dtype, kernel, tiles = (tag[k] for k in ("algo", "compute_dtype", "cql_kernel", "pallas_tiles"))
+  head = f"{tag['code']:7s} {algo:5s} {dtype:8s} {kernel:6s} {tiles or '':12s} S={num_seeds}"
+  try:
+    with step.fused_mlp.using_tiles(step.fused_mlp.Tiles.from_spec(tiles or "default")):
+      r = time_fused(step.make_config("hopper_random", algo, FLAGS.profile, overrides={
+          "agent": {"compute_dtype": dtype, "cql_kernel": kernel}}), num_seeds, rows, capacities,
+                     step)
+  except Exception as e:  # pylint: disable=broad-except
+    print(f"{head}: FAILED {type(e).__name__}: "
+          f"{str(e).splitlines()[0][:200] if str(e) else ''}", flush=True)
+    return {"num_seeds": num_seeds, "error": f"{type(e).__name__}: {e}"[:2000], **tag}
+  r.update(tag)
+  print(f"{head} caps={r['capacities']}: {r['updates_per_s_total']:9.0f} upd/s total, "
+        f"{r['updates_per_s_per_seed']:8.0f}/seed, compile {r['compile_s']:.0f}s, "
+        f"{r['model_flops_per_s'] / 1e12:.1f} TFLOP/s (model)", flush=True)
+  return r
+
+
 def main(argv):
   del argv
   if FLAGS.precision != "default":
@@ -234,32 +267,28 @@ def main(argv):
          "precision": FLAGS.precision, "updates_per_call": FLAGS.updates,
          "agent": dataclasses.asdict(base.agent), "batch_size": base.replay.batch_size,
          "fused": [], "naive": None}
+  steps = {"current": baseline.current()}
+  if FLAGS.base_algos:
+    if not set(FLAGS.base_algos) <= set(FLAGS.algos):
+      raise app.UsageError(f"--base_algos={','.join(FLAGS.base_algos)} must be among "
+                           f"--algos={','.join(FLAGS.algos)}")
+    try:
+      steps["base"] = baseline.base(FLAGS.baseline_dir)
+    except ValueError as e:
+      raise app.UsageError(f"--base_algos={','.join(FLAGS.base_algos)}: {e}") from None
+    out["base"] = {"ref": steps["base"].ref, "dir": os.path.abspath(FLAGS.baseline_dir),
+                   "algos": list(FLAGS.base_algos)}
   for algo in FLAGS.algos:
     variants = itertools.product(FLAGS.dtypes, kernel_variants()) if algo == "gcql" else [
         ("float32", ("xla", None))]
+    codes = ["base", "current"] if algo in FLAGS.base_algos else ["current"]
     for dtype, (kernel, tiles) in variants:
       for s in seeds:
         named = {"default": None, "plain": (0, s), "exact": tuple(range(s + 1))}
         capacities = [named[v] for v in FLAGS.capacity_variants] if algo == "gcql" and s > 1 else [None]
-        for caps in capacities:
-          tag = dict(algo=algo, compute_dtype=dtype, cql_kernel=kernel, pallas_tiles=tiles)
-          try:
-            with fused_mlp.using_tiles(fused_mlp.Tiles.from_spec(tiles or "default")):
-              r = time_fused(make_config("hopper_random", algo, FLAGS.profile, overrides={
-                  "agent": {"compute_dtype": dtype, "cql_kernel": kernel}}), s, rows, caps)
-          except Exception as e:  # pylint: disable=broad-except
-            # one case that fails (a kernel the card's compiler refuses, memory) costs only its row
-            out["fused"].append({"num_seeds": s, "error": f"{type(e).__name__}: {e}"[:2000], **tag})
-            print(f"{algo:5s} {dtype:8s} {kernel:6s} {tiles or '':12s} S={s}: FAILED "
-                  f"{type(e).__name__}: {str(e).splitlines()[0][:200] if str(e) else ''}", flush=True)
-            _write(out)
-            continue
-          r.update(tag)
-          out["fused"].append(r)
-          print(f"{algo:5s} {dtype:8s} {kernel:6s} {tiles or '':12s} S={s} caps={r['capacities']}: "
-                f"{r['updates_per_s_total']:9.0f} upd/s total, {r['updates_per_s_per_seed']:8.0f}/seed, "
-                f"compile {r['compile_s']:.0f}s, {r['model_flops_per_s'] / 1e12:.1f} TFLOP/s (model)",
-                flush=True)
+        for caps, code in itertools.product(capacities, codes):
+          tag = dict(algo=algo, compute_dtype=dtype, cql_kernel=kernel, pallas_tiles=tiles, code=code)
+          out["fused"].append(fused_case(steps[code], tag, s, caps, rows))
           _write(out)  # after every case: a machine taken back keeps what was measured
   if FLAGS.variant_pack:
     out["variant_pack"] = variant_case(rows)
@@ -267,16 +296,16 @@ def main(argv):
   if FLAGS.naive_updates:
     out["naive"] = time_naive(base, rows)
     fused1 = next((r for r in out["fused"] if r["algo"] == "gcql" and r["num_seeds"] == 1
-                   and "error" not in r), None)
+                   and r["code"] == "current" and "error" not in r), None)
     if fused1:
       out["fused_over_naive"] = fused1["updates_per_s_total"] / out["naive"]["updates_per_s_total"]
     print(f"naive gcql S=1: {out['naive']['updates_per_s_total']:.0f} upd/s; "
           f"fused/naive = {out.get('fused_over_naive', float('nan')):.1f}x", flush=True)
   timed = [r for r in out["fused"] if "error" not in r]
-  singles = {(r["algo"], r["cql_kernel"], r["pallas_tiles"]): r for r in timed
-             if r["num_seeds"] == 1 and r["compute_dtype"] == "float32"}
+  case = lambda r: (r["code"], r["algo"], r["cql_kernel"], r["pallas_tiles"])
+  singles = {case(r): r for r in timed if r["num_seeds"] == 1 and r["compute_dtype"] == "float32"}
   for r in timed:
-    single = singles.get((r["algo"], r["cql_kernel"], r["pallas_tiles"]))
+    single = singles.get(case(r))
     if r["num_seeds"] > 1 and single:
       r["total_over_single_seed"] = r["updates_per_s_total"] / single["updates_per_s_total"]
   if dev.platform != "cpu":

@@ -12,9 +12,9 @@ be read; the raw trace only with --keep_trace.
 
 Variants (third field): `always` computes the CQL block for every learner with no branch (W
 multiplies it); `pallas` scores the CQL rows with the fused Pallas kernels (cql_kernel=pallas;
-XLA's FLOP and byte counts leave the kernels out); `base` is the step of commit acbed50, imported
-from build/baseline (made by `experiments/baseline.sh`), so old and new run side by side in one
-process on one card.
+XLA's FLOP and byte counts leave the kernels out); `base` is the step of the reference commit
+(default d9295fe) imported from --baseline_dir (made by `experiments/baseline.sh`; see
+experiments/baseline.py), so old and new run side by side in one process on one card.
 """
 from __future__ import annotations
 
@@ -30,49 +30,34 @@ import jax
 import numpy as np
 from absl import app, flags
 
-from adaptive_q.config import make_config
-from adaptive_q.agents.gcql import GCQLLearner
-from adaptive_q.loop import make_train_chunk
-from adaptive_q.replay import DeviceReplay
+from experiments import baseline
 from experiments.bench import compile_chunk, synthetic_rows  # bench also defines the shared flags
 from experiments.trace_table import summarise_trace
 
 FLAGS = flags.FLAGS
 flags.DEFINE_list("cases", ["gcql:1", "gcql:20", "redq:1"], "method:learners[:variant] to profile.")
 flags.DEFINE_string("dtype", "float32", "compute_dtype.")
-# --updates (per compiled and traced call), --repeats, --dataset_size and --profile are
-# experiments.bench's flags.
+# --updates (per compiled and traced call), --repeats, --dataset_size, --profile and
+# --baseline_dir are experiments.bench's flags.
 flags.DEFINE_string("out_dir", "profile_out", "Where the tables (and HLO) go.")
 flags.DEFINE_bool("keep_trace", False, "Also write the raw xplane.pb (gzipped).")
 flags.DEFINE_integer("top", 30, "Rows of the top-kernel and top-op tables.")
-
-
-def _baseline(algo):
-  """The reference step (commit acbed50) as package adaptive_q_base under build/baseline."""
-  import sys
-  sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "build", "baseline"))
-  from adaptive_q_base import config, learner, loop, replay
-  cfg = config.make_config("hopper_random", algo, FLAGS.profile,
-                           overrides={"agent": {"compute_dtype": FLAGS.dtype}})
-  return learner.Learner, replay.DeviceReplay, loop.make_train_chunk, cfg
 
 
 def profile_case(case: str, rows) -> dict:
   parts = case.split(":")
   algo, num, variant = parts[0], int(parts[1]), (parts[2] if len(parts) > 2 else "default")
   kernel = "pallas" if variant == "pallas" else "xla"
-  cfg = make_config("hopper_random", algo, FLAGS.profile,
-                    overrides={"agent": {"compute_dtype": FLAGS.dtype, "cql_kernel": kernel}})
+  step = baseline.base(FLAGS.baseline_dir) if variant == "base" else baseline.current()
+  cfg = step.make_config("hopper_random", algo, FLAGS.profile,
+                         overrides={"agent": {"compute_dtype": FLAGS.dtype, "cql_kernel": kernel}})
   caps = {"default": None, "base": None, "always": (num,), "plain": (0, num), "pallas": None}[variant]
   if cfg.agent.learner != "gcql":
     raise ValueError(f"{algo}: profile_step covers the GCQL learner family (gcql, redq, gcql_*, redq_online)")
-  learner_cls, replay_cls, chunk_fn = GCQLLearner, DeviceReplay, make_train_chunk
-  if variant == "base":
-    learner_cls, replay_cls, chunk_fn, cfg = _baseline(algo)
-  learner = learner_cls(cfg.agent, 11, 3, num, caps)
-  replay = replay_cls.create(rows, num, 20_000)
+  learner = step.GCQLLearner(cfg.agent, 11, 3, num, caps)
+  replay = step.DeviceReplay.create(rows, num, 20_000)
   replay = replay.add({k: np.stack([v[:20_000]] * num) for k, v in rows.items()})
-  chunk = chunk_fn(learner, cfg.replay, FLAGS.updates)
+  chunk = step.make_train_chunk(learner, cfg.replay, FLAGS.updates)
   state = learner.init(jax.random.PRNGKey(0))
   compiled, compile_s, cost = compile_chunk(chunk, state, replay)
   tag = case.replace(":", "_")
@@ -96,7 +81,8 @@ def profile_case(case: str, rows) -> dict:
     if pb and FLAGS.keep_trace:
       with open(pb[0], "rb") as src, gzip.open(os.path.join(FLAGS.out_dir, f"trace_{tag}.xplane.pb.gz"), "wb") as dst:
         dst.write(src.read())
-  return {"case": case, "algo": algo, "learners": num, "variant": variant, "capacities": list(learner.capacities),
+  return {"case": case, "algo": algo, "learners": num, "variant": variant, "code": step.code,
+          "ref": step.ref, "capacities": list(learner.capacities),
           "dtype": FLAGS.dtype, "cql_kernel": kernel, "updates_per_call": FLAGS.updates, "compile_s": round(compile_s, 1),
           "wall_us_per_update": round(wall / FLAGS.updates * 1e6, 2),
           "updates_per_s_total": round(num * FLAGS.updates / wall, 1),

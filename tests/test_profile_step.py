@@ -22,14 +22,21 @@ def test_kernel_kinds():
   assert kind_of("Memcpy DtoH") == "copy"
 
 
-def test_one_case_and_its_pallas_variant_on_the_cpu(tmp_path):
-  """cql:1 fails (not the GCQL family): its row records why, the cases after it still run."""
-  out = subprocess.run([sys.executable, "-m", "experiments.profile_step", "--cases=cql:1,gcql:1,gcql:1:pallas",
-                        "--updates=2", "--repeats=1", "--dataset_size=500", "--profile=quick",
-                        f"--out_dir={tmp_path}"], cwd=REPO, capture_output=True, text=True,
-                       timeout=300)
+def test_one_case_and_its_pallas_and_base_variants_on_the_cpu(tmp_path):
+  """cql:1 fails (not the GCQL family): its row records why, the cases after it still run; the
+  base variant runs the copy experiments/baseline.sh made (of HEAD here) and names its commit."""
+  subprocess.run(["bash", "experiments/baseline.sh", "HEAD", str(tmp_path / "base")], cwd=REPO,
+                 check=True, capture_output=True)
+  out = subprocess.run([sys.executable, "-m", "experiments.profile_step",
+                        "--cases=cql:1,gcql:1,gcql:1:pallas,gcql:1:base", "--updates=2",
+                        "--repeats=1", "--dataset_size=500", "--profile=quick",
+                        f"--baseline_dir={tmp_path / 'base'}", f"--out_dir={tmp_path}"], cwd=REPO,
+                       capture_output=True, text=True, timeout=300)
   assert out.returncode == 1, out.stderr[-2000:]
-  failed, case, fused = json.load(open(tmp_path / "profile.json"))["cases"]
+  failed, case, fused, base = json.load(open(tmp_path / "profile.json"))["cases"]
+  head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True,
+                        check=True).stdout.strip()
+  assert (base["code"], base["ref"], case["code"], case["ref"]) == ("base", head, "current", None)
   assert failed["case"] == "cql:1" and "GCQL learner family" in failed["error"]
   assert "failed: cql:1" in out.stdout
   assert (fused["case"], fused["cql_kernel"], case["cql_kernel"]) == ("gcql:1:pallas", "pallas", "xla")

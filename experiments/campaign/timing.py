@@ -12,13 +12,17 @@ FALLBACK_UPDATES_PER_S = 500.0  # all seeds together, when the table knows nothi
 
 def _read_bench(path: str) -> dict:
   """{(algo, dtype): {S: updates/s of all S seeds}} of a bench table (the slower of duplicate
-  entries); CampaignError naming the file when it cannot be read or is not such a table."""
+  entries: kernels, capacities) from the current step's rows (a reference commit's, code=base,
+  and failed cases, with an error, are left out); CampaignError naming the file when it cannot be
+  read or is not such a table."""
   points = {}
   try:
     with open(path) as f:
       bench = json.load(f)
     for run in bench["runs"]:
       for r in run["fused"]:
+        if r.get("code", "current") != "current" or "error" in r:
+          continue
         key, seeds = (str(r["algo"]), str(r["compute_dtype"])), int(r["num_seeds"])
         rate = float(r["updates_per_s_total"])
         if not (seeds >= 1 and rate > 0):
