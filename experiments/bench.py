@@ -10,7 +10,8 @@ Measures, in one process on whatever device JAX has:
             ("current") of the same case, in this process;
   naive     the same update through the plain path: one jitted update per Python step, each
             batch sampled from the NumPy OORB on the host and copied over;
-  flops     XLA's FLOP count per update and the card's measured matmul rate;
+  flops     XLA's FLOP count of one update of all learners (the JSON's "fields" say what it
+            counts), the GCQL family's model count and the card's measured matmul rate;
   memory    peak device memory.
 """
 from __future__ import annotations
@@ -78,20 +79,47 @@ def synthetic_rows(n, obs_dim, act_dim, seed=0):
           "dones": (r.random(n) < 0.01).astype(np.float32)}
 
 
-def model_flops(agent, batch_size, obs_dim, act_dim, cql_fraction):
-  """Matmul FLOPs of one update of one seed (forward = 2 in*out per layer, backward = 2x that).
+def mlp_flops(dims) -> int:
+  """Forward matmul FLOPs of one row through dense layers of widths `dims` (2 in x out each)."""
+  return sum(2 * a * b for a, b in zip(dims[:-1], dims[1:]))
 
-  A fraction `cql_fraction` of updates run the CQL(H) term (3K actions per state)."""
-  def mlp(n_in, n_out):
-    dims = [n_in, *agent.hidden_dims, n_out]
-    return sum(2 * a * b for a, b in zip(dims[:-1], dims[1:]))
-  q, pi = mlp(obs_dim + act_dim, 1), mlp(obs_dim, 2 * act_dim)
-  b, n, m, k = batch_size, agent.num_critics, agent.num_target_critics, agent.cql_num_actions
+
+def model_flops(agent, batch_size, obs_dim, act_dim, cql_fraction):
+  """Matmul FLOPs of one update of one learner of the GCQL family (gcql, redq, gcql_*,
+  redq_online), counted from the shapes: forward 2 in x out per layer and row; a backward pass to
+  the parameters and the layer inputs twice the forward, to the parameters alone once.
+
+  Every update: the target (the actor on s', M target critics), the Bellman term (N critics
+  forward and backward) and the actor step (the actor forward and backward, N critics forward and
+  backward to their input). A fraction `cql_fraction` of updates (W > 0) adds the CQL(H) block:
+  the actor once per state on s and on s' (sample_many draws its K actions from one evaluation),
+  and N critics on 3K actions per state with layer 1 split as Critic.apply_tiled computes it
+  (s @ W_s once per state, a @ W_a per row), backward to the parameters. Hopper at the paper's
+  shapes: 1.10 G + 15.36 G per penalised learner (../shared/notes/gpu_profile_2026-12-24.md
+  section 3: 1.09 G and 15.4 G)."""
+  h = list(agent.hidden_dims)
+  q, pi = mlp_flops([obs_dim + act_dim, *h, 1]), mlp_flops([obs_dim, *h, 2 * act_dim])
+  b, n, m = batch_size, agent.num_critics, agent.num_target_critics
   target = b * (pi + m * q)
-  critic = 3 * n * b * q
-  cql = 2 * k * b * pi + 3 * n * 3 * k * b * q
-  actor = 3 * b * pi + 3 * n * b * q
-  return target + critic + actor + cql_fraction * cql
+  bellman = 3 * n * b * q
+  actor = 3 * b * pi + 2 * n * b * q
+  rows = 3 * agent.cql_num_actions * b  # random, pi(s) and pi(s') actions, all scored at s
+  action_rows = 3 * mlp_flops([act_dim, *h, 1]) - 2 * act_dim * h[0]  # no gradient to the actions
+  states = 2 * mlp_flops([obs_dim, h[0]])  # s @ W_s forward and its dW, once per state
+  cql = 2 * b * pi + n * (rows * action_rows + b * states)
+  return target + bellman + actor + cql_fraction * cql
+
+
+# What the rows' FLOP counts count (the JSON's "fields").
+FIELDS = {
+    "xla_flops_one_update": "XLA's cost analysis of the compiled chunk as XLA counts it: the "
+                            "loop body once (one update of all S learners, not x updates_per_call), "
+                            "the largest lax.switch branch (every learner penalised), cuBLAS "
+                            "custom calls (a GPU's large GEMMs) and Pallas kernels as 0",
+    "model_flops_per_update": "bench.model_flops: matmul FLOPs of one update of one learner of "
+                              "the GCQL family at the row's cql_fraction; null for other methods",
+    "model_flops_per_s": "model_flops_per_update x num_seeds x updates per second",
+}
 
 
 def _block(tree):
@@ -140,16 +168,16 @@ def time_fused(config, num_seeds, rows, capacities=None, step=None):
              if config.agent.learner == "gcql" else step.make_learner(config.agent, spec_obs,
                                                                       spec_act, num_seeds))
   sec, times, compile_s, cost, m = time_chunk(learner, config.replay, rows, step=step)
-  flops = float(cost.get("flops", float("nan"))) / FLAGS.updates
   # W is 0 or 1 in every preset; AWAC has no conservative term (no W among its metrics)
   cql_fraction = float(np.mean(m["conservative_weight"])) if "conservative_weight" in m else 0.0
-  model = model_flops(config.agent, config.replay.batch_size, spec_obs, spec_act, cql_fraction)
+  model = (model_flops(config.agent, config.replay.batch_size, spec_obs, spec_act, cql_fraction)
+           if config.agent.learner == "gcql" else None)
   return {"num_seeds": num_seeds, "capacities": list(getattr(learner, "capacities", ())),
           "model_flops_per_update": model, "cql_fraction": cql_fraction,
-          "model_flops_per_s": model * num_seeds * FLAGS.updates / sec,
+          "model_flops_per_s": model and model * num_seeds * FLAGS.updates / sec,
           "updates_per_s_total": num_seeds * FLAGS.updates / sec,
           "updates_per_s_per_seed": FLAGS.updates / sec, "call_s": times, "compile_s": compile_s,
-          "flops_per_step_all_seeds": flops,
+          "xla_flops_one_update": float(cost.get("flops", float("nan"))),
           "online_fraction": float(np.mean(m["online_fraction"]))}
 
 
@@ -249,8 +277,9 @@ def fused_case(step, tag, num_seeds, capacities, rows) -> dict:
     return {"num_seeds": num_seeds, "error": f"{type(e).__name__}: {e}"[:2000], **tag}
   r.update(tag)
   print(f"{head} caps={r['capacities']}: {r['updates_per_s_total']:9.0f} upd/s total, "
-        f"{r['updates_per_s_per_seed']:8.0f}/seed, compile {r['compile_s']:.0f}s, "
-        f"{r['model_flops_per_s'] / 1e12:.1f} TFLOP/s (model)", flush=True)
+        f"{r['updates_per_s_per_seed']:8.0f}/seed, compile {r['compile_s']:.0f}s"
+        + (f", {r['model_flops_per_s'] / 1e12:.1f} TFLOP/s (model)" if r["model_flops_per_s"]
+           else ""), flush=True)
   return r
 
 
@@ -266,7 +295,7 @@ def main(argv):
          "jax": jax.__version__, "host": platform.node(), "date": time.strftime("%Y-%m-%d"),
          "precision": FLAGS.precision, "updates_per_call": FLAGS.updates,
          "agent": dataclasses.asdict(base.agent), "batch_size": base.replay.batch_size,
-         "fused": [], "naive": None}
+         "fields": FIELDS, "fused": [], "naive": None}
   steps = {"current": baseline.current()}
   if FLAGS.base_algos:
     if not set(FLAGS.base_algos) <= set(FLAGS.algos):

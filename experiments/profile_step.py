@@ -7,8 +7,9 @@ K updates under one lax.scan), times it, then traces one call with jax.profiler 
 trace to a compact table: kernels launched per update, GPU busy time per update (the union of
 kernel intervals) against wall time per update, the top kernels and XLA ops by time, the CUDA
 driver calls on the host (launches, synchronisations, copies), and XLA's own count of FLOPs and
-bytes per update. The optimized HLO goes beside it (gzipped), so a fusion named in the table can
-be read; the raw trace only with --keep_trace.
+bytes of one update (the loop body once, every learner penalised: profile.json's "fields"). The
+optimized HLO goes beside it (gzipped), so a fusion named in the table can be read; the raw
+trace only with --keep_trace.
 
 Variants (third field): `always` computes the CQL block for every learner with no branch (W
 multiplies it); `pallas` scores the CQL rows with the fused Pallas kernels (cql_kernel=pallas;
@@ -31,7 +32,7 @@ import numpy as np
 from absl import app, flags
 
 from experiments import baseline
-from experiments.bench import compile_chunk, synthetic_rows  # bench also defines the shared flags
+from experiments.bench import FIELDS, compile_chunk, synthetic_rows  # bench also defines the shared flags
 from experiments.trace_table import summarise_trace
 
 FLAGS = flags.FLAGS
@@ -87,8 +88,8 @@ def profile_case(case: str, rows) -> dict:
           "wall_us_per_update": round(wall / FLAGS.updates * 1e6, 2),
           "updates_per_s_total": round(num * FLAGS.updates / wall, 1),
           "cql_fraction": float(np.mean(m["conservative_weight"])),
-          "xla_flops_per_update": float(cost.get("flops", float("nan"))) / FLAGS.updates,
-          "xla_bytes_per_update": float(cost.get("bytes accessed", float("nan"))) / FLAGS.updates,
+          "xla_flops_one_update": float(cost.get("flops", float("nan"))),
+          "xla_bytes_one_update": float(cost.get("bytes accessed", float("nan"))),
           **summary}
 
 
@@ -98,7 +99,10 @@ def main(argv):
   rows = synthetic_rows(FLAGS.dataset_size, 11, 3)
   dev = jax.devices()[0]
   out = {"device_kind": dev.device_kind, "jax": jax.__version__, "date": time.strftime("%Y-%m-%d"),
-         "xla_flags": os.environ.get("XLA_FLAGS", ""), "cases": []}
+         "xla_flags": os.environ.get("XLA_FLAGS", ""),
+         "fields": {"xla_flops_one_update": FIELDS["xla_flops_one_update"],
+                    "xla_bytes_one_update": "the same analysis' bytes accessed, counted alike"},
+         "cases": []}
   for case in FLAGS.cases:
     try:
       r = profile_case(case, rows)

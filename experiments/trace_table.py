@@ -21,8 +21,17 @@ def union_ns(intervals):
   return total
 
 
+# The names adaptive_q/kernels' pallas_call give their kernels (fused_mlp: fused_critic_q_fwd,
+# fused_critic_q_bwd); XLA suffixes copies with __1, __2.
+PALLAS_KERNELS = ("fused_critic_q",)
+
+
 def kind_of(name: str) -> str:
+  """The kind of a GPU kernel by its name: pallas (the project's own kernels), matmul (cuBLAS,
+  CUTLASS, XLA's GEMM fusions), copy, triton (other Triton kernels) or xla_fusion."""
   n = name.lower()
+  if n.startswith(PALLAS_KERNELS):
+    return "pallas"
   if any(t in n for t in ("gemm", "xmma", "cutlass", "cublas", "sm90", "sm80", "ampere", "hopper")):
     return "matmul"
   if "memcpy" in n or "memset" in n:

@@ -1,4 +1,5 @@
-"""experiments.bench: the reference step timed beside the current one, on the CPU at toy size."""
+"""experiments.bench on the CPU at toy size: the reference step timed beside the current one, what
+its FLOP counts count, and the planner's reading of its rows."""
 import json
 import os
 import subprocess
@@ -6,6 +7,7 @@ import subprocess
 import pytest
 from absl import app
 
+from adaptive_q.config import make_config
 from tests import in_process
 
 REPO = in_process.REPO
@@ -13,24 +15,59 @@ TOY = ["--profile=quick", "--updates=2", "--repeats=1", "--dataset_size=500", "-
        "--capacity_variants=default"]
 
 
-def test_base_rows_beside_current_rows_and_the_ref_in_the_json(tmp_path):
-  """baseline.sh writes HEAD's adaptive_q as adaptive_q_base with its hash in REF; bench times
-  every gcql case on it (code=base) just before the current step (code=current), one process."""
-  base_dir = tmp_path / "baseline"
+@pytest.fixture(scope="module")
+def bench(tmp_path_factory):
+  """(the bench JSON of gcql with its base rows and redq, S=1, 2 updates a call; HEAD's hash,
+  the baseline's folder): baseline.sh writes HEAD's adaptive_q as adaptive_q_base."""
+  tmp = tmp_path_factory.mktemp("bench")
+  base_dir, path = tmp / "baseline", tmp / "bench.json"
   subprocess.run(["bash", "experiments/baseline.sh", "HEAD", str(base_dir)], cwd=REPO, check=True,
                  capture_output=True)
   head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True,
                         check=True).stdout.strip()
-  path = tmp_path / "bench.json"
   assert in_process.main("bench", "--algos=gcql,redq", "--base_algos=gcql", "--seeds=1",
                          f"--baseline_dir={base_dir}", f"--out={path}", *TOY) == 0
-  out = json.load(open(path))
+  return json.load(open(path)), head, base_dir
+
+
+def test_base_rows_beside_current_rows_and_the_ref_in_the_json(bench):
+  """Every gcql case is timed on the base step (code=base) just before the current step
+  (code=current), in one process; the JSON names the base's commit."""
+  out, head, base_dir = bench
   assert out["base"]["ref"] == head and out["base"]["algos"] == ["gcql"]
   cases = [(r["code"], r["algo"], r["num_seeds"]) for r in out["fused"]]
   assert cases == [("base", "gcql", 1), ("current", "gcql", 1), ("current", "redq", 1)]
   assert all("error" not in r and r["updates_per_s_total"] > 0 for r in out["fused"])
   import adaptive_q_base  # the base rows ran the copy, not this checkout's package
   assert os.path.dirname(adaptive_q_base.__file__) == str(base_dir / "adaptive_q_base")
+
+
+def test_xla_count_is_one_update_with_every_learner_penalised(bench):
+  """XLA counts the chunk's loop body once and the switch's largest branch: the count of one
+  update with the CQL block (the model's matmul FLOPs at cql_fraction=1; XLA adds the elementwise
+  ops: 6 % here), whatever the call's number of updates; not divided by it."""
+  from experiments import bench as bench_module  # its flags: imported in the test (conftest)
+  out, _, _ = bench
+  row = next(r for r in out["fused"] if (r["code"], r["algo"]) == ("current", "gcql"))
+  config = make_config("hopper_random", "gcql", "quick")
+  one = bench_module.model_flops(config.agent, config.replay.batch_size, 11, 3, 1.0)
+  assert 1.0 < row["xla_flops_one_update"] / one < 1.15
+  assert "largest lax.switch branch" in out["fields"]["xla_flops_one_update"]
+  assert row["model_flops_per_update"] == pytest.approx(
+      bench_module.model_flops(config.agent, config.replay.batch_size, 11, 3, row["cql_fraction"]))
+
+
+def test_model_flops_at_the_papers_hopper_shapes():
+  """The counts from the shapes in ../shared/notes/gpu_profile_2026-12-24.md section 3: 1.09 G
+  per update without the CQL block (HLO dots: 1.088 G) and 15.4 G more per penalised learner
+  (the actor once per state on s and s', N = 5 critics on 7,680 rows)."""
+  from experiments import bench as bench_module
+  config = make_config("hopper_random", "gcql", "paper")
+  b = config.replay.batch_size
+  assert (b, config.agent.num_critics, config.agent.cql_num_actions) == (256, 5, 10)
+  plain = bench_module.model_flops(config.agent, b, 11, 3, 0.0)
+  penalised = bench_module.model_flops(config.agent, b, 11, 3, 1.0) - plain
+  assert plain == pytest.approx(1.09e9, rel=0.02) and penalised == pytest.approx(15.4e9, rel=0.02)
 
 
 def test_base_algos_without_a_baseline_names_the_fix(tmp_path):

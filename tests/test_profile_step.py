@@ -22,6 +22,18 @@ def test_kernel_kinds():
   assert kind_of("Memcpy DtoH") == "copy"
 
 
+def test_the_pallas_kernels_have_their_own_kind():
+  """Every name the project's pallas_call give (and XLA's __N copies of it), as the 2026-12-24
+  H100 trace shows them, is kind pallas, not xla_fusion."""
+  import re
+  source = open(os.path.join(REPO, "adaptive_q", "kernels", "fused_mlp.py")).read()
+  names = re.findall(r'name="(\w+)"\)', source)
+  assert names == ["fused_critic_q_fwd", "fused_critic_q_bwd"]
+  for name in names + ["fused_critic_q_bwd__1", "fused_critic_q_fwd__2"]:
+    assert kind_of(name) == "pallas", name
+  assert kind_of("gemm_fusion_dot_43") == "matmul" and kind_of("input_reduce_fusion_6") == "xla_fusion"
+
+
 def test_one_case_and_its_pallas_and_base_variants_on_the_cpu(tmp_path):
   """cql:1 fails (not the GCQL family): its row records why, the cases after it still run; the
   base variant runs the copy experiments/baseline.sh made (of HEAD here) and names its commit."""
@@ -37,6 +49,11 @@ def test_one_case_and_its_pallas_and_base_variants_on_the_cpu(tmp_path):
   head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True,
                         check=True).stdout.strip()
   assert (base["code"], base["ref"], case["code"], case["ref"]) == ("base", head, "current", None)
+  from adaptive_q.config import make_config
+  from experiments.bench import model_flops
+  config = make_config("hopper_random", "gcql", "quick")  # XLA's count: one update with CQL
+  one = model_flops(config.agent, config.replay.batch_size, 11, 3, 1.0)
+  assert 1.0 < case["xla_flops_one_update"] / one < 1.15 and case["xla_bytes_one_update"] > 0
   assert failed["case"] == "cql:1" and "GCQL learner family" in failed["error"]
   assert "failed: cql:1" in out.stdout
   assert (fused["case"], fused["cql_kernel"], case["cql_kernel"]) == ("gcql:1:pallas", "pallas", "xla")
