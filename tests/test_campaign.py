@@ -26,6 +26,7 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TINY = dict(hidden_dims=[32, 32], batch_size=32, t_initial=50, t_online=100, t_offline=50,
             online_steps=200, updates_per_call=50, eval_episodes=1, online_capacity=200, t_start=50,
             env_backend="gymnasium")
+H200_BENCH = "experiments/results/bench_updates_h200_2026-12-13.json"  # gcql, cql and redq rows
 # Two tasks of one env share compiled programs. A learner makes 50 + 2 x 50 = 150 updates; at
 # 10 updates/s for one seed, 16 for two (0.1 / 0.125 s a step) and 1 s startup, a job of one
 # seed takes 16 s, of two 19.75 s (MODEL, for planning in this process).
@@ -90,7 +91,13 @@ def test_plan_packs_seeds_within_the_budget(setup, tmp_path):
     planner.plan(campaign, str(tmp_path), 5, MODEL)  # 1 s + 50 updates x 0.1 s > 5 s
 
   paper = campaign_spec.load_campaign("table1_random")
-  model = timing.TimeModel.from_flags(os.path.join(REPO, timing.DEFAULT_BENCH), [], 0.75, 90, 150)
+  default = timing.TimeModel.from_flags(os.path.join(REPO, timing.DEFAULT_BENCH), [], 0.75, 90, 150)
+  assert timing.DEFAULT_BENCH.endswith("bench_updates_h100_2026-12-24.json")  # the newest bench
+  assert default.measured() == ["gcql"]  # its rows: gcql at 1, 5, 20 learners, xla and pallas
+  assert default.step_s("gcql", "float32", 20) == (pytest.approx(20 / 3147, rel=1e-3), "table")
+  assert default.step_s("gcql", "bfloat16", 5)[0] == pytest.approx(5 / 3881, rel=1e-3)  # xla's
+  # the planning maths below, on the 2026-12-13 H200 table (it measures gcql, cql and redq)
+  model = timing.TimeModel.from_flags(os.path.join(REPO, H200_BENCH), [], 0.75, 90, 150)
   assert model.step_s("gcql", "float32", 5) == (pytest.approx(5 / 2967, rel=1e-4), "table")  # slower of 2
   assert model.step_s("gcql", "bfloat16", 1)[0] == pytest.approx(1 / 3040, rel=1e-3)
   assert model.step_s("td3bc", "float32", 1) == (pytest.approx(2 / 2282, rel=1e-3), "fallback")

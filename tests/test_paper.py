@@ -119,7 +119,10 @@ def test_every_cell_on_the_page_is_planned_by_a_campaign_of_the_queue():
 
 
 def paper_model():
-  return timing.TimeModel.from_flags(os.path.join(REPO, timing.DEFAULT_BENCH), [], 0.75, 90, 150)
+  """The time model of the 2026-12-13 H200 table (it measures gcql, cql and redq), whose
+  figures the queue's tests assert; the planner's default table is tests/test_campaign.py's."""
+  bench = os.path.join(REPO, "experiments/results/bench_updates_h200_2026-12-13.json")
+  return timing.TimeModel.from_flags(bench, [], 0.75, 90, 150)
 
 
 @pytest.fixture(scope="module")
