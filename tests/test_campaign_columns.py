@@ -32,11 +32,12 @@ def write(path, **config):
   return str(path)
 
 
-def fake_run(path, seeds, done=True):
-  """A run directory as a job leaves it: config.json, and summary.json when finished."""
+def fake_run(path, seeds, done=True, schedule=None):
+  """A run directory as a job leaves it: config.json (TINY's schedule, or `schedule`), and
+  summary.json when finished."""
   os.makedirs(path)
   json.dump({"config": {"seed": seeds[0], "num_seeds": len(seeds),
-                        "schedule": dict(online_steps=200, t_online=100)}},
+                        "schedule": schedule or dict(online_steps=200, t_online=100)}},
             open(f"{path}/config.json", "w"))
   if done:
     open(f"{path}/summary.json", "w").write("{}")
@@ -145,7 +146,8 @@ def test_a_column_without_a_dataset_runs_once_per_env(tmp_path):
   s = c.config("hopper_random", "redq_online").schedule
   updates = s.online_steps // s.t_online * s.t_offline  # t_initial 0: 3 x 4000
   assert jobs[0].estimate_s == pytest.approx(1 + updates / 1000) and updates == 12_000
-  fake_run(f"{root}/online/hopper_random/redq_online/s0", (0,))
+  fake_run(f"{root}/online/hopper_random/redq_online/s0", (0,),
+           schedule=dict(online_steps=s.online_steps, t_online=s.t_online))
   states = grid.cell_states(c, root)
   assert [states[(t, "redq_online", 0)] for t in c.tasks] == ["done", "done", "pending"]
   assert grid.status_text(c, root).splitlines()[-3:] == [

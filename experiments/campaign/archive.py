@@ -8,6 +8,7 @@ directory, the newest checkpoint of an unfinished run when it is small, and logs
 """
 from __future__ import annotations
 
+import fcntl
 import glob
 import gzip
 import hashlib
@@ -22,6 +23,7 @@ import time
 import zlib
 
 from adaptive_q.runner import git_commit
+from experiments.campaign import grid
 from experiments.campaign.spec import CampaignError
 
 RUN_FILES = ("config.json", "metrics.jsonl", "log.txt", "summary.json")  # summary.json last
@@ -128,13 +130,6 @@ def pack(campaign_dir: str, out: str, logs: str | None = None, max_checkpoint_mi
   return ["manifest.json"] + [a for _, a in members]
 
 
-def _same(a: str, b: str) -> bool:
-  """Whether two run directories hold the same summary.json and metrics.jsonl."""
-  def read(d, f):
-    return open(os.path.join(d, f), "rb").read() if os.path.isfile(os.path.join(d, f)) else None
-  return all(read(a, f) == read(b, f) for f in ("summary.json", "metrics.jsonl"))
-
-
 def _unpack(archive: str, tmp: str) -> dict:
   """Extracts `archive` into `tmp`; its manifest, checked: every run it lists is there.
   CampaignError for a missing, truncated, corrupt, non-tar or incomplete archive."""
@@ -167,67 +162,228 @@ def _unpack(archive: str, tmp: str) -> dict:
   return manifest
 
 
-def collect(archive: str, results_root: str) -> dict[str, list[str]]:
-  """Unpacks `archive` into <results_root>/<campaign>/; when that adds or updates a run, appends
-  an entry (archive, device's card / commit / date / commands) to its provenance.json.
-  Returns {added, updated, unchanged, kept, refused}: a finished run here is left alone (kept
-  when the archive's is unfinished, refused when it is finished and differs), an unfinished one
-  is replaced by the archive's unless it has more records here (kept). CampaignError, with
-  nothing written, for an archive that is damaged or incomplete."""
-  out = {k: [] for k in ("added", "updated", "unchanged", "kept", "refused")}
+def _lock(run: str):
+  """Takes run directory `run` as experiments.run does (records.RunRecords.lock: an exclusive
+  flock on its .lock, holding this process's pid): (the open .lock, None), or (None, the pid of
+  the process that holds it)."""
+  path = os.path.join(run, ".lock")
+  while True:
+    handle = open(path, "a+")
+    try:
+      fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+      handle.seek(0)
+      owner = handle.read().strip() or "unknown"
+      handle.close()
+      return None, owner
+    try:
+      if os.path.samestat(os.fstat(handle.fileno()), os.stat(path)):
+        break
+    except FileNotFoundError:
+      pass
+    handle.close()  # its holder removed it as we opened it: take the new one
+  handle.truncate(0)
+  handle.write(f"{os.getpid()}\n")
+  handle.flush()
+  return handle, None
+
+
+def _unlock(handle, run: str) -> None:
+  """Releases _lock's `handle`: removes run/.lock when it is still that file (after a swap it
+  went with the old directory), then closes it."""
+  try:
+    if os.path.samestat(os.fstat(handle.fileno()), os.stat(os.path.join(run, ".lock"))):
+      os.remove(os.path.join(run, ".lock"))
+  except FileNotFoundError:
+    pass
+  handle.close()
+
+
+def _same(a: str, b: str) -> bool:
+  """Whether two run directories hold the same summary.json and metrics.jsonl."""
+  def read(d, f):
+    return open(os.path.join(d, f), "rb").read() if os.path.isfile(os.path.join(d, f)) else None
+  return all(read(a, f) == read(b, f) for f in ("summary.json", "metrics.jsonl"))
+
+
+def _finished(run: str) -> bool:
+  """Whether `run` holds a finished run: a summary.json, and every file readable (an empty or
+  torn summary.json, a full disk's, is no finished run: the archive's copy replaces it)."""
+  return os.path.isfile(os.path.join(run, "summary.json")) and not grid.run_damage(run)[0]
+
+
+def _swap(run: str, dest: str, stage: str, old: str) -> None:
+  """Makes `dest` the archive's `run`, whole or not at all: its files are copied to `stage`
+  first (a full disk stops here, `dest` as it was), with the entries of `dest` the archive does
+  not bring (its checkpoints when the archive holds none and the run is unfinished, a
+  tensorboard folder); then two renames put `stage` in its place and `dest` is removed (`old`)."""
+  os.makedirs(stage)
+  for f in RUN_FILES:
+    if os.path.isfile(os.path.join(run, f)):
+      shutil.copyfile(os.path.join(run, f), os.path.join(stage, f))
+  if os.path.isdir(os.path.join(run, "checkpoints")):
+    shutil.copytree(os.path.join(run, "checkpoints"), os.path.join(stage, "checkpoints"))
+  done = os.path.isfile(os.path.join(run, "summary.json"))
+  keep = [n for n in os.listdir(dest) if n not in RUN_FILES and n != ".lock"
+          and not os.path.exists(os.path.join(stage, n)) and not (n == "checkpoints" and done)]
+  moved = []
+  try:
+    for name in keep:
+      os.rename(os.path.join(dest, name), os.path.join(stage, name))
+      moved.append(name)
+    os.makedirs(os.path.dirname(old), exist_ok=True)
+    os.rename(dest, old)
+  except OSError:
+    for name in moved:  # dest as it was
+      os.rename(os.path.join(stage, name), os.path.join(dest, name))
+    raise
+  try:
+    os.rename(stage, dest)
+  except OSError:
+    os.rename(old, dest)
+    raise
+  shutil.rmtree(old, ignore_errors=True)
+
+
+def _alive(pid: str) -> bool:
+  """Whether the process `pid` (digits) is running."""
+  try:
+    os.kill(int(pid), 0)
+  except (ValueError, ProcessLookupError):
+    return False
+  except PermissionError:  # another user's
+    pass
+  return True
+
+
+def _recover(dest_campaign: str) -> None:
+  """Removes what an earlier collect that was killed left (.collect-<pid>/ of a process gone),
+  first renaming back a run directory it had moved away and not yet replaced."""
+  for leftover in glob.glob(os.path.join(dest_campaign, ".collect-*")):
+    if _alive(leftover.rsplit("-", 1)[-1]):
+      continue  # a collect that is running
+    for run in run_dirs(os.path.join(leftover, "old")):
+      rel = os.path.relpath(run, os.path.join(leftover, "old"))
+      if not os.path.exists(os.path.join(dest_campaign, rel)):
+        os.rename(run, os.path.join(dest_campaign, rel))
+    shutil.rmtree(leftover, ignore_errors=True)
+
+
+def _collect_run(run: str, dest: str, stage_root: str, rel: str) -> tuple[str, str]:
+  """(outcome, why) of collecting the archive's run directory `run` into `dest`, holding the
+  workdir lock of `dest` meanwhile: busy (a live run holds the lock: its pid), kept, unchanged,
+  refused, or the archive's copied whole (added, updated)."""
+  existed = os.path.isdir(dest)
+  os.makedirs(dest, exist_ok=True)
+  handle, owner = _lock(dest)
+  if handle is None:
+    return "busy", owner
+  try:
+    done = os.path.isfile(os.path.join(run, "summary.json"))
+    if _finished(dest):
+      return ("kept" if not done else "unchanged" if _same(run, dest) else "refused"), ""
+    if not done and _records(os.path.join(dest, "metrics.jsonl")) > _records(
+        os.path.join(run, "metrics.jsonl")):
+      return "kept", ""
+    _swap(run, dest, os.path.join(stage_root, "new", rel), os.path.join(stage_root, "old", rel))
+    return ("updated" if existed else "added"), ""
+  finally:
+    _unlock(handle, dest)
+    if not existed and os.path.isdir(dest) and not os.listdir(dest):
+      os.rmdir(dest)
+
+
+def _copy_logs(tmp: str, dest_campaign: str, stamp: str) -> None:
+  """The archive's job logs into <campaign>/logs/<packed_at>_<job>.log, each whole or not."""
+  for log in sorted(glob.glob(os.path.join(tmp, "logs", "*.log"))):
+    os.makedirs(os.path.join(dest_campaign, "logs"), exist_ok=True)
+    path = os.path.join(dest_campaign, "logs", f"{stamp}_{os.path.basename(log)}")
+    shutil.copyfile(log, f"{path}.tmp.{os.getpid()}")
+    os.replace(f"{path}.tmp.{os.getpid()}", path)
+
+
+OUTCOMES = ("added", "updated", "unchanged", "kept", "refused", "busy", "damaged")
+
+
+def collect(archive: str, results_root: str) -> dict[str, list]:
+  """Unpacks `archive` into <results_root>/<campaign>/, each run directory whole or not at all
+  (copied beside it, then renamed into place); when that adds or updates a run, appends an
+  entry (archive, device's card / commit / date / commands) to its provenance.json. Returns
+  {added, updated, unchanged, kept, refused: run names; busy, damaged: (run name, why)}: a
+  finished run here is left alone (kept when the archive's is unfinished, refused when it is
+  finished and differs), an unfinished one is replaced by the archive's unless it has more
+  records here (kept); one a live run holds (its workdir lock) is left alone (busy: the pid),
+  and an archive's run with a file that cannot be read is not collected (damaged). CampaignError,
+  with nothing written, for an archive that is damaged or incomplete; and when a file cannot be
+  written (a full disk), naming it, the run being written as it was, the ones before it
+  collected: a retry finishes the job."""
+  out = {k: [] for k in OUTCOMES}
+  failed = ""
   with tempfile.TemporaryDirectory() as tmp:
     manifest = _unpack(archive, tmp)
     name = manifest["campaign"]
     dest_campaign = os.path.join(results_root, name)
-    for run in run_dirs(os.path.join(tmp, name)):
-      rel = os.path.relpath(run, os.path.join(tmp, name))
-      dest = os.path.join(dest_campaign, rel)
-      done = os.path.isfile(os.path.join(run, "summary.json"))
-      if os.path.isfile(os.path.join(dest, "summary.json")):
-        out["kept" if not done else "unchanged" if _same(run, dest) else "refused"].append(rel)
-        continue
-      if not done and _records(os.path.join(dest, "metrics.jsonl")) > _records(
-          os.path.join(run, "metrics.jsonl")):
-        out["kept"].append(rel)
-        continue
-      out["updated" if os.path.isdir(dest) else "added"].append(rel)
-      os.makedirs(dest, exist_ok=True)
-      if os.path.isdir(os.path.join(run, "checkpoints")) or done:
-        shutil.rmtree(os.path.join(dest, "checkpoints"), ignore_errors=True)
-      if os.path.isdir(os.path.join(run, "checkpoints")):
-        shutil.copytree(os.path.join(run, "checkpoints"), os.path.join(dest, "checkpoints"))
-      for f in RUN_FILES:
-        if os.path.isfile(os.path.join(run, f)):
-          shutil.copyfile(os.path.join(run, f), os.path.join(dest, f))
-    stamp = manifest["packed_at"].replace(":", "")
-    for log in sorted(glob.glob(os.path.join(tmp, "logs", "*.log"))):
-      os.makedirs(os.path.join(dest_campaign, "logs"), exist_ok=True)
-      shutil.copyfile(log, os.path.join(dest_campaign, "logs", f"{stamp}_{os.path.basename(log)}"))
+    stage_root = os.path.join(dest_campaign, f".collect-{os.getpid()}")
+    try:
+      os.makedirs(dest_campaign, exist_ok=True)
+      _recover(dest_campaign)
+      for run in run_dirs(os.path.join(tmp, name)):
+        rel = os.path.relpath(run, os.path.join(tmp, name))
+        file, why = grid.run_damage(run)
+        if file:
+          out["damaged"].append((rel, f"its {file} cannot be read ({why})"))
+          continue
+        outcome, why = _collect_run(run, os.path.join(dest_campaign, rel), stage_root, rel)
+        out[outcome].append((rel, why) if outcome == "busy" else rel)
+      _copy_logs(tmp, dest_campaign, manifest["packed_at"].replace(":", ""))
+    except OSError as e:
+      failed = f"cannot write {e.filename or dest_campaign} ({e.strerror or e})"
+    finally:
+      shutil.rmtree(stage_root, ignore_errors=True)
+  if out["added"] or out["updated"]:
+    try:
+      _provenance(archive, manifest, dest_campaign, out)
+    except OSError as e:
+      failed = failed or f"cannot write {e.filename} ({e.strerror or e})"
+  if failed:
+    done = len(out["added"]) + len(out["updated"])
+    raise CampaignError(f"collect: {failed}; each run is as it was or as the archive has it "
+                        f"({done} collected): make room (or fix the folder) and collect again "
+                        "to finish")
+  return out
+
+
+def _provenance(archive: str, manifest: dict, dest_campaign: str, out: dict) -> None:
+  """Appends the collect's entry to <campaign>/provenance.json (rewritten whole)."""
   with open(archive, "rb") as f:
     digest = hashlib.sha256(f.read()).hexdigest()
   entry = {"archive": os.path.basename(archive), "sha256": digest,
            "collected_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "collector_commit": git_commit(),
            "device": {k: manifest[k] for k in ("host", "card", "commit", "packed_at")},
            "commands": [e["command"] for e in manifest["campaign_log"] if "command" in e],
-           **{k: v for k, v in out.items() if v}}
-  if not (out["added"] or out["updated"]):
-    return out
+           **{k: [r if isinstance(r, str) else f"{r[0]}: {r[1]}" for r in v]
+              for k, v in out.items() if v}}
   path = os.path.join(dest_campaign, "provenance.json")
   history = json.load(open(path)) if os.path.isfile(path) else []
   with open(path + ".tmp", "w") as f:
     json.dump(history + [entry], f, indent=1)
     f.write("\n")
   os.replace(path + ".tmp", path)
-  return out
 
 
 def collect_main(archive: str, results_root: str) -> int:
-  """collect, a line per outcome; exit status 1 when a finished run was refused."""
+  """collect, a line per outcome; exit status 1 when a run was refused, busy or damaged."""
   out = collect(archive, results_root)
-  for kind, runs in out.items():
-    if runs and kind != "refused":
-      print(f"{kind}: {', '.join(runs)}")
+  for kind in ("added", "updated", "unchanged", "kept"):
+    if out[kind]:
+      print(f"{kind}: {', '.join(out[kind])}")
   for rel in out["refused"]:
     print(f"refused: {rel} is finished here and differs in the archive; it was not overwritten "
           "(move it away to take the archive's)")
-  return 1 if out["refused"] else 0
+  for rel, pid in out["busy"]:
+    print(f"busy: {rel} is in use by a run here (pid {pid}); nothing of it was copied (collect "
+          "again once that run ends)")
+  for rel, why in out["damaged"]:
+    print(f"damaged: {rel} in the archive: {why}; it was not collected (pack it again on the "
+          "device)")
+  return 1 if out["refused"] or out["busy"] or out["damaged"] else 0

@@ -2,13 +2,15 @@
 (experiments/campaign/__main__.py holds the usage)."""
 from __future__ import annotations
 
+import math
+import os
 import sys
 
 from absl import app, flags
 
 from experiments.campaign import archive, jobs, plan
 from experiments.campaign.grid import (campaign_dir, cell_states, count_text, damage_text,
-                                       damaged_runs, status_text)
+                                       damaged_runs, stale_text, status_text)
 from experiments.campaign.spec import CampaignError, load_campaign
 from experiments.campaign.timing import DEFAULT_BENCH, TimeModel
 
@@ -52,12 +54,28 @@ def define_flags(flag_values: flags.FlagValues = FLAGS):
 COMMANDS = ("plan", "run", "status", "submit", "pack", "collect")
 
 
+def check_minutes(name: str, value, zero_ok: bool = False) -> None:
+  """CampaignError unless the flag --`name` is a finite number of minutes > 0 (or 0 with
+  `zero_ok`: --minutes=0 runs nothing); None: unset."""
+  if value is not None and not (math.isfinite(value) and (value > 0 or zero_ok and value == 0)):
+    raise CampaignError(f"--{name}={value:g} must be a finite number of minutes > 0"
+                        + (" (or 0)" if zero_ok else ""))
+
+
+def check_results_root(root: str) -> None:
+  """CampaignError when --results_root names something that is not a folder (a file)."""
+  if os.path.exists(root) and not os.path.isdir(root):
+    raise CampaignError(f"--results_root={root} is a file, not a folder; pass the folder the "
+                        "campaign folders go in")
+
+
 def main(argv):
   """One command of COMMANDS with the flags; a CampaignError is one line and exit status 1."""
   if len(argv) != 2 or argv[1] not in COMMANDS:
     raise app.UsageError(f"give one command: {', '.join(COMMANDS)}")
   command = argv[1]
   try:
+    check_results_root(FLAGS.results_root)
     if command == "collect":
       if not FLAGS.archive:
         raise CampaignError("collect needs --archive=PATH (written by `campaign pack`)")
@@ -71,11 +89,14 @@ def main(argv):
     if command == "pack":
       if not FLAGS.out:
         raise CampaignError("pack needs --out=PATH.tgz")
+      if not 0 <= FLAGS.max_checkpoint_mib < math.inf:
+        raise CampaignError(f"--max_checkpoint_mib={FLAGS.max_checkpoint_mib:g} must be a finite "
+                            "number of MiB >= 0")
       archive.pack(campaign_dir(campaign, FLAGS.results_root), FLAGS.out, FLAGS.logs,
                    FLAGS.max_checkpoint_mib)
       return
-    if FLAGS.budget_min <= 0:
-      raise CampaignError(f"--budget_min={FLAGS.budget_min:g} must be > 0")
+    check_minutes("budget_min", FLAGS.budget_min)
+    check_minutes("minutes", FLAGS.minutes, zero_ok=True)
     model = TimeModel.from_flags(FLAGS.bench, FLAGS.updates_per_s, FLAGS.efficiency,
                                  FLAGS.startup_s, FLAGS.dataset_s)
     planned = plan.plan(campaign, FLAGS.results_root, FLAGS.budget_min * 60, model)
@@ -87,6 +108,9 @@ def main(argv):
       print(f"campaign {campaign.name}: nothing left to run ({len(states)} cells: "
             f"{count_text(states)})")
       rc = 0
+    elif plan.blocked(campaign, FLAGS.results_root, planned):
+      raise CampaignError(f"{stale_text(plan.blocked(campaign, FLAGS.results_root, planned))}; "
+                          "nothing was run")
     elif command == "run":
       minutes = FLAGS.budget_min if FLAGS.minutes is None else FLAGS.minutes
       rc = jobs.execute(campaign, FLAGS.results_root, planned, model, minutes)

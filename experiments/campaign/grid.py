@@ -19,7 +19,7 @@ import os
 import re
 
 from adaptive_q import config as config_lib
-from experiments.campaign.spec import RUN_FLAGS, Campaign
+from experiments.campaign.spec import RUN_FLAGS, Campaign, config_differences
 
 
 @dataclasses.dataclass
@@ -33,7 +33,9 @@ class RunDir:
   evaluations: int
   total_evaluations: int
   updates_done: int    # in its newest checkpoint
-  damaged: str = ""    # why its config.json cannot be read (its seeds: from its name)
+  damaged: str = ""    # why `damaged_file` cannot be read (config.json: its seeds from its name)
+  damaged_file: str = "config.json"
+  stale: tuple = ()    # the flags where its config differs from what the campaign plans
 
 
 def campaign_dir(campaign: Campaign, root: str) -> str:
@@ -54,37 +56,100 @@ def scan(campaign: Campaign, root: str) -> list[RunDir]:
       for name in sorted(os.listdir(base)) if os.path.isdir(base) else ():
         path = os.path.join(base, name)
         if os.path.isfile(os.path.join(path, "config.json")):
-          out.append(_run_dir(path, task, column))
+          out.append(_run_dir(path, task, column, campaign))
   return out
 
 
-def _run_dir(path: str, task: str, column: str) -> RunDir:
-  """The run directory `path` as found; a config.json that cannot be read (torn, not the
-  runner's) makes it damaged, holding the seeds its name s<a>[-<b>] says."""
+def _read_json(path: str) -> dict:
+  """The JSON object in file `path`; ValueError when it is not one (torn, empty, a list)."""
+  with open(path) as f:
+    value = json.load(f)
+  if not isinstance(value, dict):
+    raise ValueError(f"it holds a {type(value).__name__}, not a JSON object")
+  return value
+
+
+def run_damage(path: str) -> tuple[str, str]:
+  """(file, why) of the first file of run directory `path` that cannot be read as experiments.run
+  writes it, ('', '') when none: config.json (a JSON object with the run's config), summary.json
+  when there is one (a JSON object, per-seed scores for each seed), and a finished run's
+  metrics.jsonl (every line a record; an unfinished run's torn last line is a kill's, dropped)."""
+  file = "config.json"
   try:
-    with open(os.path.join(path, "config.json")) as f:
-      config = json.load(f)["config"]
-    s, seed = config["schedule"], int(config["seed"])
-    seeds = tuple(range(seed, seed + int(config["num_seeds"])))
-    total = s["online_steps"] // s["t_online"] + 1
-  except (OSError, ValueError, KeyError, TypeError) as e:  # ValueError: also not JSON
+    config = _read_json(os.path.join(path, file))["config"]
+    s, seed, num_seeds = config["schedule"], int(config["seed"]), int(config["num_seeds"])
+    s["online_steps"] // s["t_online"]
+    if not os.path.isfile(os.path.join(path, "summary.json")):
+      return "", ""
+    file = "summary.json"
+    summary = _read_json(os.path.join(path, file))
+    for key in ("max_normalized_score", "final_normalized_score"):
+      if key in summary and len(summary[key]["per_seed"]) != num_seeds:
+        raise ValueError(f"{key}.per_seed holds {len(summary[key]['per_seed'])} scores for "
+                         f"{num_seeds} seeds")
+    file = "metrics.jsonl"
+    if os.path.isfile(os.path.join(path, file)):
+      with open(os.path.join(path, file)) as f:
+        for i, line in enumerate(f, 1):
+          if line.strip() and not isinstance(json.loads(line), dict):
+            raise ValueError(f"line {i} is not a record")
+  except (OSError, ValueError, KeyError, TypeError, ZeroDivisionError) as e:
+    return file, f"{type(e).__name__}: {e}"  # ValueError: also not JSON or UTF-8
+  return "", ""
+
+
+def _run_dir(path: str, task: str, column: str, campaign: Campaign) -> RunDir:
+  """The run directory `path` as found; a file that cannot be read (run_damage) makes it
+  damaged (a torn config.json: holding the seeds its name s<a>[-<b>] says), a config other than
+  the one the campaign plans for its cells makes it stale."""
+  file, why = run_damage(path)
+  if file == "config.json":
     named = re.fullmatch(r"s(\d+)(?:-(\d+))?", os.path.basename(path))
     seeds = tuple(range(int(named[1]), int(named[2] or named[1]) + 1)) if named else ()
-    return RunDir(path, task, column, seeds, False, 0, 0, 0, f"{type(e).__name__}: {e}")
-  return RunDir(path, task, column, seeds, os.path.isfile(os.path.join(path, "summary.json")),
-                len(_records(os.path.join(path, "metrics.jsonl"))), total,
-                _checkpoint_updates(path))
+    return RunDir(path, task, column, seeds, False, 0, 0, 0, why)
+  with open(os.path.join(path, "config.json")) as f:
+    config = json.load(f)["config"]
+  s, seed = config["schedule"], int(config["seed"])
+  seeds = tuple(range(seed, seed + int(config["num_seeds"])))
+  run = RunDir(path, task, column, seeds, not file and os.path.isfile(
+      os.path.join(path, "summary.json")), len(_records(os.path.join(path, "metrics.jsonl"))),
+               s["online_steps"] // s["t_online"] + 1, _checkpoint_updates(path), why,
+               file or "config.json")
+  if not file:
+    run.stale = tuple(_stale(campaign, task, column, config, seeds))
+  return run
+
+
+def _stale(campaign: Campaign, task: str, column: str, config: dict, seeds: tuple) -> list[str]:
+  """The flags where a run's config.json `config` differs from the one the campaign plans for
+  (task, column) at the run's seeds (spec.config_differences); ['seed'] when it plans none."""
+  try:
+    return config_differences(config, campaign.config(task, column, seeds[0], len(seeds)))
+  except (ValueError, TypeError, IndexError):
+    return ["seed"]
 
 
 def damage_text(runs: list[RunDir]) -> str:
-  """One line naming each damaged run directory's config.json and the fix, or ''."""
+  """One line naming each damaged run directory's file and the fix, or ''."""
   damaged = [r for r in runs if r.damaged]
   if not damaged:
     return ""
-  return ("damaged: " + "; ".join(f"{os.path.join(r.path, 'config.json')} cannot be read "
+  return ("damaged: " + "; ".join(f"{os.path.join(r.path, r.damaged_file)} cannot be read "
                                   f"({r.damaged})" for r in damaged)
           + ". Its cells are not planned: copy the run directory again, or move it away to rerun "
           "them")
+
+
+def stale_text(runs: list[RunDir]) -> str:
+  """One line naming each stale run directory, the flags where its config differs, and the
+  fix, or ''."""
+  stale = [r for r in runs if r.stale]
+  if not stale:
+    return ""
+  return ("stale: " + "; ".join(f"{r.path} ran another config than the campaign plans "
+                                f"({', '.join(r.stale)} differ)" for r in stale)
+          + ". Its cells are not counted and are planned again into that folder: move it away "
+          "(or restore the campaign's config)")
 
 
 def _checkpoint_updates(run: str) -> int:
@@ -114,9 +179,10 @@ def _records(path: str) -> list[dict]:
 
 def cells(campaign: Campaign, runs: list[RunDir]) -> dict:
   """{(task, column, seed): the RunDir holding it}; finished runs claim their cells first, then
-  damaged ones the cells left, then an unfinished one that overlaps no claimed cell."""
+  damaged ones the cells left, then an unfinished one that overlaps no claimed cell; a stale
+  run claims none."""
   claimed = {}
-  for run in sorted(runs, key=lambda r: (not r.done, not r.damaged)):
+  for run in sorted((r for r in runs if not r.stale), key=lambda r: (not r.done, not r.damaged)):
     keys = [(run.task, run.column, s) for s in run.seeds if s in campaign.seeds]
     if keys and (run.done or run.damaged or not any(k in claimed for k in keys)):
       for k in keys:
@@ -192,6 +258,19 @@ def damaged_runs(campaign: Campaign, root: str) -> list[RunDir]:
   elsewhere = {c.run.path: c.run for c in locate(campaign, root).values()
                if c.home.campaign != campaign.name and c.run is not None and c.run.damaged}
   return own + list(elsewhere.values())
+
+
+def stale_runs(campaign: Campaign, root: str) -> list[RunDir]:
+  """The stale run directories of the campaign's folder, then those of another campaign's
+  folder (reuse) at the folder of one of its cells."""
+  family, folders = _family(campaign), {(h.campaign, h.task, h.column)
+                                        for h in homes(campaign).values()}
+  out = [r for r in scan(campaign, root) if r.stale]
+  for name, other in family.items():
+    if name != campaign.name:
+      out += [r for r in scan(other, root) if r.stale and (name, r.task, r.column) in folders
+              and r.path not in {o.path for o in out}]
+  return out
 
 
 @dataclasses.dataclass
@@ -290,10 +369,13 @@ def count_text(states: list[str]) -> str:
 
 
 def status_text(campaign: Campaign, root: str) -> str:
-  """One table: a row per (task, column), a column per seed: done, evaluations k/N, pending or
-  damaged; a cell living in another folder (reuse, a column without a dataset) is marked ^;
-  then the damaged run directories, if any."""
+  """One table: a row per (task, column), a column per seed: done, evaluations k/N, pending,
+  damaged, or stale (pending: a run of another config is there); a cell living in another
+  folder (reuse, a column without a dataset) is marked ^; then the damaged and the stale run
+  directories, if any."""
   located = locate(campaign, root)
+  stale = stale_runs(campaign, root)
+  held = {(r.path.split(os.sep)[-4], r.task, r.column, s) for r in stale for s in r.seeds}
   states = list(cell_states(campaign, root).values())
   head = "algo" if not campaign.variants else "column"
   lines = [f"campaign {campaign.name} ({campaign_dir(campaign, root)}): {len(states)} cells, "
@@ -309,7 +391,8 @@ def status_text(campaign: Campaign, root: str) -> str:
         mark = "" if at.home == Home(campaign.name, t, a) else "^"
         if mark:
           elsewhere[at.home.campaign] = True
-        row.append(("pending" if r is None else "damaged" if r.damaged else "done" if r.done
+        pending = "stale" if (at.home.campaign, at.home.task, a, s) in held else "pending"
+        row.append((pending if r is None else "damaged" if r.damaged else "done" if r.done
                     else f"{r.evaluations}/{r.total_evaluations}") + mark)
       lines.append(f"{t:<28}{a:<12}" + "".join(f"{c:>9}" for c in row))
   others = [name for name in elsewhere if name != campaign.name]
@@ -318,5 +401,5 @@ def status_text(campaign: Campaign, root: str) -> str:
         (["read from " + ", ".join(others) + " (reuse)"] if others else [])
         + (["the run of its env's first task (a column without a dataset)"]
            if campaign.name in elsewhere else [])))
-  damage = damage_text(damaged_runs(campaign, root))
-  return "\n".join(lines + ([damage] if damage else []))
+  notes = [damage_text(damaged_runs(campaign, root)), stale_text(stale)]
+  return "\n".join(lines + [n for n in notes if n])

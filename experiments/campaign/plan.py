@@ -21,7 +21,7 @@ from typing import Optional
 from adaptive_q import config as config_lib
 from experiments.campaign.grid import (Job, RunDir, campaign_dir, cell_states, cells, count_text,
                                        damage_text, damaged_runs, dataset_builds, own_cells,
-                                       run_name, scan)
+                                       run_name, scan, stale_runs, stale_text)
 from experiments.campaign.spec import RUN_FLAGS, Campaign, CampaignError
 from experiments.campaign.timing import TimeModel
 
@@ -313,10 +313,17 @@ def describe(campaign: Campaign, root: str, jobs: list[Job], model: TimeModel,
   lines.append(f"{len(jobs)} jobs, ~{total:.0f} GPU-min, {datasets}: about "
                f"{leases_needed(campaign, jobs, budget_s, model)} leases of {budget_s / 60:g} min, "
                "run in order")
-  damage = damage_text(damaged_runs(campaign, root))
-  lines += [damage] if damage else []
+  notes = [damage_text(damaged_runs(campaign, root)), stale_text(stale_runs(campaign, root))]
+  lines += [n for n in notes if n]
   lines += [" ".join(j.argv(campaign)) for j in jobs]
   return "\n".join(lines)
+
+
+def blocked(campaign: Campaign, root: str, jobs: list[Job]) -> list[RunDir]:
+  """The stale run directories a job of `jobs` would write into (experiments.run refuses a
+  workdir holding another config's run)."""
+  into = {os.path.abspath(w) for j in jobs for w in j.workdirs}
+  return [r for r in stale_runs(campaign, root) if os.path.abspath(r.path) in into]
 
 
 def leases_needed(campaign: Campaign, jobs: list[Job], budget_s: float, model: TimeModel) -> int:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib.util
+import json
 import os
 import re
 import typing
@@ -77,6 +78,9 @@ def _read_campaign_file(path: str) -> dict:
     module_spec.loader.exec_module(module)
   except SyntaxError as e:
     raise CampaignError(f"{path}: SyntaxError at line {e.lineno}: {e.msg}") from None
+  except SystemExit as e:  # the file's own sys.exit: not the tool's exit status
+    raise CampaignError(f"{path}: importing it called sys.exit({e.code!r}); a campaign file "
+                        "only defines get_config()") from None
   except Exception as e:  # the file's own code: any error it raises is the file's mistake
     raise CampaignError(f"{path}: importing it raised {type(e).__name__}: {e}") from None
   if not callable(getattr(module, "get_config", None)):
@@ -84,6 +88,9 @@ def _read_campaign_file(path: str) -> dict:
                         "seeds, profile, overrides)")
   try:
     raw = module.get_config()
+  except SystemExit as e:
+    raise CampaignError(f"{path}: get_config() called sys.exit({e.code!r}); it must return a "
+                        "dict") from None
   except Exception as e:
     raise CampaignError(f"{path}: get_config() raised {type(e).__name__}: {e}") from None
   if not isinstance(raw, dict):
@@ -98,6 +105,18 @@ def _read_campaign_file(path: str) -> dict:
   for key in ("tasks", "algos"):
     if not isinstance(raw.get(key, ()), (list, tuple)):
       raise CampaignError(f"{path}: {key}={raw[key]!r} must be a list")
+    twice = sorted({x for x in raw.get(key, ()) if list(raw[key]).count(x) > 1}, key=str)
+    if twice:
+      raise CampaignError(f"{path}: {key} lists {', '.join(map(repr, twice))} more than once; "
+                          "give each once")
+  seeds = raw.get("seeds", 1)
+  if isinstance(seeds, bool) or not isinstance(seeds, (int, list, tuple)):
+    raise CampaignError(f"{path}: seeds={seeds!r} must be a count >= 1 or a list of distinct "
+                        "integers >= 0")
+  for task, file in dict(raw.get("datasets", {})).items():
+    if not isinstance(file, str):
+      raise CampaignError(f"{path}: datasets: {task!r}: {file!r} must be the path of a D4RL "
+                          "HDF5 file or Minari folder (a string)")
   if not isinstance(raw.get("reuse", ()), (list, tuple)):
     raise CampaignError(f"{path}: reuse={raw['reuse']!r} must be a list of campaign names")
   return raw
@@ -192,6 +211,9 @@ def load_campaign(spec: str, _loading: tuple = ()) -> Campaign:
       raise CampaignError(f"{path}: datasets: {task}: {error}")
   for task in c.tasks:
     for column in c.columns:
+      error = _knob_error(c, column)
+      if error:
+        raise CampaignError(f"{path}: {error}")
       try:
         c.config(task, column)
       except (ValueError, TypeError) as e:
@@ -217,6 +239,23 @@ def _variants(path: str, raw: dict, algos: tuple) -> dict:
       raise CampaignError(f"{path}: variants: {name!r} {bad}")
     out[name] = (v["algo"], dict(v.get("overrides", {})))
   return out
+
+
+def _knob_error(c: Campaign, column: str) -> Optional[str]:
+  """experiments.run's refusal of another learner's knob (--td3bc_alpha with --algo=gcql) for
+  the column's overrides, naming the flag; None when every knob is its learner's."""
+  overrides = c.overrides_of(column)
+  if c.algo_of(column) not in config_lib.ALGOS:
+    return None  # make_config names it
+  learner = overrides.get("learner") or config_lib.preset_learner(c.algo_of(column))
+  for name in overrides:
+    flag = _FIELDS.get(name)
+    if flag is not None and flag.learner is not None and flag.learner != learner:
+      where = "overrides" if name in c.overrides else f"variants: {column}: overrides"
+      users = [a for a in config_lib.ALGOS if config_lib.preset_learner(a) == flag.learner]
+      return (f"{where}: {name} is a knob of learner {flag.learner} (algo {'|'.join(users)}), "
+              f"but column {column} runs learner {learner}; drop it or change the algo")
+  return None
 
 
 def _check_run_args(path: str, c: Campaign, column: str) -> None:
@@ -248,10 +287,37 @@ def _reused(path: str, c: Campaign, spec, loading: tuple) -> Campaign:
     for column in set(c.columns) & set(source.columns):
       ours, theirs = c.config(task, column), source.config(task, column)
       if ours != theirs or c.datasets.get(task) != source.datasets.get(task):
-        mine, other = config_lib.flag_values(ours), config_lib.flag_values(theirs)
-        differ = ([k for k in ("algo",) if ours.algo != theirs.algo]
-                  + [k for k in mine if mine[k] != other.get(k)] or ["datasets"])
+        differ = config_differences(config_lib.to_dict(theirs), ours) or ["datasets"]
         raise CampaignError(f"{path}: reuse: {source.name} runs {task} x {column} with another "
                             f"config ({', '.join(differ)} differ); rename the column or make "
                             "them equal")
   return source
+
+
+def _flat(tree: dict, prefix: str = "") -> dict:
+  out = {}
+  for k, v in tree.items():
+    out.update(_flat(v, f"{prefix}{k}.") if isinstance(v, dict) and v else {f"{prefix}{k}": v})
+  return out
+
+
+def _flag_name(path: str, learner) -> str:
+  """A config entry's flag name: replay.online_prob -> online_prob, agent.rule.alpha of learner
+  td3bc -> td3bc_alpha; seed, task, algo as they are."""
+  *parents, field = path.split(".")
+  if parents == ["agent", "rule"] and isinstance(learner, str):
+    return f"{learner}_{field.rstrip('_')}"
+  return field if len(parents) == 1 else path
+
+
+def config_differences(saved: dict, planned) -> list[str]:
+  """The flag names of the entries where a run's config (`saved`: config.json's `config`, or
+  config_lib.to_dict of a Config) differs from the Config `planned`, in config order; only the
+  entries `saved` records are compared (an older run's config.json: config_lib.upgrade_layout
+  maps it first). How `reuse` compares two campaigns' cells and grid a run with its cell."""
+  ours = _flat(json.loads(json.dumps(config_lib.to_dict(planned))))
+  theirs = _flat(json.loads(json.dumps(config_lib.upgrade_layout(saved))))
+  learner = theirs.get("agent.learner")
+  missing = object()
+  return list(dict.fromkeys(_flag_name(k, learner) for k, v in theirs.items()
+                            if ours.get(k, missing) != v))

@@ -47,13 +47,18 @@ class TimeModel:
       try:
         head, rate = spec.split("=")
         algo, s = head.split(":")
-        points.setdefault((algo, "float32"), {})[int(s)] = float(rate)
+        s, rate = int(s), float(rate)
       except ValueError:
         raise CampaignError(f"--updates_per_s={spec!r} must look like ALGO:S=RATE, "
-                            "e.g. gcql:5=2967")
-    if not 0 < efficiency <= 1 or min(startup_s, dataset_s) < 0:
+                            "e.g. gcql:5=2967") from None
+      if s < 1 or not 0 < rate < math.inf:
+        raise CampaignError(f"--updates_per_s={spec}: S={s} must be >= 1 seeds and RATE={rate:g} "
+                            "a finite number of updates/s > 0, e.g. gcql:5=2967")
+      points.setdefault((algo, "float32"), {})[s] = rate
+    finite = all(map(math.isfinite, (startup_s, dataset_s)))
+    if not 0 < efficiency <= 1 or not finite or min(startup_s, dataset_s) < 0:
       raise CampaignError(f"--efficiency={efficiency} must be in (0, 1], --startup_s={startup_s} "
-                          f"and --dataset_s={dataset_s} >= 0")
+                          f"and --dataset_s={dataset_s} finite and >= 0")
     return cls(points, efficiency, startup_s, dataset_s)
 
   def step_s(self, algo: str, dtype: str, seeds: int) -> tuple[float, str]:
