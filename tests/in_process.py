@@ -23,9 +23,9 @@ def main(module: str, *args) -> int:
   main raises otherwise (app.UsageError) reaches the caller."""
   program = importlib.import_module(f"experiments.{module}")
   flags.FLAGS.unparse_flags()
-  flags.FLAGS([module, *args])
+  argv = flags.FLAGS([module, *args])  # [module, the arguments that are no flags (a command)]
   try:
-    program.main([module])
+    program.main(argv)
   except SystemExit as e:
     return 0 if e.code is None else e.code
   finally:

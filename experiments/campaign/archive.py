@@ -8,6 +8,7 @@ directory, the newest checkpoint of an unfinished run when it is small, and logs
 """
 from __future__ import annotations
 
+import contextlib
 import fcntl
 import glob
 import gzip
@@ -69,6 +70,9 @@ def _check_pack_paths(campaign_dir: str, out: str) -> None:
     raise CampaignError(f"pack: {campaign_dir} does not exist (no run of campaign {name} under "
                        f"--results_root={root}); check --results_root")
   folder = os.path.dirname(os.path.abspath(out))
+  if os.path.isdir(out):
+    raise CampaignError(f"pack --out={out} is a folder; pass the archive's file name, e.g. "
+                        f"--out={os.path.join(out, name + '.tgz')}")
   if not os.path.isdir(folder):
     raise CampaignError(f"pack --out={out}: the folder {folder} does not exist; create it or pass "
                        "another --out")
@@ -103,6 +107,28 @@ def pack(campaign_dir: str, out: str, logs: str | None = None, max_checkpoint_mi
               "host": os.uname().nodename, "card": _card(), "commit": git_commit(), "runs": states,
               "campaign_log": campaign_log}
   tmp = f"{out}.tmp"
+  try:
+    _write_archive(tmp, manifest, members)
+  except OSError as e:
+    with contextlib.suppress(OSError):
+      os.remove(tmp)
+    raise CampaignError(f"pack --out={out}: cannot write {e.filename or tmp} ({e.strerror or e}); "
+                        "make room or pass another --out (nothing was written)") from None
+  if os.path.getsize(tmp) > MAX_ARCHIVE_BYTES and checkpoints:
+    os.remove(tmp)
+    print("archive too big with checkpoints; packing without them")
+    return pack(campaign_dir, out, logs, max_checkpoint_mib, checkpoints=False)
+  os.replace(tmp, out)
+  n_ckpt = len({os.path.dirname(a) for _, a in members if "/checkpoints/" in a})
+  print(f"packed {list(states.values()).count('done')} finished and "
+        f"{list(states.values()).count('partial')} unfinished runs ({n_ckpt} checkpoints) -> {out} "
+        f"({os.path.getsize(out) / 1024:.0f} KiB)")
+  return ["manifest.json"] + [a for _, a in members]
+
+
+def _write_archive(tmp: str, manifest: dict, members: list) -> None:
+  """The gzipped tar `tmp`: manifest.json, then each (source, name) of `members` (a job log's
+  last MAX_LOG_BYTES)."""
   with tarfile.open(tmp, "w:gz") as tar:
     data = json.dumps(manifest, indent=1).encode()
     info = tarfile.TarInfo("manifest.json")
@@ -118,16 +144,6 @@ def pack(campaign_dir: str, out: str, logs: str | None = None, max_checkpoint_mi
         tar.addfile(info, io.BytesIO(data))
       else:
         tar.add(src, arcname)
-  if os.path.getsize(tmp) > MAX_ARCHIVE_BYTES and checkpoints:
-    os.remove(tmp)
-    print("archive too big with checkpoints; packing without them")
-    return pack(campaign_dir, out, logs, max_checkpoint_mib, checkpoints=False)
-  os.replace(tmp, out)
-  n_ckpt = len({os.path.dirname(a) for _, a in members if "/checkpoints/" in a})
-  print(f"packed {list(states.values()).count('done')} finished and "
-        f"{list(states.values()).count('partial')} unfinished runs ({n_ckpt} checkpoints) -> {out} "
-        f"({os.path.getsize(out) / 1024:.0f} KiB)")
-  return ["manifest.json"] + [a for _, a in members]
 
 
 def _unpack(archive: str, tmp: str) -> dict:

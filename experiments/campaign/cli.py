@@ -3,12 +3,11 @@
 from __future__ import annotations
 
 import math
-import os
 import sys
 
 from absl import app, flags
 
-from experiments.campaign import archive, jobs, plan
+from experiments.campaign import archive, grid, jobs, plan, timing
 from experiments.campaign.grid import (campaign_dir, cell_states, count_text, damage_text,
                                        damaged_runs, stale_text, status_text)
 from experiments.campaign.spec import CampaignError, load_campaign
@@ -54,28 +53,13 @@ def define_flags(flag_values: flags.FlagValues = FLAGS):
 COMMANDS = ("plan", "run", "status", "submit", "pack", "collect")
 
 
-def check_minutes(name: str, value, zero_ok: bool = False) -> None:
-  """CampaignError unless the flag --`name` is a finite number of minutes > 0 (or 0 with
-  `zero_ok`: --minutes=0 runs nothing); None: unset."""
-  if value is not None and not (math.isfinite(value) and (value > 0 or zero_ok and value == 0)):
-    raise CampaignError(f"--{name}={value:g} must be a finite number of minutes > 0"
-                        + (" (or 0)" if zero_ok else ""))
-
-
-def check_results_root(root: str) -> None:
-  """CampaignError when --results_root names something that is not a folder (a file)."""
-  if os.path.exists(root) and not os.path.isdir(root):
-    raise CampaignError(f"--results_root={root} is a file, not a folder; pass the folder the "
-                        "campaign folders go in")
-
-
 def main(argv):
   """One command of COMMANDS with the flags; a CampaignError is one line and exit status 1."""
   if len(argv) != 2 or argv[1] not in COMMANDS:
     raise app.UsageError(f"give one command: {', '.join(COMMANDS)}")
   command = argv[1]
   try:
-    check_results_root(FLAGS.results_root)
+    grid.check_results_root(FLAGS.results_root)
     if command == "collect":
       if not FLAGS.archive:
         raise CampaignError("collect needs --archive=PATH (written by `campaign pack`)")
@@ -95,8 +79,8 @@ def main(argv):
       archive.pack(campaign_dir(campaign, FLAGS.results_root), FLAGS.out, FLAGS.logs,
                    FLAGS.max_checkpoint_mib)
       return
-    check_minutes("budget_min", FLAGS.budget_min)
-    check_minutes("minutes", FLAGS.minutes, zero_ok=True)
+    timing.check_minutes("budget_min", FLAGS.budget_min)
+    timing.check_minutes("minutes", FLAGS.minutes, zero_ok=True)
     model = TimeModel.from_flags(FLAGS.bench, FLAGS.updates_per_s, FLAGS.efficiency,
                                  FLAGS.startup_s, FLAGS.dataset_s)
     planned = plan.plan(campaign, FLAGS.results_root, FLAGS.budget_min * 60, model)

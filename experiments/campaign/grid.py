@@ -19,7 +19,7 @@ import os
 import re
 
 from adaptive_q import config as config_lib
-from experiments.campaign.spec import RUN_FLAGS, Campaign, config_differences
+from experiments.campaign.spec import RUN_FLAGS, Campaign, CampaignError, config_differences
 
 
 @dataclasses.dataclass
@@ -40,6 +40,13 @@ class RunDir:
 
 def campaign_dir(campaign: Campaign, root: str) -> str:
   return os.path.join(root, campaign.name)
+
+
+def check_results_root(root: str) -> None:
+  """CampaignError when --results_root names something that is not a folder (a file)."""
+  if os.path.exists(root) and not os.path.isdir(root):
+    raise CampaignError(f"--results_root={root} is a file, not a folder; pass the folder the "
+                        "campaign folders go in")
 
 
 def run_name(seed: int, num_seeds: int) -> str:

@@ -31,6 +31,14 @@ def _read_bench(path: str) -> dict:
   return points
 
 
+def check_minutes(name: str, value, zero_ok: bool = False) -> None:
+  """CampaignError unless the flag --`name` is a finite number of minutes > 0 (or 0 with
+  `zero_ok`: --minutes=0 runs nothing); None: unset."""
+  if value is not None and not (math.isfinite(value) and (value > 0 or zero_ok and value == 0)):
+    raise CampaignError(f"--{name}={value:g} must be a finite number of minutes > 0"
+                        + (" (or 0)" if zero_ok else ""))
+
+
 class TimeModel:
   """How long a job takes: startup plus updates at the measured speed of an S-seed program
   ((algo, dtype, S) points of a bench table), plus building a missing dataset."""

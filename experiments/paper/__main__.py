@@ -9,10 +9,12 @@ with a job pending, or nothing (exit status 1) once every cell is done; a lease 
 """
 from __future__ import annotations
 
+import os
 import sys
 
 from absl import app, flags
 
+from experiments.campaign import grid
 from experiments.campaign import spec as campaign_spec
 from experiments.campaign import timing
 from experiments.paper import layout, page, queue
@@ -29,6 +31,8 @@ def main(argv):
   if len(argv) > 2 or (len(argv) == 2 and argv[1] != "next"):
     raise app.UsageError("give no command (render the page) or `next`")
   try:
+    timing.check_minutes("budget_min", FLAGS.budget_min)
+    grid.check_results_root(FLAGS.results_root)
     model = timing.TimeModel.from_flags(FLAGS.bench, [], 0.75, 90.0, 150.0)  # CampaignError
     if len(argv) == 2:
       first = queue.next_job(queue.lazy(layout.QUEUE, FLAGS.results_root, FLAGS.budget_min * 60,
@@ -38,6 +42,11 @@ def main(argv):
         sys.exit(1)
       print(first[0].campaign.name)
       return
+    if not os.path.isdir(FLAGS.results_root):  # `next` takes a fresh lease's empty root
+      raise campaign_spec.CampaignError(
+          f"--results_root={FLAGS.results_root} does not exist: the page would show no runs; "
+          "pass the folder the campaign folders are in")
+    page.check_out(FLAGS.out)
     entries = queue.build(layout.QUEUE, FLAGS.results_root, FLAGS.budget_min * 60, model)
     page.render(list(layout.PAPER), entries, FLAGS.results_root, FLAGS.out, FLAGS.budget_min,
                 model, FLAGS.bench)

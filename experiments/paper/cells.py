@@ -30,20 +30,46 @@ class Cell:
   final_scores: list = dataclasses.field(default_factory=list)  # per done seed (summary.json)
   steps: Optional[np.ndarray] = None                        # online steps of the records [E]
   curves: list = dataclasses.field(default_factory=list)   # per done seed: normalized scores [E]
+  damaged: list = dataclasses.field(default_factory=list)  # seeds of a run that cannot be read
+  notes: list = dataclasses.field(default_factory=list)    # why: a line per damaged run
 
   def curve_array(self) -> np.ndarray:
     """[E, done seeds]; the seeds' records must be at the same online steps."""
     return np.stack(self.curves, axis=1)
 
 
-def _read_run(path: str) -> tuple:
-  """(summary.json, online steps [E], normalized scores [E, S]) of a finished run directory."""
-  with open(os.path.join(path, "summary.json")) as f:
-    summary = json.load(f)
-  with open(os.path.join(path, "metrics.jsonl")) as f:
-    records = [json.loads(line) for line in f if line.strip()]
-  return (summary, np.array([r["env_steps"] for r in records]),
-          np.array([r["normalized_score"] for r in records], dtype=float).reshape(len(records), -1))
+def _read_run(path: str, seeds: int, evaluations: int) -> tuple:
+  """(max scores [S], final scores [S] (summary.json), online steps [E], normalized scores
+  [E, S] (metrics.jsonl)) of a finished run directory of `seeds` seeds and `evaluations`
+  records; ValueError naming the file that lacks them (a key, a short per_seed, a torn line,
+  a record: grid.run_damage's and more)."""
+  file = "summary.json"
+  try:
+    with open(os.path.join(path, file)) as f:
+      summary = json.load(f)
+    best, final = (np.array(summary[k]["per_seed"], dtype=float)
+                   for k in ("max_normalized_score", "final_normalized_score"))
+    if best.shape != (seeds,) or final.shape != (seeds,):
+      raise ValueError(f"per_seed holds {best.size} and {final.size} scores for {seeds} seeds")
+    file = "metrics.jsonl"
+    with open(os.path.join(path, file)) as f:
+      records = [json.loads(line) for line in f if line.strip()]
+    steps = np.array([r["env_steps"] for r in records])
+    scores = np.array([r["normalized_score"] for r in records], dtype=float)
+    if scores.shape != (evaluations, seeds):
+      raise ValueError(f"it holds {len(records)} records of scores {scores.shape[1:]} where "
+                       f"the run's config plans {evaluations} of {seeds} seeds")
+  except (OSError, ValueError, KeyError, TypeError, IndexError) as e:
+    raise ValueError(f"{os.path.join(path, file)} cannot be read ({type(e).__name__}: {e})")
+  return best, final, steps, scores
+
+
+def _left_out(cell: "Cell", why: str, seed: int) -> None:
+  """Seed `seed` of `run` does not count: noted on its cell (a line per run)."""
+  cell.damaged.append(seed)
+  note = f"damaged: {why}; left out of {cell.task} {cell.column}"
+  if note not in cell.notes:
+    cell.notes.append(note)
 
 
 def campaign_cells(campaign: campaign_spec.Campaign, root: str) -> dict:
@@ -59,20 +85,31 @@ def campaign_cells(campaign: campaign_spec.Campaign, root: str) -> dict:
         run = located[key].run
         if run is None:
           continue
+        if run.damaged:
+          _left_out(cell, f"{os.path.join(run.path, run.damaged_file)} cannot be read "
+                               f"({run.damaged})", key[2])
+          continue
         if not run.done:
           cell.partial.append(key[2])
           continue
         if run.path not in cache:
-          cache[run.path] = _read_run(run.path)
-        summary, steps, scores = cache[run.path]
+          try:
+            cache[run.path] = _read_run(run.path, len(run.seeds), run.total_evaluations)
+          except ValueError as e:
+            cache[run.path] = str(e)
+        if isinstance(cache[run.path], str):
+          _left_out(cell, cache[run.path], key[2])
+          continue
+        best, final, steps, scores = cache[run.path]
         k = key[2] - run.seeds[0]
         if cell.steps is not None and not np.array_equal(cell.steps, steps):
-          raise campaign_spec.CampaignError(f"{run.path} evaluates at other online steps than the other "
-                                   f"runs of {task} {column}; their curves cannot be averaged")
+          _left_out(cell, f"{run.path} evaluates at other online steps than the other runs of "
+                          "its cell (their curves cannot be averaged)", key[2])
+          continue
         cell.steps = steps
         cell.done.append(key[2])
-        cell.max_scores.append(summary["max_normalized_score"]["per_seed"][k])
-        cell.final_scores.append(summary["final_normalized_score"]["per_seed"][k])
+        cell.max_scores.append(float(best[k]))
+        cell.final_scores.append(float(final[k]))
         cell.curves.append(scores[:, k])
   return out
 

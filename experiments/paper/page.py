@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import json
 import os
+import sys
+import tempfile
 
 from experiments import plotting
 from experiments.campaign import spec as campaign_spec
@@ -26,9 +28,11 @@ def score_text(values: list) -> str:
 
 def cell_text(cell: cells_lib.Cell, final: bool = False) -> str:
   """A table cell: the max (and with `final` the last evaluation's) score over the seeds done,
-  and 'done/planned' (', k running' for seeds of unfinished runs); 'no runs' without one."""
+  and 'done/planned' (', k running' for seeds of unfinished runs, ', k damaged' for seeds of
+  runs that cannot be read, left out); 'no runs' without one."""
   seeds = f"{len(cell.done)}/{len(cell.planned)}"
   seeds += f", {len(cell.partial)} running" if cell.partial else ""
+  seeds += f", {len(cell.damaged)} damaged" if cell.damaged else ""
   if not cell.done:
     return f"{EMPTY} ({seeds})"
   text = score_text(cell.max_scores)
@@ -192,7 +196,8 @@ def job_text(e, job) -> str:
 def summary_json(experiments: list, all_cells: dict, entries: list) -> dict:
   """paper.json: every cell's numbers and every campaign's pending jobs."""
   cell = lambda c: {"task": c.task, "column": c.column, "planned": list(c.planned),
-                    "done": c.done, "partial": c.partial, "homes": list(c.homes),
+                    "done": c.done, "partial": c.partial, "damaged": c.damaged,
+                    "homes": list(c.homes),
                     "max": cells_lib.mean_std(c.max_scores),
                     "final": cells_lib.mean_std(c.final_scores)}
   return {
@@ -227,10 +232,29 @@ def anchor(title: str) -> str:
   return "".join(ch for ch in title.lower().replace(" ", "-") if ch.isalnum() or ch == "-")
 
 
+def check_out(out: str) -> None:
+  """CampaignError unless the page's folder `out` is a folder that can be written (made when
+  missing)."""
+  try:
+    os.makedirs(out, exist_ok=True)
+    with tempfile.TemporaryFile(dir=out):
+      pass
+  except OSError as e:
+    raise campaign_spec.CampaignError(f"--out={out} cannot hold the page ({e.strerror or e}); "
+                                      "pass a folder that can be written") from None
+
+
+def damage_notes(all_cells: dict) -> list[str]:
+  """A line per run left out of its cell (cells.Cell.notes), each once."""
+  return list(dict.fromkeys(n for cells in all_cells.values() for c in cells.values()
+                            for n in c.notes))
+
+
 def render(experiments: list, entries: list, root: str, out: str, budget_min: float,
            model: timing.TimeModel, bench: str = timing.DEFAULT_BENCH) -> str:
-  """Writes out/README.md, out/<figure>.png and out/paper.json; returns the markdown."""
-  os.makedirs(out, exist_ok=True)
+  """Writes out/README.md, out/<figure>.png and out/paper.json; returns the markdown. A run
+  that cannot be read is left out of its cell, a line on stderr naming it."""
+  check_out(out)
   by_name = {e.campaign.name: e for e in entries}
   all_cells, sections = {}, []
   for exp in experiments:
@@ -247,9 +271,16 @@ def render(experiments: list, entries: list, root: str, out: str, budget_min: fl
           "collect` and commit this folder.", "", overview_markdown(experiments, all_cells),
           queue_markdown(entries, budget_min, model, bench)] + sections
   page = "\n".join(text)
-  with open(os.path.join(out, "README.md"), "w") as f:
-    f.write(page)
-  with open(os.path.join(out, "paper.json"), "w") as f:
-    json.dump(summary_json(experiments, all_cells, entries), f, indent=1)
-    f.write("\n")
+  for note in damage_notes(all_cells):
+    print(note, file=sys.stderr)
+  try:
+    with open(os.path.join(out, "README.md"), "w") as f:
+      f.write(page)
+    with open(os.path.join(out, "paper.json"), "w") as f:
+      json.dump(summary_json(experiments, all_cells, entries), f, indent=1)
+      f.write("\n")
+  except OSError as e:
+    raise campaign_spec.CampaignError(f"--out={out}: cannot write {e.filename} "
+                                      f"({e.strerror or e}); pass a folder that can be "
+                                      "written") from None
   return page
