@@ -312,7 +312,7 @@ def test_a_campaign_file_that_exits_at_import_is_one_line(tmp_path):
     ("--minutes=nan", "--minutes=nan must be a finite number of minutes > 0 (or 0)"),
     ("--startup_s=nan", "--efficiency=1.0 must be in (0, 1], --startup_s=nan and --dataset_s=0.0 "
                         "finite and >= 0"),
-    ("--dataset_s=inf", "--efficiency=1.0 must be in (0, 1], --startup_s=1.0 and --dataset_s=inf "
+    ("--dataset_s=nan", "--efficiency=1.0 must be in (0, 1], --startup_s=1.0 and --dataset_s=nan "
                         "finite and >= 0"),
     ("--updates_per_s=gcql:1=0", "--updates_per_s=gcql:1=0: S=1 must be >= 1 seeds and RATE=0 a "
                                  "finite number of updates/s > 0, e.g. gcql:5=2967"),
