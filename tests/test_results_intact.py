@@ -161,11 +161,31 @@ def test_collect_on_a_full_disk_leaves_the_run_as_it_was_and_a_retry_finishes(tm
   assert grid.cell_states(campaign, str(here)) == {("hopper_random", "gcql", 0): "done"}
 
 
-def test_a_run_of_another_config_is_stale(tmp_path):
+def test_collect_puts_back_what_a_killed_collect_moved_away(tmp_path):
+  """E2: a collect killed between its two renames left the run here in .collect-<pid>/old/
+  (that pid gone): the next collect renames it back before it compares: replaced by the
+  archive's unfinished run of 2 records (1 here), or kept as it was (5 here)."""
+  archive = archived(tmp_path, records=2, done=False)
+  dead = 2 ** 22 + 1  # above Linux's largest pid: no such process
+  for records_here, outcome in ((1, "updated"), (5, "kept")):
+    here = tmp_path / f"here{records_here}"
+    moved = f"{here}/tiny/.collect-{dead}/old/{RUN}"
+    fake_run(moved, records=records_here)
+    fake_run(f"{here}/tiny/.collect-{dead}/new/{RUN}", records=3, done=True)
+    before = tree(moved)
+    assert campaign_archive.collect(archive, str(here))[outcome] == [RUN]
+    assert ".collect-" not in " ".join(os.listdir(f"{here}/tiny"))
+    after = tree(f"{here}/tiny/{RUN}")
+    assert (after == before) == (outcome == "kept")
+    assert (after == tree(tmp_path / "device" / "tiny" / RUN)) == (outcome == "updated")
+
+
+def test_a_run_of_another_config_is_stale(tmp_path, capsys):
   """E3: a finished run whose config.json differs from the campaign's plan (online_prob 0.3, the
   quick profile's t_online) counts nowhere: status lists it with the differing flags, the cell
   is planned (into that folder, so `run` refuses in one line), the page does not count it. The
-  same run with the campaign's config is done and counted."""
+  same run with the campaign's config is done and counted; so is the one of another profile
+  not."""
   spec = write_campaign(tmp_path / "tiny.py")
   campaign, root = campaign_spec.load_campaign(spec), str(tmp_path / "results")
   path = f"{root}/tiny/{RUN}"
@@ -186,6 +206,11 @@ def test_a_run_of_another_config_is_stale(tmp_path):
       f"CampaignError: {lines[3]}; nothing was run")
   cell = cells_lib.campaign_cells(campaign, root)[("hopper_random", "gcql")]
   assert (cell.done, cell.max_scores) == ([], [])
+  exp = layout.Experiment("tiny", "Figure 6", spec, "tiny", layout.LABELS)
+  text = page.render([exp], queue.build([spec], root, 60, MODEL), root, str(tmp_path / "page"),
+                     1, MODEL)
+  assert "| hopper-random | no runs (0/1) |" in text
+  assert capsys.readouterr().err.splitlines() == [lines[3]]
 
   shutil.rmtree(path)
   real_run(path, planned, 50.0)
@@ -193,6 +218,9 @@ def test_a_run_of_another_config_is_stale(tmp_path):
   assert planner.plan(campaign, root, 60, MODEL) == []
   cell = cells_lib.campaign_cells(campaign, root)[("hopper_random", "gcql")]
   assert (cell.done, cell.max_scores) == ([0], [50.0])
+  info = json.load(open(f"{path}/config.json"))
+  json.dump({**info, "profile": "paper"}, open(f"{path}/config.json", "w"))
+  assert [r.stale for r in grid.stale_runs(campaign, root)] == [("profile",)]
 
 
 def test_collect_refuses_a_damaged_run_of_the_archive_by_name(tmp_path):

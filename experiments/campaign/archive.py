@@ -9,6 +9,7 @@ directory, the newest checkpoint of an unfinished run when it is small, and logs
 from __future__ import annotations
 
 import contextlib
+import errno
 import fcntl
 import glob
 import gzip
@@ -171,7 +172,13 @@ def _unpack(archive: str, tmp: str) -> dict:
       files = ("config.json", "summary.json") if state == "done" else ("config.json",)
       if not all(os.path.isfile(os.path.join(tmp, rel, f)) for f in files):
         raise ValueError(f"its manifest lists {rel}, which it does not hold")
-  except (OSError, EOFError, ValueError, TypeError, AttributeError, zlib.error,
+  except OSError as e:
+    if e.errno != errno.ENOSPC:
+      raise CampaignError(f"{archive} is damaged or incomplete ({e}); copy it again from the "
+                          "device (nothing was collected)") from None
+    raise CampaignError(f"collect: no room to unpack {archive} in {tmp} ({e.strerror}); make "
+                        "room there or set TMPDIR (nothing was collected)") from None
+  except (EOFError, ValueError, TypeError, AttributeError, zlib.error,
           tarfile.TarError) as e:
     raise CampaignError(f"{archive} is damaged or incomplete ({e}); copy it again from the "
                        "device (nothing was collected)") from None
@@ -272,17 +279,27 @@ def _alive(pid: str) -> bool:
   return True
 
 
+def _clean(stage_root: str, dest_campaign: str) -> None:
+  """Removes a collect's staging folder `stage_root`: a run directory it had moved away (old/)
+  and not replaced is renamed back first; one whose place was taken meanwhile stays there."""
+  old = os.path.join(stage_root, "old")
+  moved = lambda: [p for p in glob.glob(os.path.join(old, "*", "*", "*")) if os.path.isdir(p)]
+  for run in moved():
+    dest = os.path.join(dest_campaign, os.path.relpath(run, old))
+    if not os.path.exists(dest):
+      os.makedirs(os.path.dirname(dest), exist_ok=True)
+      os.rename(run, dest)
+  shutil.rmtree(os.path.join(stage_root, "new"), ignore_errors=True)
+  if not moved():
+    shutil.rmtree(stage_root, ignore_errors=True)
+
+
 def _recover(dest_campaign: str) -> None:
-  """Removes what an earlier collect that was killed left (.collect-<pid>/ of a process gone),
-  first renaming back a run directory it had moved away and not yet replaced."""
+  """Cleans up what an earlier collect that was killed left (.collect-<pid>/ of a process
+  gone)."""
   for leftover in glob.glob(os.path.join(dest_campaign, ".collect-*")):
-    if _alive(leftover.rsplit("-", 1)[-1]):
-      continue  # a collect that is running
-    for run in run_dirs(os.path.join(leftover, "old")):
-      rel = os.path.relpath(run, os.path.join(leftover, "old"))
-      if not os.path.exists(os.path.join(dest_campaign, rel)):
-        os.rename(run, os.path.join(dest_campaign, rel))
-    shutil.rmtree(leftover, ignore_errors=True)
+    if not _alive(leftover.rsplit("-", 1)[-1]):  # else a collect that is running
+      _clean(leftover, dest_campaign)
 
 
 def _collect_run(run: str, dest: str, stage_root: str, rel: str) -> tuple[str, str]:
@@ -355,7 +372,7 @@ def collect(archive: str, results_root: str) -> dict[str, list]:
     except OSError as e:
       failed = f"cannot write {e.filename or dest_campaign} ({e.strerror or e})"
     finally:
-      shutil.rmtree(stage_root, ignore_errors=True)
+      _clean(stage_root, dest_campaign)
   if out["added"] or out["updated"]:
     try:
       _provenance(archive, manifest, dest_campaign, out)
@@ -381,10 +398,15 @@ def _provenance(archive: str, manifest: dict, dest_campaign: str, out: dict) -> 
               for k, v in out.items() if v}}
   path = os.path.join(dest_campaign, "provenance.json")
   history = json.load(open(path)) if os.path.isfile(path) else []
-  with open(path + ".tmp", "w") as f:
-    json.dump(history + [entry], f, indent=1)
-    f.write("\n")
-  os.replace(path + ".tmp", path)
+  try:
+    with open(path + ".tmp", "w") as f:
+      json.dump(history + [entry], f, indent=1)
+      f.write("\n")
+    os.replace(path + ".tmp", path)
+  except OSError:
+    with contextlib.suppress(OSError):
+      os.remove(path + ".tmp")
+    raise
 
 
 def collect_main(archive: str, results_root: str) -> int:

@@ -115,7 +115,8 @@ def _run_dir(path: str, task: str, column: str, campaign: Campaign) -> RunDir:
     seeds = tuple(range(int(named[1]), int(named[2] or named[1]) + 1)) if named else ()
     return RunDir(path, task, column, seeds, False, 0, 0, 0, why)
   with open(os.path.join(path, "config.json")) as f:
-    config = json.load(f)["config"]
+    info = json.load(f)
+  config = info["config"]
   s, seed = config["schedule"], int(config["seed"])
   seeds = tuple(range(seed, seed + int(config["num_seeds"])))
   run = RunDir(path, task, column, seeds, not file and os.path.isfile(
@@ -123,17 +124,20 @@ def _run_dir(path: str, task: str, column: str, campaign: Campaign) -> RunDir:
                s["online_steps"] // s["t_online"] + 1, _checkpoint_updates(path), why,
                file or "config.json")
   if not file:
-    run.stale = tuple(_stale(campaign, task, column, config, seeds))
+    run.stale = tuple(_stale(campaign, task, column, info, seeds))
   return run
 
 
-def _stale(campaign: Campaign, task: str, column: str, config: dict, seeds: tuple) -> list[str]:
-  """The flags where a run's config.json `config` differs from the one the campaign plans for
-  (task, column) at the run's seeds (spec.config_differences); ['seed'] when it plans none."""
+def _stale(campaign: Campaign, task: str, column: str, info: dict, seeds: tuple) -> list[str]:
+  """The flags where a run's config.json (`info`) differs from the config the campaign plans
+  for (task, column) at the run's seeds (spec.config_differences of its `config`; its `profile`,
+  which also sizes the dataset); ['seed'] when it plans none."""
+  profile = ["profile"] if info.get("profile", campaign.profile) != campaign.profile else []
   try:
-    return config_differences(config, campaign.config(task, column, seeds[0], len(seeds)))
+    planned = campaign.config(task, column, seeds[0], len(seeds))
   except (ValueError, TypeError, IndexError):
     return ["seed"]
+  return profile + config_differences(info["config"], planned)
 
 
 def damage_text(runs: list[RunDir]) -> str:

@@ -11,6 +11,7 @@ import sys
 import tempfile
 
 from experiments import plotting
+from experiments.campaign import grid
 from experiments.campaign import spec as campaign_spec
 from experiments.campaign import timing
 from experiments.paper import cells as cells_lib
@@ -253,13 +254,15 @@ def damage_notes(all_cells: dict) -> list[str]:
 def render(experiments: list, entries: list, root: str, out: str, budget_min: float,
            model: timing.TimeModel, bench: str = timing.DEFAULT_BENCH) -> str:
   """Writes out/README.md, out/<figure>.png and out/paper.json; returns the markdown. A run
-  that cannot be read is left out of its cell, a line on stderr naming it."""
+  that cannot be read is left out of its cell, a line on stderr naming it; so are the stale
+  runs (counted nowhere), a line per campaign."""
   check_out(out)
   by_name = {e.campaign.name: e for e in entries}
-  all_cells, sections = {}, []
+  all_cells, sections, stale = {}, [], []
   for exp in experiments:
     campaign = campaign_spec.load_campaign(exp.campaign)
     all_cells[exp.key] = cells_lib.campaign_cells(campaign, root)
+    stale.append(grid.stale_text(grid.stale_runs(campaign, root)))
     entry = by_name.get(campaign.name) or queue.entry(campaign, root, budget_min * 60, model)
     sections.append(experiment_section(exp, campaign, all_cells[exp.key], out, entry))
   text = ["# The paper from the committed runs", "",
@@ -271,7 +274,7 @@ def render(experiments: list, entries: list, root: str, out: str, budget_min: fl
           "collect` and commit this folder.", "", overview_markdown(experiments, all_cells),
           queue_markdown(entries, budget_min, model, bench)] + sections
   page = "\n".join(text)
-  for note in damage_notes(all_cells):
+  for note in damage_notes(all_cells) + list(dict.fromkeys(n for n in stale if n)):
     print(note, file=sys.stderr)
   try:
     with open(os.path.join(out, "README.md"), "w") as f:
