@@ -84,8 +84,8 @@ def run_damage(path: str) -> tuple[str, str]:
   file = "config.json"
   try:
     config = _read_json(os.path.join(path, file))["config"]
-    s, seed, num_seeds = config["schedule"], int(config["seed"]), int(config["num_seeds"])
-    s["online_steps"] // s["t_online"]
+    s, num_seeds = config["schedule"], int(config["num_seeds"])
+    int(config["seed"]) + int(s["online_steps"]) // int(s["t_online"])  # numbers, t_online > 0
     if not os.path.isfile(os.path.join(path, "summary.json")):
       return "", ""
     file = "summary.json"
