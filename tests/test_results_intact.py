@@ -275,9 +275,11 @@ def test_the_page_names_a_damaged_run_and_leaves_it_out(tmp_path, capsys):
   assert "per_seed holds 0 scores for 1 seeds" in lines[2]
 
 
-def test_paper_refuses_a_missing_root_and_an_out_that_is_no_folder(tmp_path, capsys):
+def test_paper_refuses_a_missing_root_and_an_out_that_is_no_folder(tmp_path, capsys,
+                                                                    monkeypatch):
   """E18 and E5's --out: rendering from a --results_root that does not exist, or into an --out
-  that is a file: one line, exit 1, nothing written; `next` takes a fresh empty root."""
+  that is a file or read-only: one line, exit 1, nothing written; `next` takes a fresh empty
+  root; `next --budget_min=nan` is one line."""
   paper = lambda *args: in_process.main("paper.__main__", *args)
   missing, out = tmp_path / "typo", tmp_path / "page"
   assert paper(f"--results_root={missing}", f"--out={out}") == 1
@@ -292,6 +294,15 @@ def test_paper_refuses_a_missing_root_and_an_out_that_is_no_folder(tmp_path, cap
   assert len(err) == 1 and err[0].startswith(f"CampaignError: --out={tmp_path / 'file'} cannot "
                                              "hold the page (") and err[0].endswith(
       "); pass a folder that can be written"), err
+  def read_only(**kw):  # as a read-only folder answers (the tests may run as root)
+    raise PermissionError(errno.EACCES, "Permission denied", kw.get("dir"))
+
+  monkeypatch.setattr(page.tempfile, "TemporaryFile", read_only)
+  assert paper(f"--results_root={tmp_path / 'results'}", f"--out={out}") == 1
+  assert capsys.readouterr().err.splitlines() == [
+      f"CampaignError: --out={out} cannot hold the page (Permission denied); pass a folder that "
+      "can be written"]
+  monkeypatch.undo()
   assert paper("next", f"--results_root={missing}") == 0
   assert capsys.readouterr().out == "table1_random\n"
   assert paper("next", "--budget_min=nan") == 1
