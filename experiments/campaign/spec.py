@@ -306,7 +306,7 @@ def _flag_name(path: str, learner) -> str:
   td3bc -> td3bc_alpha; seed, task, algo as they are."""
   *parents, field = path.split(".")
   if parents == ["agent", "rule"] and isinstance(learner, str):
-    return f"{learner}_{field.rstrip('_')}"
+    return config_lib.rule_flag(learner, field)
   return field if len(parents) == 1 else path
 
 
