@@ -8,6 +8,9 @@ directory, the newest checkpoint of an unfinished run when it is small, and logs
 """
 from __future__ import annotations
 
+import contextlib
+import errno
+import fcntl
 import glob
 import gzip
 import hashlib
@@ -22,6 +25,7 @@ import time
 import zlib
 
 from adaptive_q.runner import git_commit
+from experiments.campaign import grid
 from experiments.campaign.spec import CampaignError
 
 RUN_FILES = ("config.json", "metrics.jsonl", "log.txt", "summary.json")  # summary.json last
@@ -67,6 +71,9 @@ def _check_pack_paths(campaign_dir: str, out: str) -> None:
     raise CampaignError(f"pack: {campaign_dir} does not exist (no run of campaign {name} under "
                        f"--results_root={root}); check --results_root")
   folder = os.path.dirname(os.path.abspath(out))
+  if os.path.isdir(out):
+    raise CampaignError(f"pack --out={out} is a folder; pass the archive's file name, e.g. "
+                        f"--out={os.path.join(out, name + '.tgz')}")
   if not os.path.isdir(folder):
     raise CampaignError(f"pack --out={out}: the folder {folder} does not exist; create it or pass "
                        "another --out")
@@ -101,6 +108,28 @@ def pack(campaign_dir: str, out: str, logs: str | None = None, max_checkpoint_mi
               "host": os.uname().nodename, "card": _card(), "commit": git_commit(), "runs": states,
               "campaign_log": campaign_log}
   tmp = f"{out}.tmp"
+  try:
+    _write_archive(tmp, manifest, members)
+  except OSError as e:
+    with contextlib.suppress(OSError):
+      os.remove(tmp)
+    raise CampaignError(f"pack --out={out}: cannot write {e.filename or tmp} ({e.strerror or e}); "
+                        "make room or pass another --out (nothing was written)") from None
+  if os.path.getsize(tmp) > MAX_ARCHIVE_BYTES and checkpoints:
+    os.remove(tmp)
+    print("archive too big with checkpoints; packing without them")
+    return pack(campaign_dir, out, logs, max_checkpoint_mib, checkpoints=False)
+  os.replace(tmp, out)
+  n_ckpt = len({os.path.dirname(a) for _, a in members if "/checkpoints/" in a})
+  print(f"packed {list(states.values()).count('done')} finished and "
+        f"{list(states.values()).count('partial')} unfinished runs ({n_ckpt} checkpoints) -> {out} "
+        f"({os.path.getsize(out) / 1024:.0f} KiB)")
+  return ["manifest.json"] + [a for _, a in members]
+
+
+def _write_archive(tmp: str, manifest: dict, members: list) -> None:
+  """The gzipped tar `tmp`: manifest.json, then each (source, name) of `members` (a job log's
+  last MAX_LOG_BYTES)."""
   with tarfile.open(tmp, "w:gz") as tar:
     data = json.dumps(manifest, indent=1).encode()
     info = tarfile.TarInfo("manifest.json")
@@ -116,23 +145,6 @@ def pack(campaign_dir: str, out: str, logs: str | None = None, max_checkpoint_mi
         tar.addfile(info, io.BytesIO(data))
       else:
         tar.add(src, arcname)
-  if os.path.getsize(tmp) > MAX_ARCHIVE_BYTES and checkpoints:
-    os.remove(tmp)
-    print("archive too big with checkpoints; packing without them")
-    return pack(campaign_dir, out, logs, max_checkpoint_mib, checkpoints=False)
-  os.replace(tmp, out)
-  n_ckpt = len({os.path.dirname(a) for _, a in members if "/checkpoints/" in a})
-  print(f"packed {list(states.values()).count('done')} finished and "
-        f"{list(states.values()).count('partial')} unfinished runs ({n_ckpt} checkpoints) -> {out} "
-        f"({os.path.getsize(out) / 1024:.0f} KiB)")
-  return ["manifest.json"] + [a for _, a in members]
-
-
-def _same(a: str, b: str) -> bool:
-  """Whether two run directories hold the same summary.json and metrics.jsonl."""
-  def read(d, f):
-    return open(os.path.join(d, f), "rb").read() if os.path.isfile(os.path.join(d, f)) else None
-  return all(read(a, f) == read(b, f) for f in ("summary.json", "metrics.jsonl"))
 
 
 def _unpack(archive: str, tmp: str) -> dict:
@@ -160,74 +172,256 @@ def _unpack(archive: str, tmp: str) -> dict:
       files = ("config.json", "summary.json") if state == "done" else ("config.json",)
       if not all(os.path.isfile(os.path.join(tmp, rel, f)) for f in files):
         raise ValueError(f"its manifest lists {rel}, which it does not hold")
-  except (OSError, EOFError, ValueError, TypeError, AttributeError, zlib.error,
+  except OSError as e:
+    if e.errno != errno.ENOSPC:
+      raise CampaignError(f"{archive} is damaged or incomplete ({e}); copy it again from the "
+                          "device (nothing was collected)") from None
+    raise CampaignError(f"collect: no room to unpack {archive} in {tmp} ({e.strerror}); make "
+                        "room there or set TMPDIR (nothing was collected)") from None
+  except (EOFError, ValueError, TypeError, AttributeError, zlib.error,
           tarfile.TarError) as e:
     raise CampaignError(f"{archive} is damaged or incomplete ({e}); copy it again from the "
                        "device (nothing was collected)") from None
   return manifest
 
 
-def collect(archive: str, results_root: str) -> dict[str, list[str]]:
-  """Unpacks `archive` into <results_root>/<campaign>/; when that adds or updates a run, appends
-  an entry (archive, device's card / commit / date / commands) to its provenance.json.
-  Returns {added, updated, unchanged, kept, refused}: a finished run here is left alone (kept
-  when the archive's is unfinished, refused when it is finished and differs), an unfinished one
-  is replaced by the archive's unless it has more records here (kept). CampaignError, with
-  nothing written, for an archive that is damaged or incomplete."""
-  out = {k: [] for k in ("added", "updated", "unchanged", "kept", "refused")}
+def _lock(run: str):
+  """Takes run directory `run` as experiments.run does (records.RunRecords.lock: an exclusive
+  flock on its .lock, holding this process's pid): (the open .lock, None), or (None, the pid of
+  the process that holds it)."""
+  path = os.path.join(run, ".lock")
+  while True:
+    handle = open(path, "a+")
+    try:
+      fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+      handle.seek(0)
+      owner = handle.read().strip() or "unknown"
+      handle.close()
+      return None, owner
+    try:
+      if os.path.samestat(os.fstat(handle.fileno()), os.stat(path)):
+        break
+    except FileNotFoundError:
+      pass
+    handle.close()  # its holder removed it as we opened it: take the new one
+  handle.truncate(0)
+  handle.write(f"{os.getpid()}\n")
+  handle.flush()
+  return handle, None
+
+
+def _unlock(handle, run: str) -> None:
+  """Releases _lock's `handle`: removes run/.lock when it is still that file (after a swap it
+  went with the old directory), then closes it."""
+  try:
+    if os.path.samestat(os.fstat(handle.fileno()), os.stat(os.path.join(run, ".lock"))):
+      os.remove(os.path.join(run, ".lock"))
+  except FileNotFoundError:
+    pass
+  handle.close()
+
+
+def _same(a: str, b: str) -> bool:
+  """Whether two run directories hold the same summary.json and metrics.jsonl."""
+  def read(d, f):
+    return open(os.path.join(d, f), "rb").read() if os.path.isfile(os.path.join(d, f)) else None
+  return all(read(a, f) == read(b, f) for f in ("summary.json", "metrics.jsonl"))
+
+
+def _finished(run: str) -> bool:
+  """Whether `run` holds a finished run: a summary.json, and every file readable (an empty or
+  torn summary.json, a full disk's, is no finished run: the archive's copy replaces it)."""
+  return os.path.isfile(os.path.join(run, "summary.json")) and not grid.run_damage(run)[0]
+
+
+def _swap(run: str, dest: str, stage: str, old: str) -> None:
+  """Makes `dest` the archive's `run`, whole or not at all: its files are copied to `stage`
+  first (a full disk stops here, `dest` as it was), with the entries of `dest` the archive does
+  not bring (its checkpoints when the archive holds none and the run is unfinished, a
+  tensorboard folder); then two renames put `stage` in its place and `dest` is removed (`old`)."""
+  os.makedirs(stage)
+  for f in RUN_FILES:
+    if os.path.isfile(os.path.join(run, f)):
+      shutil.copyfile(os.path.join(run, f), os.path.join(stage, f))
+  if os.path.isdir(os.path.join(run, "checkpoints")):
+    shutil.copytree(os.path.join(run, "checkpoints"), os.path.join(stage, "checkpoints"))
+  done = os.path.isfile(os.path.join(run, "summary.json"))
+  keep = [n for n in os.listdir(dest) if n not in RUN_FILES and n != ".lock"
+          and not os.path.exists(os.path.join(stage, n)) and not (n == "checkpoints" and done)]
+  moved = []
+  try:
+    for name in keep:
+      os.rename(os.path.join(dest, name), os.path.join(stage, name))
+      moved.append(name)
+    os.makedirs(os.path.dirname(old), exist_ok=True)
+    os.rename(dest, old)
+  except OSError:
+    for name in moved:  # dest as it was
+      os.rename(os.path.join(stage, name), os.path.join(dest, name))
+    raise
+  try:
+    os.rename(stage, dest)
+  except OSError:
+    os.rename(old, dest)
+    raise
+  shutil.rmtree(old, ignore_errors=True)
+
+
+def _alive(pid: str) -> bool:
+  """Whether the process `pid` (digits) is running."""
+  try:
+    os.kill(int(pid), 0)
+  except (ValueError, ProcessLookupError):
+    return False
+  except PermissionError:  # another user's
+    pass
+  return True
+
+
+def _clean(stage_root: str, dest_campaign: str) -> None:
+  """Removes a collect's staging folder `stage_root`: a run directory it had moved away (old/)
+  and not replaced is renamed back first; one whose place was taken meanwhile stays there."""
+  old = os.path.join(stage_root, "old")
+  moved = lambda: [p for p in glob.glob(os.path.join(old, "*", "*", "*")) if os.path.isdir(p)]
+  for run in moved():
+    dest = os.path.join(dest_campaign, os.path.relpath(run, old))
+    if not os.path.exists(dest):
+      os.makedirs(os.path.dirname(dest), exist_ok=True)
+      os.rename(run, dest)
+  shutil.rmtree(os.path.join(stage_root, "new"), ignore_errors=True)
+  if not moved():
+    shutil.rmtree(stage_root, ignore_errors=True)
+
+
+def _recover(dest_campaign: str) -> None:
+  """Cleans up what an earlier collect that was killed left (.collect-<pid>/ of a process
+  gone)."""
+  for leftover in glob.glob(os.path.join(dest_campaign, ".collect-*")):
+    if not _alive(leftover.rsplit("-", 1)[-1]):  # else a collect that is running
+      _clean(leftover, dest_campaign)
+
+
+def _collect_run(run: str, dest: str, stage_root: str, rel: str) -> tuple[str, str]:
+  """(outcome, why) of collecting the archive's run directory `run` into `dest`, holding the
+  workdir lock of `dest` meanwhile: busy (a live run holds the lock: its pid), kept, unchanged,
+  refused, or the archive's copied whole (added, updated)."""
+  existed = os.path.isdir(dest)
+  os.makedirs(dest, exist_ok=True)
+  handle, owner = _lock(dest)
+  if handle is None:
+    return "busy", owner
+  try:
+    done = os.path.isfile(os.path.join(run, "summary.json"))
+    if _finished(dest):
+      return ("kept" if not done else "unchanged" if _same(run, dest) else "refused"), ""
+    if not done and _records(os.path.join(dest, "metrics.jsonl")) > _records(
+        os.path.join(run, "metrics.jsonl")):
+      return "kept", ""
+    _swap(run, dest, os.path.join(stage_root, "new", rel), os.path.join(stage_root, "old", rel))
+    return ("updated" if existed else "added"), ""
+  finally:
+    _unlock(handle, dest)
+    if not existed and os.path.isdir(dest) and not os.listdir(dest):
+      os.rmdir(dest)
+
+
+def _copy_logs(tmp: str, dest_campaign: str, stamp: str) -> None:
+  """The archive's job logs into <campaign>/logs/<packed_at>_<job>.log, each whole or not."""
+  for log in sorted(glob.glob(os.path.join(tmp, "logs", "*.log"))):
+    os.makedirs(os.path.join(dest_campaign, "logs"), exist_ok=True)
+    path = os.path.join(dest_campaign, "logs", f"{stamp}_{os.path.basename(log)}")
+    shutil.copyfile(log, f"{path}.tmp.{os.getpid()}")
+    os.replace(f"{path}.tmp.{os.getpid()}", path)
+
+
+OUTCOMES = ("added", "updated", "unchanged", "kept", "refused", "busy", "damaged")
+
+
+def collect(archive: str, results_root: str) -> dict[str, list]:
+  """Unpacks `archive` into <results_root>/<campaign>/, each run directory whole or not at all
+  (copied beside it, then renamed into place); when that adds or updates a run, appends an
+  entry (archive, device's card / commit / date / commands) to its provenance.json. Returns
+  {added, updated, unchanged, kept, refused: run names; busy, damaged: (run name, why)}: a
+  finished run here is left alone (kept when the archive's is unfinished, refused when it is
+  finished and differs), an unfinished one is replaced by the archive's unless it has more
+  records here (kept); one a live run holds (its workdir lock) is left alone (busy: the pid),
+  and an archive's run with a file that cannot be read is not collected (damaged). CampaignError,
+  with nothing written, for an archive that is damaged or incomplete; and when a file cannot be
+  written (a full disk), naming it, the run being written as it was, the ones before it
+  collected: a retry finishes the job."""
+  out = {k: [] for k in OUTCOMES}
+  failed = ""
   with tempfile.TemporaryDirectory() as tmp:
     manifest = _unpack(archive, tmp)
     name = manifest["campaign"]
     dest_campaign = os.path.join(results_root, name)
-    for run in run_dirs(os.path.join(tmp, name)):
-      rel = os.path.relpath(run, os.path.join(tmp, name))
-      dest = os.path.join(dest_campaign, rel)
-      done = os.path.isfile(os.path.join(run, "summary.json"))
-      if os.path.isfile(os.path.join(dest, "summary.json")):
-        out["kept" if not done else "unchanged" if _same(run, dest) else "refused"].append(rel)
-        continue
-      if not done and _records(os.path.join(dest, "metrics.jsonl")) > _records(
-          os.path.join(run, "metrics.jsonl")):
-        out["kept"].append(rel)
-        continue
-      out["updated" if os.path.isdir(dest) else "added"].append(rel)
-      os.makedirs(dest, exist_ok=True)
-      if os.path.isdir(os.path.join(run, "checkpoints")) or done:
-        shutil.rmtree(os.path.join(dest, "checkpoints"), ignore_errors=True)
-      if os.path.isdir(os.path.join(run, "checkpoints")):
-        shutil.copytree(os.path.join(run, "checkpoints"), os.path.join(dest, "checkpoints"))
-      for f in RUN_FILES:
-        if os.path.isfile(os.path.join(run, f)):
-          shutil.copyfile(os.path.join(run, f), os.path.join(dest, f))
-    stamp = manifest["packed_at"].replace(":", "")
-    for log in sorted(glob.glob(os.path.join(tmp, "logs", "*.log"))):
-      os.makedirs(os.path.join(dest_campaign, "logs"), exist_ok=True)
-      shutil.copyfile(log, os.path.join(dest_campaign, "logs", f"{stamp}_{os.path.basename(log)}"))
+    stage_root = os.path.join(dest_campaign, f".collect-{os.getpid()}")
+    try:
+      os.makedirs(dest_campaign, exist_ok=True)
+      _recover(dest_campaign)
+      for run in run_dirs(os.path.join(tmp, name)):
+        rel = os.path.relpath(run, os.path.join(tmp, name))
+        file, why = grid.run_damage(run)
+        if file:
+          out["damaged"].append((rel, f"its {file} cannot be read ({why})"))
+          continue
+        outcome, why = _collect_run(run, os.path.join(dest_campaign, rel), stage_root, rel)
+        out[outcome].append((rel, why) if outcome == "busy" else rel)
+      _copy_logs(tmp, dest_campaign, manifest["packed_at"].replace(":", ""))
+    except OSError as e:
+      failed = f"cannot write {e.filename or dest_campaign} ({e.strerror or e})"
+    finally:
+      _clean(stage_root, dest_campaign)
+  if out["added"] or out["updated"]:
+    try:
+      _provenance(archive, manifest, dest_campaign, out)
+    except OSError as e:
+      failed = failed or f"cannot write {e.filename} ({e.strerror or e})"
+  if failed:
+    done = len(out["added"]) + len(out["updated"])
+    raise CampaignError(f"collect: {failed}; each run is as it was or as the archive has it "
+                        f"({done} collected): make room (or fix the folder) and collect again "
+                        "to finish")
+  return out
+
+
+def _provenance(archive: str, manifest: dict, dest_campaign: str, out: dict) -> None:
+  """Appends the collect's entry to <campaign>/provenance.json (rewritten whole)."""
   with open(archive, "rb") as f:
     digest = hashlib.sha256(f.read()).hexdigest()
   entry = {"archive": os.path.basename(archive), "sha256": digest,
            "collected_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "collector_commit": git_commit(),
            "device": {k: manifest[k] for k in ("host", "card", "commit", "packed_at")},
            "commands": [e["command"] for e in manifest["campaign_log"] if "command" in e],
-           **{k: v for k, v in out.items() if v}}
-  if not (out["added"] or out["updated"]):
-    return out
+           **{k: [r if isinstance(r, str) else f"{r[0]}: {r[1]}" for r in v]
+              for k, v in out.items() if v}}
   path = os.path.join(dest_campaign, "provenance.json")
   history = json.load(open(path)) if os.path.isfile(path) else []
-  with open(path + ".tmp", "w") as f:
-    json.dump(history + [entry], f, indent=1)
-    f.write("\n")
-  os.replace(path + ".tmp", path)
-  return out
+  try:
+    with open(path + ".tmp", "w") as f:
+      json.dump(history + [entry], f, indent=1)
+      f.write("\n")
+    os.replace(path + ".tmp", path)
+  except OSError:
+    with contextlib.suppress(OSError):
+      os.remove(path + ".tmp")
+    raise
 
 
 def collect_main(archive: str, results_root: str) -> int:
-  """collect, a line per outcome; exit status 1 when a finished run was refused."""
+  """collect, a line per outcome; exit status 1 when a run was refused, busy or damaged."""
   out = collect(archive, results_root)
-  for kind, runs in out.items():
-    if runs and kind != "refused":
-      print(f"{kind}: {', '.join(runs)}")
+  for kind in ("added", "updated", "unchanged", "kept"):
+    if out[kind]:
+      print(f"{kind}: {', '.join(out[kind])}")
   for rel in out["refused"]:
     print(f"refused: {rel} is finished here and differs in the archive; it was not overwritten "
           "(move it away to take the archive's)")
-  return 1 if out["refused"] else 0
+  for rel, pid in out["busy"]:
+    print(f"busy: {rel} is in use by a run here (pid {pid}); nothing of it was copied (collect "
+          "again once that run ends)")
+  for rel, why in out["damaged"]:
+    print(f"damaged: {rel} in the archive: {why}; it was not collected (pack it again on the "
+          "device)")
+  return 1 if out["refused"] or out["busy"] or out["damaged"] else 0

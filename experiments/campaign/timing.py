@@ -35,6 +35,14 @@ def _read_bench(path: str) -> dict:
   return points
 
 
+def check_minutes(name: str, value, zero_ok: bool = False) -> None:
+  """CampaignError unless the flag --`name` is a finite number of minutes > 0 (or 0 with
+  `zero_ok`: --minutes=0 runs nothing); None: unset."""
+  if value is not None and not (math.isfinite(value) and (value > 0 or zero_ok and value == 0)):
+    raise CampaignError(f"--{name}={value:g} must be a finite number of minutes > 0"
+                        + (" (or 0)" if zero_ok else ""))
+
+
 class TimeModel:
   """How long a job takes: startup plus updates at the measured speed of an S-seed program
   ((algo, dtype, S) points of a bench table), plus building a missing dataset."""
@@ -51,13 +59,18 @@ class TimeModel:
       try:
         head, rate = spec.split("=")
         algo, s = head.split(":")
-        points.setdefault((algo, "float32"), {})[int(s)] = float(rate)
+        s, rate = int(s), float(rate)
       except ValueError:
         raise CampaignError(f"--updates_per_s={spec!r} must look like ALGO:S=RATE, "
-                            "e.g. gcql:5=2967")
-    if not 0 < efficiency <= 1 or min(startup_s, dataset_s) < 0:
+                            "e.g. gcql:5=2967") from None
+      if s < 1 or not 0 < rate < math.inf:
+        raise CampaignError(f"--updates_per_s={spec}: S={s} must be >= 1 seeds and RATE={rate:g} "
+                            "a finite number of updates/s > 0, e.g. gcql:5=2967")
+      points.setdefault((algo, "float32"), {})[s] = rate
+    finite = all(map(math.isfinite, (startup_s, dataset_s)))
+    if not 0 < efficiency <= 1 or not finite or min(startup_s, dataset_s) < 0:
       raise CampaignError(f"--efficiency={efficiency} must be in (0, 1], --startup_s={startup_s} "
-                          f"and --dataset_s={dataset_s} >= 0")
+                          f"and --dataset_s={dataset_s} finite and >= 0")
     return cls(points, efficiency, startup_s, dataset_s)
 
   def step_s(self, algo: str, dtype: str, seeds: int) -> tuple[float, str]:
