@@ -1,54 +1,81 @@
 #!/usr/bin/env bash
-# A whole lease in one chain (issues 13 and 14), each stage in order, in the background:
-#   1. the step profile (experiments/lease_profile.sh: XLA, pallas, acbed50 base, bf16)
-#   2. the update benchmark at 1, 5, 20, 25 learners x float32 / bfloat16 x xla / pallas, then
-#      issue 23's variant pack: gcql, gcql_wo, gcql_wg, gcql_wc x 3 seeds as one program against
-#      a program per method (its `variant_pack` entry; about 2 more minutes, mostly 5 compiles)
-#   3. the env benchmark: sequential host, worker pool and MJX at 5 and 25 learners
-#   4. jobs of the queue's next campaign (`python -m experiments.paper next`: table1_random first,
-#      then table1, the figures, table1_awac) until the lease's minutes run out
-# Every poll copies what has finished into $OUT (at most 8 files), so a machine taken back
-# loses only the stage in flight.
-#   bash experiments/lease.sh start SECONDS   install the wheels, launch the chain, then poll
-#   bash experiments/lease.sh poll SECONDS    wait up to SECONDS, then copy results to $OUT
-# Carry build (the acbed50 step, experiments/baseline.sh) and .whl (BUILD.md "Running on a GPU").
-# CAMPAIGN_MIN (default 15): minutes the campaign stage may use.
-# The campaign's runs live in $J/results (outside the repo copy, which every call re-sends):
-# the committed experiments/results/<campaign> of the one `next` names is copied there first
-# (carry it to resume its checkpoints); each poll packs that campaign into $OUT/<campaign>.tgz.
+# A whole lease in one chain (issues 13, 14, 30): experiments/lease/chain.sh runs, in the
+# background, smoke (every program at toy size, a minute or two) -> the campaign's datasets on
+# the CPU, one process each, while the GPU benches -> the campaign's jobs, each as soon as its
+# dataset exists -> the step profile when the update code changed (chain.sh says more).
+#   bash experiments/lease.sh wheels [PY [DIR]]  download experiments/lease/wheels.txt's wheels
+#                                                for Python PY (3.12, the device's) into DIR (.whl)
+#   bash experiments/lease.sh start SECONDS      install the wheels, write the machine's packages
+#                                                into env/, start the GPU sampler and the chain,
+#                                                then poll SECONDS
+#   bash experiments/lease.sh poll SECONDS       wait up to SECONDS (less once the chain ended),
+#                                                print each stage and the GPU-busy share, then copy
+#                                                everything finished to $OUT: measured.tgz (env,
+#                                                smoke logs, bench JSONs, profiles, HLO, logs),
+#                                                traces.tgz, <campaign>.tgz (`campaign collect`)
+#   bash experiments/lease.sh rehearse           the whole chain at toy size on this CPU, in an
+#                                                environment like a lent machine's
+#                                                (experiments/lease/rehearse.sh)
+# Carry .whl and build (experiments/baseline.sh). The runs live in $J/results, outside the repo
+# copy each call re-sends (the committed experiments/results/<campaign> is copied there first).
+# AQ_JOBS (default /tmp/aq) and AQ_SITE (/tmp/site) move them (the rehearsal).
 set -u
-J=/tmp/aq
-export PYTHONPATH=/tmp/site:${PYTHONPATH:-} PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false \
-  ADAPTIVE_Q_DATA=$J/datasets JAX_COMPILATION_CACHE_DIR=$J/jax_cache
-if [ "$1" = start ]; then
-  bash experiments/device.sh setup
-  nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
-  # the random datasets build on the CPU while the GPU profiles
-  for t in hopper_random walker2d_random halfcheetah_random; do
-    bash experiments/device.sh start data_$t python3 -m experiments.make_datasets --task=$t
-  done
-  mkdir -p $J/bench $J/results
-  bash experiments/device.sh start chain bash -c "'bash experiments/lease_profile.sh > $J/prof.log 2>&1;
-    python3 -m experiments.bench --algos=gcql --seeds=1,5,20,25 --dtypes=float32,bfloat16 \
-      --cql_kernels=xla,pallas --capacity_variants=default --updates=500 --repeats=2 \
-      --naive_updates=0 --variant_pack=gcql,gcql_wo,gcql_wg,gcql_wc --variant_seeds=3 \
-      --out=$J/bench/bench_updates.json > $J/bench/bench_updates.log 2>&1;
-    python3 -m experiments.bench_envs --parts=backends --envs=halfcheetah --backend_seeds=5,25 \
-      --workers=4,8,15 --out=$J/bench/bench_envs.json > $J/bench/bench_envs.log 2>&1;
-    for t in hopper_random walker2d_random halfcheetah_random; do while [ ! -f $J/data_\$t/rc ]; do sleep 2; done; done;
-    C=\$(python3 -m experiments.paper next) && echo \$C > $J/campaign_name &&
-    { [ ! -d experiments/results/\$C ] || [ -d $J/results/\$C ] ||
-      cp -r experiments/results/\$C $J/results/; } &&
-    python3 -m experiments.campaign run --campaign=\$C --results_root=$J/results \
-      --budget_min=\${CAMPAIGN_MIN:-15} --minutes=\${CAMPAIGN_MIN:-15}'"
-fi
+cd "$(dirname "$0")/.."
+J=${AQ_JOBS:-/tmp/aq}
+export AQ_JOBS=$J PYTHONPATH=${AQ_SITE:-/tmp/site}:${PYTHONPATH:-} PYTHONUNBUFFERED=1 \
+  XLA_PYTHON_CLIENT_PREALLOCATE=false ADAPTIVE_Q_DATA=$J/datasets \
+  JAX_COMPILATION_CACHE_DIR=${AQ_JAX_CACHE:-$J/jax_cache}
+
+# The share of the seconds since `start` that the GPU was busy, from nvidia-smi's utilization
+# sampled once a second in the background (GPU-seconds = the mean utilization x seconds held).
+gpu_busy() {
+  local t0 held
+  t0=$(cat "$J/env/t0" 2>/dev/null) || { echo "GPU busy: unknown (no start)"; return; }
+  held=$(( $(date +%s) - t0 ))
+  [ -s "$J/env/gpu_util.csv" ] || { echo "GPU busy: n/a (no nvidia-smi samples) in $held s held"; return; }
+  awk -F, -v held="$held" '$1 ~ /^ *[0-9]+ *$/ { s += $1; n++ }
+    END { m = n ? s / n / 100 : 0; printf "GPU busy: %.0f%% of %d s held (%.0f GPU-s; %d samples)\n", 100 * m, held, m * held, n }' \
+    "$J/env/gpu_util.csv"
+}
+
+case "$1" in
+  wheels)
+    py=${2:-3.12}; dir=${3:-.whl}; mkdir -p "$dir"
+    exec python3 -m pip download -q --no-deps --only-binary=:all: --python-version "$py" \
+      --implementation cp --platform manylinux_2_28_x86_64 --platform manylinux_2_17_x86_64 \
+      --platform manylinux2014_x86_64 --platform any -d "$dir" \
+      $(grep -v '^#' "${LEASE_WHEELS:-experiments/lease/wheels.txt}") ;;
+  rehearse)
+    exec bash experiments/lease/rehearse.sh ;;
+  start)
+    if [ -f "$J/chain/log" ] && [ ! -f "$J/chain/rc" ]; then
+      echo "the chain is running already (since $(cat "$J/env/t0")); polling"
+    else
+      bash experiments/device.sh setup || exit 1
+      mkdir -p "$J/env" && date +%s > "$J/env/t0"
+      { python3 --version; nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader; } \
+        > "$J/env/machine.txt" 2>&1
+      env -u PYTHONPATH python3 -m pip list > "$J/env/pip_list.txt" 2>&1  # the machine's own
+      cat "$J/env/machine.txt"
+      command -v nvidia-smi > /dev/null && setsid nvidia-smi --query-gpu=utilization.gpu \
+        --format=csv,noheader,nounits -l 1 > "$J/env/gpu_util.csv" 2>/dev/null < /dev/null &
+      bash experiments/device.sh start chain bash experiments/lease/chain.sh
+    fi ;;
+  poll) ;;
+  *) echo "usage: bash experiments/lease.sh wheels|start SECONDS|poll SECONDS|rehearse" >&2; exit 2 ;;
+esac
 end=$(( $(date +%s) + $2 ))
-while [ "$(date +%s)" -lt "$end" ] && [ ! -f $J/chain/rc ]; do sleep 5; done
-for d in $J/*/; do [ -f "$d/log" ] && { echo "== $(basename $d) rc=$(cat $d/rc 2>/dev/null || echo running)"; tail -n 3 "$d/log" | cut -c1-300; }; done
-grep -h "wall\|upd/s" $J/prof.log 2>/dev/null | tail -20
-tar -C $J -czf "$OUT/measured.tgz" --exclude='*.xplane.pb.gz' prof prof.log bench 2>/dev/null
-tar -C $J -czf "$OUT/traces.tgz" $(cd $J && find prof -name '*.xplane.pb.gz' 2>/dev/null) 2>/dev/null
-C=$(cat $J/campaign_name 2>/dev/null)
-[ -n "$C" ] && [ -d "$J/results/$C" ] && python3 -m experiments.campaign pack \
-  --campaign="$C" --results_root=$J/results --logs=$J --out="$OUT/$C.tgz" --max_checkpoint_mib=14
+while [ "$(date +%s)" -lt "$end" ] && [ ! -f "$J/chain/rc" ]; do sleep 2; done
+for d in "$J"/*/; do
+  [ -f "$d/log" ] && { echo "== $(basename "$d") rc=$(cat "$d/rc" 2>/dev/null || echo running)"; tail -n 2 "$d/log" | cut -c1-300; }
+done
+gpu_busy
+grep -h "wall\|upd/s" "$J/profile/log" 2>/dev/null | tail -20
+members=$(cd "$J" && ls -d env smoke_* prof bench chain data_* campaign profile bench_envs 2>/dev/null)
+tar -C "$J" -czf "$OUT/measured.tgz" --exclude='*.xplane.pb.gz' --exclude='*.hdf5' --exclude='checkpoints' $members
+tar -C "$J" -czf "$OUT/traces.tgz" $(cd "$J" && find prof -name '*.xplane.pb.gz' 2>/dev/null) 2>/dev/null
+C=$(cat "$J/campaign_name" 2>/dev/null)
+CN=$(basename "${C:-none}" .py)
+[ -n "$C" ] && [ -d "$J/results/$CN" ] && python3 -m experiments.campaign pack \
+  --campaign="$C" --results_root="$J/results" --logs="$J" --out="$OUT/$CN.tgz" --max_checkpoint_mib=14
 ls -la "$OUT"

@@ -15,6 +15,8 @@ A missing artifact raises DatasetError naming `experiments.train_behavior`, whic
 """
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import os
 import sys
 from pathlib import Path
@@ -145,12 +147,37 @@ def get_dataset(task: str, num_transitions: int | None = None, progress: bool = 
     raise DatasetError(f"{task} has the fixed size of the shipped replay buffer; call "
                        f"get_dataset({task!r}) without num_transitions.")
   n = num_transitions or DEFAULT_NUM_TRANSITIONS
-  if path.exists():
-    if kind not in ("medium_expert", "medium_replay") and num_rows(path) != n:
-      raise DatasetError(f"{path} has {num_rows(path)} rows but {n} were expected (older "
-                         f"adaptive_q wrote every size under the default name); delete it to "
-                         f"regenerate it, or train on it with --dataset_path={path}.")
-    return path
+  if not path.exists():
+    with _build_lock(path):
+      if not path.exists():  # else another process built it while this one waited
+        return _build(task, num_transitions, progress)
+  if kind not in ("medium_expert", "medium_replay") and num_rows(path) != n:
+    raise DatasetError(f"{path} has {num_rows(path)} rows but {n} were expected (older "
+                       f"adaptive_q wrote every size under the default name); delete it to "
+                       f"regenerate it, or train on it with --dataset_path={path}.")
+  return path
+
+
+@contextlib.contextmanager
+def _build_lock(path: Path):
+  """Holds an exclusive lock on `.<file>.lock` beside `path` while this process builds it, so
+  that processes asking for one missing file (a lease's dataset builders and its campaign's
+  jobs) build it once: the others wait, then read the builder's file."""
+  path.parent.mkdir(parents=True, exist_ok=True)
+  with open(path.with_name(f".{path.name}.lock"), "a") as lock:
+    try:
+      fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+      print(f"waiting for {path}: another process is building it", file=sys.stderr, flush=True)
+      fcntl.flock(lock, fcntl.LOCK_EX)
+    yield  # the lock goes with the file's close
+
+
+def _build(task: str, num_transitions: int | None, progress: bool) -> Path:
+  """Builds the task's missing file (get_dataset's recipe per kind); its path."""
+  env, kind = task_spec(task)
+  path = dataset_path(task, num_transitions)
+  n = num_transitions or DEFAULT_NUM_TRANSITIONS
   if kind == "medium_replay":
     return _build_medium_replay(task)
   if kind == "medium_expert":

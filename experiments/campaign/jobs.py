@@ -19,6 +19,7 @@ from experiments.campaign.spec import Campaign, CampaignError
 from experiments.campaign.timing import TimeModel
 
 PAUSED = 75  # exit status: stopped with jobs left (experiments.run --max_minutes uses it too)
+QUICK_FAILURE_S = 60.0  # a job failing this soon, then the next one alike: a systematic failure
 
 
 def _missing_datasets(campaign: Campaign, job: Job) -> int:
@@ -74,12 +75,16 @@ def execute(campaign: Campaign, root: str, jobs: list[Job], model: TimeModel,
   """Runs `jobs` in order as subprocesses, each with --max_minutes of the time left, stopping
   before one that would not fit. Exit status: 0 all done, 75 stopped with jobs left, 1 a job
   failed (the others still ran), 128 + signal when stopped by SIGTERM / SIGINT (forwarded to the
-  job, which checkpoints)."""
+  job, which checkpoints). A job whose runs all wrote summary.json is done whatever its exit
+  status (the log says it exited badly). A systematic failure stops the campaign at once, exit
+  1: a job that failed within QUICK_FAILURE_S and the next one failing with the same last line
+  (a missing module or dataset fails every job alike)."""
   os.makedirs(campaign_dir(campaign, root), exist_ok=True)
   log = os.path.join(campaign_dir(campaign, root), "campaign_log.jsonl")
   _log(log, event="start", cwd=os.getcwd(), host=os.uname().nodename,
        command=shlex.join(["python", "-m", "experiments.campaign"] + sys.argv[1:]))
   start, failed, child, received = time.time(), [], [None], []
+  quick_failure = None  # the last line of the previous job when it failed within QUICK_FAILURE_S
 
   def forward(signum, frame):
     received.append(signum)
@@ -104,21 +109,38 @@ def execute(campaign: Campaign, root: str, jobs: list[Job], model: TimeModel,
       child[0] = _start(argv, logs, start_new_session=True, preexec_fn=_death_signal())
       rc = _tee(child[0], logs)
       child[0] = None
-      rc = 128 - rc if rc < 0 else rc
+      rc, seconds, last = 128 - rc if rc < 0 else rc, time.time() - t0, _last_line(job.workdirs[-1])
+      finished = _finished(job)
       _log(log, event="job", workdirs=job.workdirs, command=shlex.join(["python"] + argv[1:]),
-           rc=rc, seconds=round(time.time() - t0, 1))
-      print(f"  rc={rc} after {time.time() - t0:.0f} s: {_last_line(job.workdirs[-1])}",
-            flush=True)
+           rc=rc, seconds=round(seconds, 1), **({"finished": True} if rc and finished else {}))
+      print(f"  rc={rc} after {seconds:.0f} s: {last}", flush=True)
+      if rc != 0 and finished:  # its results are whole: done, whatever ended the process
+        print(f"  its runs finished (summary.json written) but the process exited badly "
+              f"(rc={rc}): counted as done", flush=True)
+        rc = 0
       if rc == PAUSED or rc >= 128:
         return rc
       if rc != 0:
         failed += job.workdirs
+        if quick_failure is not None and last == quick_failure:
+          cause = (f"two jobs in a row failed the same way, the first within "
+                   f"{QUICK_FAILURE_S:.0f} s: {last}")
+          print(f"stopping: {cause}; the other {len(jobs) - i} jobs would too. Fix that and "
+                f"rerun (log.txt in {', '.join(failed)})", file=sys.stderr, flush=True)
+          _log(log, event="systematic_failure", cause=last, left=len(jobs) - i)
+          return 1
+      quick_failure = last if rc not in (0, PAUSED) and seconds < QUICK_FAILURE_S else None
   finally:
     for s, h in previous.items():
       signal.signal(s, h)
   if failed:
     print(f"failed: {', '.join(failed)} (see log.txt there)", file=sys.stderr)
   return 1 if failed else 0
+
+
+def _finished(job: Job) -> bool:
+  """Whether every run of the job wrote its finished summary (summary.json)."""
+  return all(os.path.isfile(os.path.join(w, "summary.json")) for w in job.workdirs)
 
 
 def _last_line(workdir: str) -> str:

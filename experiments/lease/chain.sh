@@ -1,0 +1,126 @@
+#!/usr/bin/env bash
+# The lease's chain, started in the background by `bash experiments/lease.sh start` (which
+# installs the wheels first). Stages, each with its output in $J/<stage>/log and its exit
+# status in $J/<stage>/rc (`skip` when not run, the log says why):
+#   smoke_*     every program below at toy size on the device's own JAX, side by side, about a
+#               minute or two: jax, the datasets (ROWS rows), the bench, the profile (when it
+#               runs), one toy experiments.run per campaign column, `campaign plan`. A stage
+#               whose smoke failed is skipped, so no long stage starts that would fail.
+#   data_<task> the datasets of the campaign, one process per task, all at once on the CPU
+#               (adaptive_q.data builds a file once: a job that needs it waits for its builder)
+#   bench       the update benchmark on the GPU meanwhile
+#   campaign    the campaign's jobs, each starting as soon as its own dataset exists
+#   profile     the step profile (experiments/lease_profile.sh), only when the update code
+#               changed since the last committed profile (experiments/lease/update_hash.sh)
+#   bench_envs  the env benchmark, when ENV_BENCH=1
+# Environment (defaults in brackets; the rehearsal sets them to toy sizes):
+#   CAMPAIGN [python3 -m experiments.paper next]  CAMPAIGN_MIN [15]  CAMPAIGN_ARGS []
+#   DATA_CAMPAIGN [$CAMPAIGN]  DATA_PROFILE [each campaign's own]
+#   BENCH_ARGS [below]  SMOKE_BENCH_ARGS [1 seed, 10 updates]  PROFILE [auto; 1 always, 0 never]
+#   SMOKE_PROFILE_ARGS [gcql:1 and its acbed50 base, 10 updates]
+#   LEASE_PROFILE_ARGS [lease_profile.sh's four runs]  ENV_BENCH [0]  ENV_BENCH_ARGS [below]
+#   SMOKE_ROWS [2000]  SMOKE_TIMEOUT [300 s per program]
+set -u
+J=${AQ_JOBS:-/tmp/aq}
+here=experiments/lease
+BENCH_ARGS=${BENCH_ARGS:-"--algos=gcql --seeds=1,5,20,25 --dtypes=float32,bfloat16 \
+--cql_kernels=xla,pallas --capacity_variants=default --updates=500 --repeats=2 --naive_updates=0 \
+--variant_pack=gcql,gcql_wo,gcql_wg,gcql_wc --variant_seeds=3"}
+SMOKE_BENCH_ARGS=${SMOKE_BENCH_ARGS:-"--seeds=1 --updates=10 --repeats=1 --variant_pack="}
+SMOKE_PROFILE_ARGS=${SMOKE_PROFILE_ARGS:-"--cases=gcql:1,gcql:1:base --updates=10"}
+ENV_BENCH_ARGS=${ENV_BENCH_ARGS:-"--parts=backends --envs=halfcheetah --backend_seeds=5,25 \
+--workers=4,8,15"}
+ROWS=${SMOKE_ROWS:-2000}
+log() { echo "$(date -u +%H:%M:%S) $*"; }
+
+# stage NAME CMD...: CMD's output into $J/NAME/log, its exit status into $J/NAME/rc.
+stage() {
+  local name=$1; shift
+  mkdir -p "$J/$name"; rm -f "$J/$name/rc"
+  log "$name: $*"
+  "$@" > "$J/$name/log" 2>&1
+  local rc=$?; echo $rc > "$J/$name/rc"; log "$name rc=$rc"; return $rc
+}
+skip() { mkdir -p "$J/$1"; echo "skipped: $2" > "$J/$1/log"; echo skip > "$J/$1/rc"; log "$1 skipped: $2"; }
+ok() { [ "$(cat "$J/$1/rc" 2>/dev/null)" = 0 ]; }
+smoke() { local name=$1; shift; stage "smoke_$name" timeout "${SMOKE_TIMEOUT:-300}" "$@"; }
+
+C=${CAMPAIGN:-$(python3 -m experiments.paper next)} || { log "no campaign: paper next failed"; exit 1; }
+CN=$(basename "$C" .py)
+echo "$C" > "$J/campaign_name"
+mkdir -p "$J/results" "$J/bench"
+# the committed runs of the campaign, so that its finished cells are not planned again
+[ ! -d "experiments/results/$CN" ] || [ -d "$J/results/$CN" ] || cp -r "experiments/results/$CN" "$J/results/"
+data_tasks=$(python3 -m experiments.lease.chain_args tasks "${DATA_CAMPAIGN:-$C}") || exit 1
+run_args=(--campaign="$C" --results_root="$J/results" --budget_min="${CAMPAIGN_MIN:-15}" ${CAMPAIGN_ARGS:-})
+
+want_profile=${PROFILE:-auto}
+if [ "$want_profile" = auto ]; then
+  last=$(bash $here/update_hash.sh last)
+  if [ "$(bash $here/update_hash.sh)" = "$(cat "$last/update_code.sha256" 2>/dev/null)" ]; then
+    want_profile=0; why="the update code is as profiled in $last"
+  else
+    want_profile=1
+  fi
+fi
+
+# 1. smoke: everything at toy size, side by side
+pids=()
+smoke jax python3 -c "import jax; print(jax.__version__, jax.devices())" & pids+=($!)
+smoke_tasks=$( { echo "$data_tasks"; python3 -m experiments.lease.chain_args tasks "$C"; } | cut -d' ' -f1 | sort -u)
+{ smoke datasets bash -c "set -e; for t in $(echo $smoke_tasks); do
+    python3 -m experiments.make_datasets --task=\$t --num_transitions=$ROWS; done" &&
+  python3 -m experiments.lease.chain_args smoke_runs "$C" "$J/smoke_runs/out" "$ROWS" > "$J/smoke_commands" &&
+  smoke runs bash -c "pids=(); while read -r c; do eval \"\$c\" & pids+=(\$!); done < $J/smoke_commands;
+    rc=0; for p in \${pids[@]}; do wait \$p || rc=1; done; exit \$rc"; } & pids+=($!)
+smoke bench python3 -m experiments.bench $BENCH_ARGS $SMOKE_BENCH_ARGS --out="$J/smoke_bench/bench.json" & pids+=($!)
+[ "$want_profile" = 1 ] && { smoke profile python3 -m experiments.profile_step ${SMOKE_PROFILE_ARGS:-} \
+  --out_dir="$J/smoke_profile/out" & pids+=($!); }
+[ "${ENV_BENCH:-0}" = 1 ] && { smoke bench_envs python3 -m experiments.bench_envs $ENV_BENCH_ARGS \
+  --quick --out="$J/smoke_bench_envs/bench_envs.json" & pids+=($!); }
+smoke plan python3 -m experiments.campaign plan "${run_args[@]}" & pids+=($!)
+for p in "${pids[@]}"; do wait "$p"; done
+failed=$(for d in "$J"/smoke_*/; do [ -f "$d/rc" ] && ! ok "$(basename "$d")" && basename "$d"; done)
+[ -z "$failed" ] || log "smoke FAILED: $(echo $failed)"
+
+# 2. the datasets on the CPU, each in its own process, while the GPU benches
+if ok smoke_datasets && ok smoke_runs && ok smoke_plan; then
+  while read -r task profile; do
+    stage "data_$task" python3 -m experiments.make_datasets --task="$task" --profile="${DATA_PROFILE:-$profile}" &
+  done <<< "$data_tasks"
+  go_campaign=1
+else
+  for t in $(echo "$data_tasks" | cut -d' ' -f1); do skip "data_$t" "its smoke failed"; done
+  go_campaign=0
+fi
+# 3. the update benchmark
+if ok smoke_bench; then
+  stage bench python3 -m experiments.bench $BENCH_ARGS --out="$J/bench/bench_updates.json"
+else
+  skip bench "smoke_bench failed"
+fi
+# 4. the campaign's jobs
+if [ $go_campaign = 1 ]; then
+  stage campaign python3 -m experiments.campaign run "${run_args[@]}" --minutes="${CAMPAIGN_MIN:-15}"
+else
+  skip campaign "smoke_datasets, smoke_runs or smoke_plan failed"
+fi
+# 5. the step profile, when the update code changed
+if [ "$want_profile" = 0 ]; then
+  skip profile "${why:-PROFILE=0}"
+elif ok smoke_profile; then
+  mkdir -p "$J/prof" && bash $here/update_hash.sh > "$J/prof/update_code.sha256"
+  stage profile bash experiments/lease_profile.sh
+else
+  skip profile "smoke_profile failed"
+fi
+# 6. the env benchmark
+if [ "${ENV_BENCH:-0}" = 1 ] && ok smoke_bench_envs; then
+  stage bench_envs python3 -m experiments.bench_envs $ENV_BENCH_ARGS --out="$J/bench/bench_envs.json"
+fi
+wait
+bad=$(for d in "$J"/*/; do n=$(basename "$d"); r=$(cat "$d/rc" 2>/dev/null) || continue
+  [ "$n" = chain ] && continue
+  case "$r" in 0) ;; 75) [ "$n" = campaign ] || echo "$n" ;; *) echo "$n" ;; esac; done)
+[ -z "$bad" ] && log "chain done" && exit 0
+log "chain done; not ok: $(echo $bad)"; exit 1
