@@ -59,7 +59,9 @@ case "$1" in
       cat "$J/env/machine.txt"
       command -v nvidia-smi > /dev/null && setsid nvidia-smi --query-gpu=utilization.gpu \
         --format=csv,noheader,nounits -l 1 > "$J/env/gpu_util.csv" 2>/dev/null < /dev/null &
-      bash experiments/device.sh start chain bash experiments/lease/chain.sh
+      # from a copy: bash reads a script as it runs, and each call may re-send the repo's
+      cp experiments/lease/chain.sh "$J/chain.sh"
+      bash experiments/device.sh start chain bash "$J/chain.sh"
     fi ;;
   poll) ;;
   *) echo "usage: bash experiments/lease.sh wheels|start SECONDS|poll SECONDS|rehearse" >&2; exit 2 ;;
