@@ -24,11 +24,11 @@ export PYTHONPATH=$SITE:${PYTHONPATH:-}
 export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
 export ADAPTIVE_Q_DATA=$JOBS/datasets JAX_COMPILATION_CACHE_DIR=${AQ_JAX_CACHE:-$JOBS/jax_cache}
 
-# The wheel file of each name==version line of $1 found in $2 (case and -_. alike); names the
-# first one missing and fails.
+# The wheel file of each name==version line of the lists $1 (space-separated) found in $2
+# (case and -_. alike); names the first one missing and fails.
 wheel_files() {
   local spec name version file
-  for spec in $(grep -v '^#' "$1" | tr -d ' '); do
+  for spec in $(cat $1 | grep -v '^#' | tr -d ' '); do
     name=${spec%%==*}; version=${spec#*==}
     file=$(ls "$2" 2>/dev/null | grep -i -E "^$(echo "$name" | sed -E 's/[-_.]+/[-_.]/g')-$version-.*\.whl$" | head -1)
     [ -n "$file" ] || { echo "device.sh setup: no wheel of $spec in $2/ (listed in $1); run \`bash experiments/lease.sh wheels\` and carry $2" >&2; return 1; }

@@ -44,7 +44,7 @@ case "$1" in
     exec python3 -m pip download -q --no-deps --only-binary=:all: --python-version "$py" \
       --implementation cp --platform manylinux_2_28_x86_64 --platform manylinux_2_17_x86_64 \
       --platform manylinux2014_x86_64 --platform any -d "$dir" \
-      $(grep -v '^#' "${LEASE_WHEELS:-experiments/lease/wheels.txt}") ;;
+      $(cat ${LEASE_WHEELS:-experiments/lease/wheels.txt} | grep -v '^#') ;;
   rehearse)
     exec bash experiments/lease/rehearse.sh ;;
   start)

@@ -25,8 +25,9 @@ def test_the_wheel_list_has_what_gymnasiums_mujoco_envs_import():
   """gymnasium/envs/mujoco/mujoco_rendering.py imports glfw, imageio and packaging at module
   level (the 2026-12-24 lease lacked glfw); every line pins one version."""
   names = {s.split("==")[0] for s in wheel_specs()}
-  assert {"glfw", "pyopengl", "imageio", "packaging", "mujoco", "mujoco-core", "mujoco-mjx",
-          "gymnasium"} <= names
+  assert {"glfw", "pyopengl", "imageio", "packaging", "mujoco", "mujoco-core", "gymnasium"} <= names
+  assert [s.split("==")[0] for s in wheel_specs(WHEELS.replace("wheels.txt", "wheels_mjx.txt"))] == [
+      "mujoco-mjx"]
   assert all(s.count("==") == 1 for s in wheel_specs())
 
 

@@ -17,16 +17,16 @@
 #   CAMPAIGN [python3 -m experiments.paper next]  CAMPAIGN_MIN [15]  CAMPAIGN_ARGS []
 #   DATA_CAMPAIGN [$CAMPAIGN]  DATA_PROFILE [each campaign's own]
 #   BENCH_ARGS [below]  SMOKE_BENCH_ARGS [1 seed, 10 updates]  PROFILE [auto; 1 always, 0 never]
-#   SMOKE_PROFILE_ARGS [gcql:1 and its acbed50 base, 10 updates]
+#   SMOKE_PROFILE_ARGS [gcql:1 and its d9295fe base, 10 updates]
 #   LEASE_PROFILE_ARGS [lease_profile.sh's four runs]  ENV_BENCH [0]  ENV_BENCH_ARGS [below]
 #   SMOKE_ROWS [2000]  SMOKE_TIMEOUT [300 s per program]
 set -u
 J=${AQ_JOBS:-/tmp/aq}
 here=experiments/lease
-BENCH_ARGS=${BENCH_ARGS:-"--algos=gcql --seeds=1,5,20,25 --dtypes=float32,bfloat16 \
---cql_kernels=xla,pallas --capacity_variants=default --updates=500 --repeats=2 --naive_updates=0 \
---variant_pack=gcql,gcql_wo,gcql_wg,gcql_wc --variant_seeds=3"}
-SMOKE_BENCH_ARGS=${SMOKE_BENCH_ARGS:-"--seeds=1 --updates=10 --repeats=1 --variant_pack="}
+BENCH_ARGS=${BENCH_ARGS:-"--algos=gcql --base_algos=gcql --seeds=20,1 --dtypes=float32,bfloat16 \
+--cql_kernels=xla --capacity_variants=default,fine --updates=500 --repeats=2 --naive_updates=0"}
+SMOKE_BENCH_ARGS=${SMOKE_BENCH_ARGS:-"--seeds=1 --updates=10 --repeats=1 --variant_pack= --dtypes=float32 \
+--profile=quick --dataset_size=10000"}
 SMOKE_PROFILE_ARGS=${SMOKE_PROFILE_ARGS:-"--cases=gcql:1,gcql:1:base --updates=10"}
 ENV_BENCH_ARGS=${ENV_BENCH_ARGS:-"--parts=backends --envs=halfcheetah --backend_seeds=5,25 \
 --workers=4,8,15"}
