@@ -5,6 +5,7 @@ import hashlib
 import os
 import shutil
 import subprocess
+import sys
 import tarfile
 import threading
 import time
@@ -134,3 +135,19 @@ def test_poll_prints_the_gpu_busy_share_and_packs_env(tmp_path):
   assert busy == f"GPU busy: 60% of {held} s held ({0.6 * held:.0f} GPU-s; 4 samples)"
   with tarfile.open(out / "measured.tgz") as tar:
     assert {"env/pip_list.txt", "chain/log"} <= set(tar.getnames())
+
+
+def test_the_host_envs_and_the_datasets_need_no_mjx():
+  """The chain's jobs and dataset builds step the host Gymnasium envs, and a lease carries no
+  MJX wheel (wheels_mjx.txt): with `mujoco.mjx` unimportable, a dataset's env is made and
+  stepped (the first lease of wheels without MJX failed here: local_envs took Gymnasium's asset
+  folder from mjx_env, which imports mjx)."""
+  code = ("import sys; sys.modules['mujoco.mjx'] = None\n"
+          "import numpy as np, adaptive_q.runner, adaptive_q.data.generate\n"
+          "from adaptive_q import envs\n"
+          "from adaptive_q.envs.local_envs import make_gym_env\n"
+          "env = make_gym_env('hopper'); env.reset(seed=0)\n"
+          "print(env.step(np.zeros(3, np.float32))[1] != 0, sys.modules['mujoco.mjx'] is not None)\n")
+  out = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True)
+  assert out.returncode == 0, out.stderr[-2000:]
+  assert out.stdout.split() == ["True", "False"], out.stdout

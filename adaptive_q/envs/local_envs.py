@@ -14,10 +14,10 @@ import mujoco
 import numpy as np
 from gymnasium.wrappers import TimeLimit
 
-from adaptive_q.envs.mjx_env import ASSET_DIR
 from adaptive_q.envs.tasks import env_task
 
 PHYSICS = mujoco.mjtState.mjSTATE_INTEGRATION  # time, qpos, qvel, act, warm start, ctrl, ...
+ASSET_DIR = os.path.join(os.path.dirname(gymnasium.__file__), "envs", "mujoco", "assets")
 
 
 class D4RLv2(gymnasium.Wrapper):

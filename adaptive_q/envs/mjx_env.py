@@ -25,12 +25,12 @@ import os
 import sys
 
 import flax.struct
-import gymnasium
 import jax
 import jax.numpy as jnp
 import mujoco
 
 from adaptive_q.envs.base import EnvSpec
+from adaptive_q.envs.local_envs import ASSET_DIR
 from adaptive_q.envs.tasks import env_task
 
 
@@ -47,8 +47,6 @@ def _import_mjx():
 
 
 mjx = _import_mjx()
-
-ASSET_DIR = os.path.join(os.path.dirname(gymnasium.__file__), "envs", "mujoco", "assets")
 
 
 def load_model(name: str, iterations: int = 4, ls_iterations: int = 8,
