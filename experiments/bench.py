@@ -56,7 +56,7 @@ flags.DEFINE_integer("variant_seeds", 3, "Seeds per method of --variant_pack.")
 flags.DEFINE_list("capacity_variants", ["default", "plain"],
                   "CQL block sizes timed for gcql with S > 1: default (0, ~S/2, ~3S/4, S), "
                   "plain ((0, S): the penalty for every seed, like a vmapped select), "
-                  "exact ((0, 1, ..., S)), fine (0 and every ceil(S/10)-th size up to S).")
+                  "exact ((0, 1, ..., S)), coarse ((0, ~S/2, ~3S/4, S): the default up to 8838dab).")
 flags.DEFINE_list("base_algos", [], "Methods whose cases are also timed on the reference "
                   "commit's step (rows with code=base, beside code=current), read from "
                   "--baseline_dir; empty: none.")
@@ -314,7 +314,7 @@ def main(argv):
     for dtype, (kernel, tiles) in variants:
       for s in seeds:
         named = {"default": None, "plain": (0, s), "exact": tuple(range(s + 1)),
-                 "fine": tuple(sorted({*range(0, s, -(-s // 10)), s}))}
+                 "coarse": tuple(sorted({0, (s + 1) // 2, (3 * s + 3) // 4, s}))}
         capacities = [named[v] for v in FLAGS.capacity_variants] if algo == "gcql" and s > 1 else [None]
         for caps, code in itertools.product(capacities, codes):
           if code == "base" and caps != capacities[0]:

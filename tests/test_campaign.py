@@ -92,10 +92,11 @@ def test_plan_packs_seeds_within_the_budget(setup, tmp_path):
 
   paper = campaign_spec.load_campaign("table1_random")
   default = timing.TimeModel.from_flags(os.path.join(REPO, timing.DEFAULT_BENCH), [], 0.75, 90, 150)
-  assert timing.DEFAULT_BENCH.endswith("bench_updates_h100_2026-12-24.json")  # the newest bench
-  assert default.measured() == ["gcql"]  # its rows: gcql at 1, 5, 20 learners, xla and pallas
-  assert default.step_s("gcql", "float32", 20) == (pytest.approx(20 / 3147, rel=1e-3), "table")
-  assert default.step_s("gcql", "bfloat16", 5)[0] == pytest.approx(5 / 3881, rel=1e-3)  # xla's
+  assert timing.DEFAULT_BENCH.endswith("lease_h100_2026-12-24_8838dab/bench_updates.json")  # newest
+  assert default.measured() == ["gcql"]  # its rows: gcql at 1 and 20 learners, and d9295fe's
+  # the slower of two capacity rows at S=20, not d9295fe's 3,164 (code=base)
+  assert default.step_s("gcql", "float32", 20) == (pytest.approx(20 / 5625, rel=1e-3), "table")
+  assert default.step_s("gcql", "bfloat16", 1)[0] == pytest.approx(1 / 3698, rel=1e-3)
   # the planning maths below, on the 2026-12-13 H200 table (it measures gcql, cql and redq)
   model = timing.TimeModel.from_flags(os.path.join(REPO, H200_BENCH), [], 0.75, 90, 150)
   assert model.step_s("gcql", "float32", 5) == (pytest.approx(5 / 2967, rel=1e-4), "table")  # slower of 2

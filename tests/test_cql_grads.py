@@ -61,7 +61,7 @@ def test_critic_grads_equal_the_plain_grad_at_paper_shapes(num_seeds, weights):
   differently, by up to 1.9e-5 of the last layer's largest gradient, the same for d9295fe's step
   (which differentiated through the switch) as for today's; today's and d9295fe's differ by
   at most 1.2e-6 (experiments/results/cql_grads_cpu_2026-12-24/)."""
-  learner = GCQLLearner(PAPER, OBS, ACT, num_seeds)
+  learner = GCQLLearner(PAPER, OBS, ACT, num_seeds, (0, 2, 3, 4) if num_seeds == 4 else None)
   state = learner.init(jax.random.PRNGKey(0))
   batch, w = batches(num_seeds), jnp.asarray(weights)
   keys = seed_keys(jax.random.PRNGKey(1), num_seeds)
@@ -78,7 +78,7 @@ def test_critic_grads_equal_the_plain_grad_within_rounding():
   """The same at small shapes, where the plain path's sums are short: within ROUNDING."""
   cfg = AgentConfig(hidden_dims=(16, 16), cql_num_actions=3)
   s = 4
-  learner = GCQLLearner(cfg, 4, 2, s)
+  learner = GCQLLearner(cfg, 4, 2, s, (0, 2, 3, 4))
   state = learner.init(jax.random.PRNGKey(0))
   batch = batches(s, b=8, obs=4, act=2)
   keys = seed_keys(jax.random.PRNGKey(1), s)

@@ -52,8 +52,11 @@ class TrainState:
 
 
 def default_capacities(num_seeds: int) -> tuple[int, ...]:
-  """CQL block sizes to compile: 0, then about half and three quarters of S, then S."""
-  return tuple(sorted({0, (num_seeds + 1) // 2, (3 * num_seeds + 3) // 4, num_seeds}))
+  """CQL block sizes to compile: 0 and every ceil(S/10)-th size up to S (at most 11 branches;
+  with the gradient taken inside each branch a branch costs only compile time). At S=20 on an
+  H100 they ran 11 % (float32) and 6 % (bfloat16) more updates/s than (0, 10, 15, 20)
+  (experiments/results/lease_h100_2026-12-24_8838dab/)."""
+  return tuple(sorted({*range(0, num_seeds, -(-num_seeds // 10)), num_seeds}))
 
 
 def _take(tree, idx):

@@ -6,7 +6,7 @@ import math
 
 from experiments.campaign.spec import CampaignError
 
-DEFAULT_BENCH = "experiments/results/bench_updates_h100_2026-12-24.json"  # TimeModel's table
+DEFAULT_BENCH = "experiments/results/lease_h100_2026-12-24_8838dab/bench_updates.json"  # TimeModel's table
 FALLBACK_UPDATES_PER_S = 500.0  # all seeds together, when the table knows nothing at all
 
 

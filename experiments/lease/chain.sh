@@ -24,7 +24,7 @@ set -u
 J=${AQ_JOBS:-/tmp/aq}
 here=experiments/lease
 BENCH_ARGS=${BENCH_ARGS:-"--algos=gcql --base_algos=gcql --seeds=20,1 --dtypes=float32,bfloat16 \
---cql_kernels=xla --capacity_variants=default,fine --updates=500 --repeats=2 --naive_updates=0"}
+--cql_kernels=xla --capacity_variants=default,coarse --updates=500 --repeats=2 --naive_updates=0"}
 SMOKE_BENCH_ARGS=${SMOKE_BENCH_ARGS:-"--seeds=1 --updates=10 --repeats=1 --variant_pack= --dtypes=float32 \
 --profile=quick --dataset_size=10000"}
 SMOKE_PROFILE_ARGS=${SMOKE_PROFILE_ARGS:-"--cases=gcql:1,gcql:1:base --updates=10"}

@@ -52,7 +52,7 @@ export CAMPAIGN=experiments/lease/rehearsal_campaign.py CAMPAIGN_MIN=${REHEARSE_
   CAMPAIGN_ARGS="--startup_s=5 --dataset_s=0 --efficiency=1" DATA_PROFILE=quick \
   DATA_CAMPAIGN=$(PYTHONPATH=$AQ_SITE python3 -m experiments.paper next 2>/dev/null || echo table1_random) \
   BENCH_ARGS="--algos=gcql --base_algos=gcql --seeds=2 --dtypes=float32 --cql_kernels=xla \
---capacity_variants=default,fine --updates=20 --repeats=1 --naive_updates=0 --profile=quick --dataset_size=10000" \
+--capacity_variants=default,coarse --updates=20 --repeats=1 --naive_updates=0 --profile=quick --dataset_size=10000" \
   SMOKE_PROFILE_ARGS="--cases=gcql:1,gcql:1:base --updates=10 --profile=quick --dataset_size=10000" \
   PROFILE=1 LEASE_PROFILE_ARGS="--cases=gcql:1 --updates=20 --profile=quick --dataset_size=10000 --keep_trace"
 echo "lease rehearsal in $J: python $pyver, $(grep -c -v '^#' "$list") wheels of $list, campaign $CAMPAIGN, datasets of $DATA_CAMPAIGN at quick size"
