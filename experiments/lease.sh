@@ -41,10 +41,16 @@ gpu_busy() {
 case "$1" in
   wheels)
     py=${2:-3.12}; dir=${3:-.whl}; mkdir -p "$dir"
-    exec python3 -m pip download -q --no-deps --only-binary=:all: --python-version "$py" \
+    python3 -m pip download -q --no-deps --only-binary=:all: --python-version "$py" \
       --implementation cp --platform manylinux_2_28_x86_64 --platform manylinux_2_17_x86_64 \
       --platform manylinux2014_x86_64 --platform any -d "$dir" \
-      $(grep -v '^#' "${LEASE_WHEELS:-experiments/lease/wheels.txt}") ;;
+      $(grep -v '^#' "${LEASE_WHEELS:-experiments/lease/wheels.txt}") || exit 1
+    [ "$dir" = .whl ] || exit 0
+    # what a call carries: the tracked files, .whl and build, at most 64 MiB
+    total=$(du -cb $(git ls-files) .whl/* $(find build -type f 2>/dev/null) 2>/dev/null | tail -1 | cut -f1)
+    echo "a call carries $total bytes (tracked files, .whl, build) of 67108864 (64 MiB)"
+    [ "$total" -le 67108864 ] || { echo "over 64 MiB: remove wheels from .whl that wheels.txt does not list" >&2; exit 1; }
+    exit 0 ;;
   rehearse)
     exec bash experiments/lease/rehearse.sh ;;
   start)

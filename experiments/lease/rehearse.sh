@@ -77,7 +77,8 @@ rcs=$(grep -o '"rc": [0-9]*' "$J/results/rehearsal_campaign/campaign_log.jsonl" 
 for f in measured.tgz traces.tgz rehearsal_campaign.tgz; do
   [ -s "$J/out/$f" ] || fail poll "no $f in \$OUT"
 done
-tar -tzf "$J/out/measured.tgz" | grep -q "env/pip_list.txt" || fail poll "measured.tgz lacks env/pip_list.txt"
+tar -tzf "$J/out/measured.tgz" > "$J/measured.list"  # (grep -q in a pipe: SIGPIPE, pipefail)
+grep -q "^env/pip_list.txt$" "$J/measured.list" || fail poll "measured.tgz lacks env/pip_list.txt"
 
 # 3. collect, in the project's environment
 PATH=${PATH#"$venv/bin:"} "$project_python" -m experiments.campaign collect \
