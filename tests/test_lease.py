@@ -72,6 +72,7 @@ def test_a_missing_dataset_is_built_once_for_two_processes(tmp_path, monkeypatch
   assert len(builds) == 1
   assert paths == [tmp_path / "hopper_random-n300-v0aq.hdf5"] * 2
   assert registry.num_rows(paths[0]) == 300
+  assert os.listdir(tmp_path) == ["hopper_random-n300-v0aq.hdf5"]  # no lock file left
 
 
 def test_chain_args_datasets_and_toy_runs(tmp_path):

@@ -164,13 +164,17 @@ def _build_lock(path: Path):
   that processes asking for one missing file (a lease's dataset builders and its campaign's
   jobs) build it once: the others wait, then read the builder's file."""
   path.parent.mkdir(parents=True, exist_ok=True)
-  with open(path.with_name(f".{path.name}.lock"), "a") as lock:
+  lock_path = path.with_name(f".{path.name}.lock")
+  with open(lock_path, "a") as lock:
     try:
       fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
       print(f"waiting for {path}: another process is building it", file=sys.stderr, flush=True)
       fcntl.flock(lock, fcntl.LOCK_EX)
-    yield  # the lock goes with the file's close
+    try:
+      yield
+    finally:  # removed while held: a later process that locks a new one finds the file there
+      lock_path.unlink(missing_ok=True)
 
 
 def _build(task: str, num_transitions: int | None, progress: bool) -> Path:
