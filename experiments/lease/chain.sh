@@ -86,6 +86,7 @@ failed=$(for d in "$J"/smoke_*/; do [ -f "$d/rc" ] && ! ok "$(basename "$d")" &&
 # 2. the datasets on the CPU, each in its own process, while the GPU benches
 if ok smoke_datasets && ok smoke_runs && ok smoke_plan; then
   while read -r task profile; do
+    [ -n "$task" ] || continue  # a campaign that reads no dataset (redq_online)
     stage "data_$task" python3 -m experiments.make_datasets --task="$task" --profile="${DATA_PROFILE:-$profile}" &
   done <<< "$data_tasks"
   go_campaign=1
