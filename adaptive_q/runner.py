@@ -150,7 +150,11 @@ def stop_on_signals():
 
 
 def git_commit(directory: str = os.path.dirname(os.path.abspath(__file__))) -> str:
-  """The commit hash checked out at `directory`, or 'unknown' (no git, no commit yet)."""
+  """The commit hash checked out at `directory`, or 'unknown' (no git, no commit yet).
+  $ADAPTIVE_Q_COMMIT, when set, is the answer: a lent machine's copy of the tree carries a .git
+  whose HEAD is not the commit of the files it was sent (experiments/lease.sh sets it)."""
+  if os.environ.get("ADAPTIVE_Q_COMMIT"):
+    return os.environ["ADAPTIVE_Q_COMMIT"]
   try:
     out = subprocess.run(["git", "-C", directory, "rev-parse", "--verify", "--quiet", "HEAD"],
                          capture_output=True, text=True, timeout=10)

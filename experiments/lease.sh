@@ -22,6 +22,9 @@
 set -u
 cd "$(dirname "$0")/.."
 J=${AQ_JOBS:-/tmp/aq}
+[ -z "${ADAPTIVE_Q_COMMIT:-}" ] && [ -s "$J/env/commit" ] && ! grep -q "^unknown" "$J/env/commit" &&
+  ADAPTIVE_Q_COMMIT=$(cat "$J/env/commit")
+export ADAPTIVE_Q_COMMIT=${ADAPTIVE_Q_COMMIT:-}
 export AQ_JOBS=$J PYTHONPATH=${AQ_SITE:-/tmp/site}:${PYTHONPATH:-} PYTHONUNBUFFERED=1 \
   XLA_PYTHON_CLIENT_PREALLOCATE=false ADAPTIVE_Q_DATA=$J/datasets \
   JAX_COMPILATION_CACHE_DIR=${AQ_JAX_CACHE:-$J/jax_cache}
@@ -59,6 +62,8 @@ case "$1" in
     else
       bash experiments/device.sh setup || exit 1
       mkdir -p "$J/env" && date +%s > "$J/env/t0"
+      # the copy's .git is not the sent tree's commit: the caller names it (runner.git_commit)
+      echo "${ADAPTIVE_Q_COMMIT:-unknown: start with ADAPTIVE_Q_COMMIT=<the hash git rev-parse HEAD prints before the call, on a clean tree>}" > "$J/env/commit"
       { python3 --version; nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader; } \
         > "$J/env/machine.txt" 2>&1
       env -u PYTHONPATH python3 -m pip list > "$J/env/pip_list.txt" 2>&1  # the machine's own

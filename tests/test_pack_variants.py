@@ -121,7 +121,8 @@ def test_fig3_packs_each_datasets_ablations_where_the_time_model_says_it_pays():
   datasets as before; with 20-minute jobs one learner is what fits and the plan is the plan
   without variant packing."""
   fig3 = campaign_spec.load_campaign("fig3")
-  model = timing.TimeModel.from_flags(os.path.join(REPO, timing.DEFAULT_BENCH), [], 0.75, 90, 150)
+  model = timing.TimeModel.from_flags(
+      ",".join(os.path.join(REPO, t) for t in timing.DEFAULT_BENCH.split(",")), [], 0.75, 90, 150)
   assert planner.column_groups(fig3, "walker2d_random") == [
       ("gcql", "gcql_wo", "gcql_wg", "gcql_wc"), ("gcql_we",)]
   unpacked = dataclasses.replace(fig3, pack_variants=False)

@@ -168,7 +168,8 @@ def test_helpfull_shows_each_profiles_presets():
           "profile: 2.5)") in text
 
 
-def test_git_commit(tmp_path):
+def test_git_commit(tmp_path, monkeypatch):
+  monkeypatch.delenv("ADAPTIVE_Q_COMMIT", raising=False)
   git = lambda *a: subprocess.run(["git", "-C", str(tmp_path), *a], check=True,
                                   capture_output=True, text=True).stdout.strip()
   git("init", "-q")
@@ -176,6 +177,9 @@ def test_git_commit(tmp_path):
   git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-q", "--allow-empty", "-m", "x")
   assert runner.git_commit(str(tmp_path)) == git("rev-parse", "HEAD")
   assert runner.git_commit(str(tmp_path / "nowhere")) == "unknown"
+  # a lent machine's copy: its .git's HEAD is not the sent files' commit; the lease names it
+  monkeypatch.setenv("ADAPTIVE_Q_COMMIT", "b" * 40)
+  assert runner.git_commit(str(tmp_path)) == "b" * 40
 
 
 def test_cli_rejects_unknown_config_and_bad_flags():

@@ -28,8 +28,8 @@ def define_flags(flag_values: flags.FlagValues = FLAGS):
                      "time).", **on)
   flags.DEFINE_float("minutes", None, "run: stop before a job that would not fit this many minutes "
                      "(default --budget_min).", **on)
-  flags.DEFINE_string("bench", DEFAULT_BENCH, "Throughput table (experiments.bench output); '' "
-                      "for none.", **on)
+  flags.DEFINE_string("bench", DEFAULT_BENCH, "Throughput tables (experiments.bench outputs), "
+                      "comma-separated; '' for none.", **on)
   flags.DEFINE_multi_string("updates_per_s", [], "ALGO:S=RATE: updates/s of all S seeds together "
                             "(float32), overriding the table (repeatable).", **on)
   flags.DEFINE_float("efficiency", 0.75, "Run throughput / bench throughput (the short protocol's "

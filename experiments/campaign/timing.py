@@ -6,7 +6,10 @@ import math
 
 from experiments.campaign.spec import CampaignError
 
-DEFAULT_BENCH = "experiments/results/lease_h100_2026-12-24_8838dab/bench_updates.json"  # TimeModel's table
+# TimeModel's tables (--bench: one or more, comma-separated): GCQL at 8838dab, the other methods
+# at 9a9caee, each on an H100
+DEFAULT_BENCH = ("experiments/results/lease_h100_2026-12-24_8838dab/bench_updates.json,"
+                 "experiments/results/lease_h100_2026-12-24_9a9caee/bench_others.json")
 FALLBACK_UPDATES_PER_S = 500.0  # all seeds together, when the table knows nothing at all
 
 
@@ -54,7 +57,11 @@ class TimeModel:
   @classmethod
   def from_flags(cls, path: str, overrides: list[str], efficiency: float, startup_s: float,
                  dataset_s: float):
-    points = _read_bench(path) if path else {}
+    points = {}
+    for table in filter(None, path.split(",")):
+      for key, rates in _read_bench(table).items():
+        for seeds, rate in rates.items():
+          points.setdefault(key, {})[seeds] = min(rate, points.get(key, {}).get(seeds, math.inf))
     for spec in overrides:
       try:
         head, rate = spec.split("=")

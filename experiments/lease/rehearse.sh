@@ -21,6 +21,7 @@ py=${REHEARSE_PYTHON:-python3}
 project_python=${PROJECT_PYTHON:-.venv/bin/python}
 list=$(realpath "${LEASE_WHEELS:-experiments/lease/wheels.txt}")
 J=$(mktemp -d -t aq_lease_rehearsal.XXXXXX)
+export ADAPTIVE_Q_COMMIT=$(git rev-parse HEAD 2>/dev/null)  # as a lease names it (BUILD.md)
 fail() { echo "lease rehearsal FAILED at stage $1: $2 (logs in $J)" >&2; exit 1; }
 last_line() { grep -v '^\s*$' "$1" 2>/dev/null | grep -v -i "warning" | tail -n 1 | cut -c1-300; }
 mkdir -p "$cache" "$J/out"
