@@ -386,9 +386,14 @@ def _drive(trainer: Trainer, records: list, checkpoints: list, written: list, ck
   config = trainer.config
   tasks, algos = ("+".join(dict.fromkeys(getattr(c, k) for c in trainer.configs))
                   for k in ("task", "algo"))
-  bar = ProgressBar(trainer, f"{tasks} {algos}") if progress else None
   events = [TensorBoardEvents(r.workdir, len(w) * config.schedule.t_online)
             for r, w in zip(records, written)]
+  s = config.schedule
+  bar = (ProgressBar(s.t_initial + trainer.num_iterations * s.t_offline, s.t_initial,
+                     trainer.updates, trainer.env_steps, f"{tasks} {algos}")
+         if progress else None)
+  dispatched = bar and (lambda metrics, updates: bar.dispatched(metrics, updates,
+                                                                trainer.env_steps))
 
   def report(record):
     for k, part in enumerate(split_record(record, trainer.slices)):
@@ -423,7 +428,7 @@ def _drive(trainer: Trainer, records: list, checkpoints: list, written: list, ck
   start = time.time() - (ckpts[0].meta["wall_time"] if ckpts is not None else 0.0)
   finished = False
   try:
-    trainer.run(report, boundary, start_time=start, dispatched=bar and bar.dispatched)
+    trainer.run(report, boundary, start_time=start, dispatched=dispatched)
     finished = True
   except TrainingDiverged as e:
     kept = checkpoints[0].iterations()
