@@ -120,9 +120,12 @@ class Checkpointer:
       os.rename(tmp, final)
       _fsync_dir(self.directory)
     except OSError as e:
-      raise CheckpointError(f"cannot write checkpoint {final} ({e.strerror or e}); the older "
-                            "checkpoints are intact: free disk space or fix the folder's "
-                            "permissions, then rerun the same command to resume") from e
+      older = [it for it in self.iterations() if it != iteration]
+      kept = ("the older checkpoints are intact" if older else
+              "no earlier checkpoint exists, so the rerun starts the run over")
+      raise CheckpointError(f"cannot write checkpoint {final} ({e.strerror or e}); {kept}: free "
+                            "disk space or fix the folder's permissions, then rerun the same "
+                            "command") from None
     finally:
       if tmp is not None:
         shutil.rmtree(tmp, ignore_errors=True)

@@ -28,7 +28,7 @@ default says where it comes from (BUILD.md "Hyper-parameters" has every method's
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Mapping, Optional
+from typing import Any, Mapping, Optional, Sequence
 
 import numpy as np
 
@@ -269,7 +269,55 @@ RELATIONS = (
      "t_offline={t_offline}"),
     (("use_dataset", "t_initial"), lambda v: v["use_dataset"] or v["t_initial"] == 0,
      "use_dataset=False leaves nothing to pre-train on: set t_initial=0 (got {t_initial})"),
+    # The online buffer is sampled once it holds more than T_s rows; it holds online_steps at most.
+    (("t_start", "online_steps", "online_prob"), lambda v: v["online_prob"] == 0
+     or v["online_steps"] == 0 or v["t_start"] < v["online_steps"],
+     "t_start={t_start} is not below online_steps={online_steps}: the online buffer "
+     "(online_prob={online_prob}) would never be sampled; lower t_start, or set online_prob=0"),
+    # An iteration trains once more online steps than random_steps are stored.
+    (("random_steps", "online_steps"), lambda v: v["random_steps"] == 0
+     or v["random_steps"] < v["online_steps"],
+     "random_steps={random_steps} is not below online_steps={online_steps}: no iteration would "
+     "train online; lower random_steps below online_steps"),
 )
+
+# The most device memory one seed's learner and replay may need (`device_bytes`): an H200's
+# 141 GB, the largest device lent. A run estimated above it is refused before anything is written.
+DEVICE_BYTES_LIMIT = 141e9
+
+
+def _mlp_params(sizes) -> int:
+  """Weights and biases of a dense net through layer sizes `sizes`."""
+  return sum(a * b + b for a, b in zip(sizes[:-1], sizes[1:]))
+
+
+def device_bytes(agent: AgentConfig, replay: ReplayConfig, obs_dim: int, act_dim: int) -> int:
+  """A rough upper estimate of one seed's device memory (float32): params, targets and Adam's
+  two moments of the critics (and the actor's params and moments); one update's activations and
+  their gradients over its critic rows (a batch and its 3 x cql_num_actions CQL(H) rows); the
+  offline and online buffers' rows. For refusing absurd sizes, not for planning."""
+  hidden = list(agent.hidden_dims)
+  critic = _mlp_params([obs_dim + act_dim] + hidden + [1])
+  actor = _mlp_params([obs_dim] + hidden + [2 * act_dim])
+  rows = replay.batch_size * (1 + 3 * agent.cql_num_actions)
+  activations = 2 * rows * agent.num_critics * (sum(hidden) + obs_dim + act_dim)
+  row_floats = 2 * obs_dim + act_dim + 2
+  buffers = (replay.offline_capacity + replay.online_capacity) * row_floats
+  return 4 * (4 * critic * agent.num_critics + 3 * actor + activations + buffers)
+
+
+def memory_errors(config: Config) -> list[str]:
+  """The one-line refusal of a run whose `device_bytes` estimate exceeds DEVICE_BYTES_LIMIT."""
+  env = ENVS[config.env_name]
+  need = device_bytes(config.agent, config.replay, env.obs_dim, env.act_dim)
+  if need <= DEVICE_BYTES_LIMIT:
+    return []
+  a, r = config.agent, config.replay
+  return [f"the run needs about {need / 1e9:.3g} GB of device memory per seed (hidden_dims="
+          f"{show(a.hidden_dims)}, num_critics={a.num_critics}, batch_size={r.batch_size}, "
+          f"cql_num_actions={a.cql_num_actions}, offline_capacity={r.offline_capacity}, "
+          f"online_capacity={r.online_capacity}), above the largest device's "
+          f"{DEVICE_BYTES_LIMIT / 1e9:.0f} GB: lower them"]
 
 
 def flag_values(config: Config) -> dict[str, object]:
@@ -305,6 +353,8 @@ def validate(config: Config) -> None:
              for names, holds, message in RELATIONS
              if all(n in good for n in names) and not holds(good)]
   errors = list(own.values()) + related + rule_errors(config.agent)
+  if not errors:  # the estimate reads values that passed
+    errors = memory_errors(config)
   if errors:
     raise ValueError("invalid config: " + "; ".join(errors))
 
@@ -326,31 +376,52 @@ def _flat(tree: dict, prefix: str = "") -> dict:
 
 
 def _shared(config: Config) -> dict:
-  """The values every run of one program must share: all but PACK_FREE and LEARNER_VALUES."""
+  """The values every run of one program must share: all but PACK_FREE and LEARNER_VALUES (a
+  learner without a section of its own has no agent.rule entries)."""
   per_learner = {f"{section}.{name}" for name, section in LEARNER_VALUES.items()}
   flat = _flat({k: v for k, v in to_dict(config).items() if k not in PACK_FREE})
-  return {k: v for k, v in flat.items() if k not in per_learner}
+  return {k: v for k, v in flat.items()
+          if k not in per_learner and not (k == "agent.rule" and v is None)}
 
 
-def check_packable(configs) -> None:
+def check_packable(configs, names: Optional[Sequence[str]] = None) -> None:
   """Raises ValueError unless the runs of `configs` can share one compiled program: one env, and
   every value but task, seed, num_seeds, the preset's name (PACK_FREE) and the LEARNER_VALUES
-  the same (the update rule, shapes, schedule: constants of the compiled update)."""
+  the same (the update rule, shapes, schedule: constants of the compiled update). `names`: each
+  run's name in the message (experiments.run's --variant names; default: its algo)."""
   envs = sorted({c.env_name for c in configs})
   if len(envs) > 1:
     raise ValueError(f"runs packed into one program need one env, got {', '.join(envs)} (tasks "
                      f"{', '.join(c.task for c in configs)}); run each env on its own")
+  names = list(names or [c.algo for c in configs])
+  label = lambda k: (f"{configs[k].task} {names[k]}" if names[k] == configs[k].algo else
+                     f"{configs[k].task} {names[k]} ({configs[k].algo})")
   first = _shared(configs[0])
-  for c in configs[1:]:
+  for k, c in enumerate(configs[1:], 1):
     other = _shared(c)
-    keys = list(first) + [k for k in other if k not in first]  # agent.rule: a dict or None
-    differ = [f"{k}: {first.get(k, '<none>')!r} vs {other.get(k, '<none>')!r}" for k in keys
-              if first.get(k, "<none>") != other.get(k, "<none>")]
+    keys = list(first) + [key for key in other if key not in first]
+    differ = [f"{key}: {first.get(key, '<none>')!r} vs {other.get(key, '<none>')!r}"
+              for key in keys if first.get(key, "<none>") != other.get(key, "<none>")]
     if differ:
-      raise ValueError(f"{c.task} {c.algo} cannot share a program with {configs[0].task} "
-                       f"{configs[0].algo}: they differ in {'; '.join(differ)}; packed runs "
-                       f"differ only in task, seed, num_seeds and the per-learner values "
-                       f"{', '.join(LEARNER_VALUES)}")
+      raise ValueError(f"{label(k)} cannot share a program with {label(0)}: they differ in "
+                       f"{'; '.join(differ)}; packed runs differ only in task, seed, num_seeds "
+                       f"and the per-learner values {', '.join(LEARNER_VALUES)}")
+
+
+def preset_values(task: str, algo: str, profile: str) -> dict[str, Any]:
+  """{flag: value} of the fields that method `algo`'s own preset layers set (ALGOS, ENV_PRESETS,
+  PROFILE_PRESETS) at `task` and `profile`: what a config flag given for every run overrides."""
+  learner = preset_learner(algo)
+  layers = (ALGOS[algo], ENV_PRESETS.get(algo, {}).get(task.split("_", 1)[0], {}),
+            PROFILE_PRESETS.get(profile, {}).get(algo, {}))
+  out = {}
+  for name, values in _merge(layers).items():
+    for field, value in values.items():
+      if field == "rule":
+        out.update({rule_flag(learner, f): v for f, v in value.items()})
+      elif field != "learner":
+        out[field] = value
+  return out
 
 
 def learner_values(configs) -> dict[str, np.ndarray]:

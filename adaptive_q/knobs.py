@@ -45,8 +45,20 @@ def one_of(*choices: str) -> Allowed:
   return Allowed(lambda v: v in choices, words)
 
 
-def each_at_least(low) -> Allowed:
-  return Allowed(lambda v: all(x >= low for x in v), f"all >= {low}")
+def widths() -> Allowed:
+  """Layer widths: at least one, each >= 1 (none would make the networks linear)."""
+  return Allowed(lambda v: len(v) >= 1 and all(x >= 1 for x in v),
+                 "one or more widths, all >= 1 (e.g. 256,256)")
+
+
+# The device's counters, buffer sizes and row indices are int32: no integer knob exceeds this.
+INT32_MAX = 2**31 - 1
+
+
+def _above_int32(value) -> bool:
+  """Whether an integer value (or a tuple of them) exceeds INT32_MAX."""
+  values = value if isinstance(value, (tuple, list)) else (value,)
+  return any(isinstance(v, int) and not isinstance(v, bool) and v > INT32_MAX for v in values)
 
 
 def knob(default, meaning: str, allowed: Optional[Allowed] = None):
@@ -68,12 +80,15 @@ def show(value) -> str:
 
 
 def value_errors(values: Mapping[str, tuple[Any, Optional[Allowed]]]) -> dict[str, str]:
-  """{name: error} of the values (name: (value, Allowed or None)) that are non-finite floats or
-  outside their allowed values; each value is judged alone."""
+  """{name: error} of the values (name: (value, Allowed or None)) that are non-finite floats,
+  integers above INT32_MAX or outside their allowed values; each value is judged alone."""
   errors = {}
   for name, (value, allowed) in values.items():
     if isinstance(value, float) and not math.isfinite(value):
       errors[name] = f"{name}={value} must be finite"
+    elif _above_int32(value):
+      errors[name] = (f"{name}={show(value)} must be <= {INT32_MAX} (the device's counters and "
+                      "buffer indices are int32)")
     elif allowed is not None and not allowed.test(value):
       errors[name] = f"{name}={show(value)} must be {allowed.text}"
   return errors

@@ -75,15 +75,17 @@ class ProgressBar:
                      f"(at {int(record['env_steps'])} env steps)")
 
   def close(self, finished: bool) -> None:
-    """Stops the bar and joins its watcher; `finished`: every update is done (shows the total
-    and phase done). Chunks not yet awaited are dropped here, on the calling thread."""
-    with self._lock:
-      self._closed = not finished  # an unfinished run's chunks are not shown any more
-    try:
-      while True:
-        self._queue.get_nowait()
-    except queue.Empty:
-      pass
+    """Stops the bar and joins its watcher; `finished`: every update is done (the watcher shows
+    the last chunks, then the total and phase done). An unfinished run's chunks not yet awaited
+    are dropped here, on the calling thread."""
+    if not finished:
+      with self._lock:
+        self._closed = True
+      try:
+        while True:
+          self._queue.get_nowait()
+      except queue.Empty:
+        pass
     self._queue.put(None)
     self._thread.join()
     if finished:

@@ -7,6 +7,7 @@ import contextlib
 import fcntl
 import json
 import os
+import sys
 import tempfile
 from typing import Any, Iterable, Optional
 
@@ -21,13 +22,26 @@ class WorkdirError(RuntimeError):
   """The workdir cannot be created, written, or is in use by another run."""
 
 
+def _write_failed(path: str, e: OSError) -> WorkdirError:
+  """The one-line error of a workdir file that could not be written (a full disk, say)."""
+  return WorkdirError(f"cannot write {path} ({e.strerror or e}); free disk space or fix the "
+                      "folder's permissions, then rerun the same command")
+
+
 def _atomic_write(path: str, text: str) -> None:
+  """Writes `path` through a temporary file renamed over it; on failure the temporary file is
+  removed, `path` is as it was, and WorkdirError names it."""
   tmp = f"{path}.tmp.{os.getpid()}"
-  with open(tmp, "w") as f:
-    f.write(text)
-    f.flush()
-    os.fsync(f.fileno())
-  os.replace(tmp, path)
+  try:
+    with open(tmp, "w") as f:
+      f.write(text)
+      f.flush()
+      os.fsync(f.fileno())
+    os.replace(tmp, path)
+  except OSError as e:
+    with contextlib.suppress(OSError):
+      os.remove(tmp)
+    raise _write_failed(path, e) from None
 
 
 class RunRecords:
@@ -69,21 +83,27 @@ class RunRecords:
     _atomic_write(os.path.join(self.workdir, "config.json"), json.dumps(config, indent=2) + "\n")
 
   def read_config(self) -> Optional[dict[str, Any]]:
+    """config.json (None: none); WorkdirError naming it and the fix when it is damaged."""
     path = os.path.join(self.workdir, "config.json")
     if not os.path.exists(path):
       return None
-    with open(path) as f:
-      return json.load(f)
+    return _read_json(path, "pass --overwrite to start this run over (this deletes its "
+                            "checkpoints), or choose another --workdir")
 
   def start_metrics(self, records: Iterable[dict[str, Any]] = ()) -> None:
     """Rewrites metrics.jsonl with `records` (none: a fresh file; on resume, a checkpoint's)."""
     _atomic_write(self.metrics_path, "".join(json.dumps(r) + "\n" for r in records))
 
   def append(self, record: dict[str, Any]) -> None:
-    with open(self.metrics_path, "a") as f:
-      f.write(json.dumps(record) + "\n")
-      f.flush()
-      os.fsync(f.fileno())
+    """Appends one line (a torn last line of a failed write is rewritten on resume: the
+    checkpoint's records replace the file, `start_metrics`)."""
+    try:
+      with open(self.metrics_path, "a") as f:
+        f.write(json.dumps(record) + "\n")
+        f.flush()
+        os.fsync(f.fileno())
+    except OSError as e:
+      raise _write_failed(self.metrics_path, e) from None
 
   def read_metrics(self) -> list[dict[str, Any]]:
     if not os.path.exists(self.metrics_path):
@@ -100,8 +120,10 @@ class RunRecords:
     _atomic_write(self.summary_path, json.dumps(summary, indent=2) + "\n")
 
   def read_summary(self) -> dict[str, Any]:
-    with open(self.summary_path) as f:
-      return json.load(f)
+    """summary.json; WorkdirError naming it and the fix when it is damaged."""
+    return _read_json(self.summary_path, "delete it and rerun the same command (the run resumes "
+                                         "from its last checkpoint and writes it again), or pass "
+                                         "--overwrite to start the run over")
 
 
 class TensorBoardEvents:
@@ -111,26 +133,69 @@ class TensorBoardEvents:
   wrote from there on are dropped (TensorBoard's purge_step), so a resume does not repeat them."""
 
   def __init__(self, workdir: str, next_step: int):
+    self.writer, self.directory = None, os.path.join(workdir, "tensorboard")
     try:
       from tensorboardX import SummaryWriter
     except ImportError:
-      self.writer = None
       return
-    self.writer = SummaryWriter(os.path.join(workdir, "tensorboard"), purge_step=next_step)
+    try:
+      self.writer = SummaryWriter(self.directory, purge_step=next_step)
+    except OSError as e:
+      self._stop(e)
 
   def add(self, record: dict[str, Any]) -> None:
     if self.writer is None:
       return
     number = lambda v: isinstance(v, (int, float))
-    for name, value in record.items():
-      per_seed = isinstance(value, list) and value and all(map(number, value))
-      if name not in ("iteration", "env_steps") and (number(value) or per_seed):
-        self.writer.add_scalar(name, float(np.mean(value)), record["env_steps"])
-    self.writer.flush()
+    try:
+      for name, value in record.items():
+        per_seed = isinstance(value, list) and value and all(map(number, value))
+        if name not in ("iteration", "env_steps") and (number(value) or per_seed):
+          self.writer.add_scalar(name, float(np.mean(value)), record["env_steps"])
+      self.writer.flush()
+    except OSError as e:
+      self._stop(e)
 
   def close(self) -> None:
-    if self.writer is not None:
+    """Closes the writer (its thread joined); a write error is a one-line note, not raised:
+    the events are a live view, and the run's own error (if any) is the one to report."""
+    if self.writer is None:
+      return
+    try:
       self.writer.close()
+      self.writer = None
+    except OSError as e:
+      self._stop(e)
+
+  def _stop(self, error: OSError) -> None:
+    """Drops the events after a write error with a one-line note; stops the writer's logger
+    thread (tensorboardX's close stops it only after a flush that succeeded)."""
+    print(f"note: TensorBoard events in {self.directory} stopped ({error.strerror or error}); "
+          "metrics.jsonl keeps every record", file=sys.stderr, flush=True)
+    writer, self.writer = self.writer, None
+    for file_writer in ((writer and writer.all_writers) or {}).values():
+      events = file_writer.event_writer
+      worker = getattr(events, "_worker", None)
+      if worker is not None and worker.is_alive():
+        worker.stop()
+      if getattr(events, "_event_queue", None) is not None:
+        events._event_queue.close()
+        events._event_queue.join_thread()
+      events._closed = True
+
+
+def _read_json(path: str, fix: str) -> Any:
+  """A workdir's JSON object; WorkdirError naming the file and `fix` when it is torn or not
+  a JSON object."""
+  try:
+    with open(path, "rb") as f:
+      value = json.loads(f.read().decode())
+    problem = None if isinstance(value, dict) else f"a JSON {type(value).__name__}, not an object"
+  except (ValueError, UnicodeDecodeError) as e:  # json.JSONDecodeError is a ValueError
+    problem = f"not JSON: {e}"
+  if problem:
+    raise WorkdirError(f"{path} is damaged ({problem}; a run killed while writing it?); {fix}")
+  return value
 
 
 def _same_file(handle, path: str) -> bool:

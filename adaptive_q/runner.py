@@ -190,7 +190,8 @@ def run_packed(configs: Sequence[config_lib.Config], workdirs: Sequence[str],
                env_backend: str = "auto", dataset_mode: str = "d4rl", precision: str = "default",
                overwrite: bool = False, progress: bool = True, resume: bool = True,
                checkpoint_every: int = 1, num_devices: Optional[int] = None,
-               deadline: Optional[float] = None, env_workers: int = 0) -> list[dict]:
+               deadline: Optional[float] = None, env_workers: int = 0,
+               names: Optional[Sequence[str]] = None) -> list[dict]:
   """`run` for several runs of one env and update rule (config.check_packable: they differ in
   task, seed, num_seeds, the preset's name and config.LEARNER_VALUES only, e.g. the GCQL
   ablations) whose learners share one compiled program, each on its own dataset
@@ -202,7 +203,8 @@ def run_packed(configs: Sequence[config_lib.Config], workdirs: Sequence[str],
   together from the newest checkpoint iteration they all hold, or start fresh when none holds a
   checkpoint (CheckpointError when they hold none in common: run them one by one, each resumes
   alone). One process (jax.distributed runs take one run), and env_workers 0 (a worker pool holds
-  one run's collector envs); the other arguments are `run`'s."""
+  one run's collector envs); `names`: each run's name (experiments.run's --variant; default its
+  algo), in errors and config.json's `pack`; the other arguments are `run`'s."""
   for config in configs:
     check_run_args(config, env_backend, dataset_mode, precision, checkpoint_every, env_workers)
   dataset_paths = list(dataset_paths or [None] * len(configs))
@@ -214,7 +216,8 @@ def run_packed(configs: Sequence[config_lib.Config], workdirs: Sequence[str],
   if env_workers and len(configs) > 1:
     raise ValueError(f"env_workers={env_workers}: a worker pool holds the collector envs of one "
                      "run; pack runs with env_workers=0, or run them one by one")
-  config_lib.check_packable(configs)
+  names = list(names or [c.algo for c in configs])
+  config_lib.check_packable(configs, names)
   sharding.initialize_distributed()
   layout = sharding.make_layout(sum(c.num_seeds for c in configs), num_devices)
   if layout.process_count > 1:
@@ -248,9 +251,9 @@ def run_packed(configs: Sequence[config_lib.Config], workdirs: Sequence[str],
     if todo:
       pick = lambda xs: [xs[k] for k in todo]
       layout = sharding.make_layout(sum(configs[k].num_seeds for k in todo), num_devices)
-      done = _run_together(pick(configs), pick(records), pick(checkpoints), pick(infos),
-                           pick(datasets), layout, backend, env_workers, checkpoint_every,
-                           progress, deadline)
+      done = _run_together(pick(configs), pick(names), pick(records), pick(checkpoints),
+                           pick(infos), pick(datasets), layout, backend, env_workers,
+                           checkpoint_every, progress, deadline)
       for k, summary in zip(todo, done):
         summaries[k] = summary
   return summaries
@@ -279,10 +282,10 @@ def _datasets_and_infos(configs, dataset_paths, dataset_mode, progress, run_info
   return datasets, infos
 
 
-def _run_together(configs, records, checkpoints, infos, datasets, layout, backend, env_workers,
-                  checkpoint_every, progress, deadline) -> list[dict]:
+def _run_together(configs, names, records, checkpoints, infos, datasets, layout, backend,
+                  env_workers, checkpoint_every, progress, deadline) -> list[dict]:
   """The unfinished runs in one program, from their common checkpoint (or fresh); summaries."""
-  pack = _pack_info(configs)
+  pack = _pack_info(configs, names)
   for info, part, config in zip(infos, pack, configs):
     info.update(sharding=layout.describe_packed(config.num_seeds) if part else layout.describe(),
                 **part)
@@ -298,30 +301,35 @@ def _run_together(configs, records, checkpoints, infos, datasets, layout, backen
   env_name = configs[0].env_name
   env = envs.make(env_name, backend=backend,
                   **({"num_workers": env_workers} if env_workers else {}))
-  trainer = Trainer(configs, env, datasets, lambda r: data.normalized_score(env_name, r), layout)
-  written = [[] for _ in configs]
-  if ckpts is not None:
-    trainer.restore(*ckpts)
-    written = [list(ckpt.meta["records"]) for ckpt in ckpts]
-  for r, info, w in zip(records, infos, written):
-    r.write_config(info)  # only once the datasets, env and learners were built
-    r.start_metrics(w)
-  with stop_on_signals() as received:
-    _drive(trainer, records, checkpoints, written, ckpts, checkpoint_every, received, progress,
-           deadline)
+  try:
+    trainer = Trainer(configs, env, datasets, lambda r: data.normalized_score(env_name, r),
+                      layout)
+    written = [[] for _ in configs]
+    if ckpts is not None:
+      trainer.restore(*ckpts)
+      written = [list(ckpt.meta["records"]) for ckpt in ckpts]
+    for r, info, w in zip(records, infos, written):
+      r.write_config(info)  # only once the datasets, env and learners were built
+      r.start_metrics(w)
+    with stop_on_signals() as received:
+      _drive(trainer, records, checkpoints, written, ckpts, checkpoint_every, received,
+             progress, deadline)
+  finally:
+    if hasattr(env, "close"):  # the env worker processes end with the training, not at exit
+      env.close()
   summaries = [summarize(r.read_metrics()) for r in records]
   for r, summary in zip(records, summaries):
     r.write_summary(summary)
   return summaries
 
 
-def _pack_info(configs) -> list[dict]:
-  """config.json's `pack` of each packed run: the runs of its program (task, algo, seed,
-  num_seeds) and its learners there [first, last + 1); nothing for a run alone."""
+def _pack_info(configs, names) -> list[dict]:
+  """config.json's `pack` of each packed run: the runs of its program (task, variant name, algo,
+  seed, num_seeds) and its learners there [first, last + 1); nothing for a run alone."""
   if len(configs) == 1:
     return [{}]
-  runs = [{"task": c.task, "algo": c.algo, "seed": c.seed, "num_seeds": c.num_seeds}
-          for c in configs]
+  runs = [{"task": c.task, "variant": name, "algo": c.algo, "seed": c.seed,
+           "num_seeds": c.num_seeds} for c, name in zip(configs, names)]
   ends = np.cumsum([c.num_seeds for c in configs]).tolist()
   return [{"pack": {"runs": runs, "learners": [end - c.num_seeds, end]}}
           for c, end in zip(configs, ends)]
@@ -438,11 +446,11 @@ def _drive(trainer: Trainer, records: list, checkpoints: list, written: list, ck
                  if len(checkpoints) == 1 else
                  f"the last good checkpoints, {paths} (iteration {kept[-1]}), are kept")
     raise TrainingDiverged(f"{e}; {kept_note}") from None
-  finally:
-    for e in events:
-      e.close()
+  finally:  # neither raises: the run's own error, if any, is the one reported
     if bar is not None:
       bar.close(finished)
+    for e in events:
+      e.close()
 
 
 def _holding(paths: list[str], what: str) -> str:

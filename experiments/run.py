@@ -23,6 +23,7 @@ Start with --config, --algo, --profile, --num_seeds and --workdir; of the knobs,
 from __future__ import annotations
 
 import logging
+import math
 import os
 import re
 import sys
@@ -146,6 +147,8 @@ def parse_variant(text: str) -> tuple[str, str, dict]:
     if flag not in config_lib.CONFIG_FLAGS or not equals:
       raise ValueError(f"--variant={text}: {assignment!r} is not FLAG=VALUE of a config flag "
                        "(e.g. online_prob=0.3)")
+    if flag in values:
+      raise ValueError(f"--variant={text} sets {flag} more than once; give it once")
     try:
       values[flag] = _typed(flag, FLAGS[flag].parser.parse(value))
     except ValueError as e:
@@ -184,13 +187,35 @@ def build_runs() -> list[tuple[str, config_lib.Config]]:
     raise ValueError(f"--config names {', '.join(repeated)} more than once; name each task once "
                      "(--num_seeds gives each task its seeds)")
   given = given_flags()
-  columns = [(name, algo, overrides_for(algo, {**given, **own}))
-             for name, algo, own in variants()]
+  specs = variants()
+  columns = [(name, algo, overrides_for(algo, {**given, **own})) for name, algo, own in specs]
   runs = [(name, config_lib.make_config(task, algo, FLAGS.profile, FLAGS.seed, FLAGS.num_seeds,
                                         overrides))
           for task in FLAGS.config for name, algo, overrides in columns]
-  config_lib.check_packable([c for _, c in runs])
+  config_lib.check_packable([c for _, c in runs], [name for name, _ in runs])
+  if FLAGS.variant:
+    for note in preset_notes(specs, given, FLAGS.config[0]):
+      print(note, file=sys.stderr)
   return runs
+
+
+def preset_notes(specs: list[tuple[str, str, dict]], given: dict, task: str) -> list[str]:
+  """A one-line note per (variant, global config flag) where the flag replaces a value that the
+  variant's method preset sets (--online_prob=0.3 makes a gcql_wo variant sample online rows)."""
+  notes = []
+  for name, algo, own in specs:
+    preset = config_lib.preset_values(task, algo, FLAGS.profile)
+    for flag, value in given.items():
+      if flag in preset and flag not in own and preset[flag] != value:
+        notes.append(f"note: --{flag}={flag_text(value)} replaces the preset "
+                     f"{flag}={flag_text(preset[flag])} of variant {name} ({algo}); to set it "
+                     "for some variants only, give it in their --variant specs")
+  return notes
+
+
+def flag_text(value) -> str:
+  """A config value as a flag writes it: (64, 64) as 64,64."""
+  return ",".join(map(str, value)) if isinstance(value, (tuple, list)) else str(value)
 
 
 def build_configs() -> list[config_lib.Config]:
@@ -234,8 +259,14 @@ def workdirs(runs: list[tuple[str, config_lib.Config]]) -> list[str]:
 
 
 def deadline() -> typing.Optional[float]:
-  """--max_minutes as a time.time() deadline counted from this module's import (None: none)."""
-  return None if FLAGS.max_minutes is None else _START + 60 * FLAGS.max_minutes
+  """--max_minutes as a time.time() deadline counted from this module's import (None: none);
+  ValueError for a value that is not a finite number."""
+  if FLAGS.max_minutes is None:
+    return None
+  if not math.isfinite(FLAGS.max_minutes):
+    raise ValueError(f"--max_minutes={FLAGS.max_minutes} must be a finite number of minutes; "
+                     "leave it out for no limit")
+  return _START + 60 * FLAGS.max_minutes
 
 
 def pallas_note(configs: list[config_lib.Config], backend: str) -> typing.Optional[str]:
@@ -263,6 +294,7 @@ def main(argv):
     configs = [c for _, c in runs]
     paths = [p for p in dataset_paths(FLAGS.config) for _ in range(len(runs) // len(FLAGS.config))]
     dirs = workdirs(runs)
+    stop_at = deadline()
   except ValueError as e:
     fail(str(e))
   import jax
@@ -282,7 +314,8 @@ def main(argv):
         configs, dirs, paths, profile=FLAGS.profile, env_backend=FLAGS.env_backend,
         dataset_mode=FLAGS.dataset_mode, precision=FLAGS.precision, overwrite=FLAGS.overwrite,
         progress=FLAGS.progress, resume=FLAGS.resume, checkpoint_every=FLAGS.checkpoint_every,
-        num_devices=FLAGS.num_devices, deadline=deadline(), env_workers=FLAGS.env_workers)
+        num_devices=FLAGS.num_devices, deadline=stop_at, env_workers=FLAGS.env_workers,
+        names=[name for name, _ in runs])
   except runner.RUN_ERRORS as e:
     print(f"{type(e).__name__}: {e}", file=sys.stderr)
     sys.exit(getattr(e, "exit_code", 1))

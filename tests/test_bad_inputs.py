@@ -18,7 +18,7 @@ from adaptive_q.records import RunRecords, WorkdirError
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 QUICK = {"schedule": dict(t_initial=100, t_online=100, t_offline=100, online_steps=100,
                           updates_per_call=50, eval_episodes=1),
-         "replay": dict(online_capacity=150, t_start=100)}
+         "replay": dict(online_capacity=150, t_start=50)}
 
 
 @pytest.fixture(scope="module")

@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import optax
 
 from adaptive_q import losses
-from adaptive_q.knobs import above, at_least, below, each_at_least, interval, knob, one_of
+from adaptive_q.knobs import above, at_least, below, interval, knob, one_of, widths
 from adaptive_q.networks import Critic
 from adaptive_q.replay import Sampler, sample_oorb
 
@@ -33,7 +33,7 @@ class AgentConfig:
   learner: str = knob("gcql", "the update rule: gcql, cql, td3bc, awac or off2on "
                       "(adaptive_q.agents.LEARNERS; --algo sets it)")
   hidden_dims: Sequence[int] = knob((256, 256), "hidden layer widths of the actor and each "
-                                    "critic (a list: 256,256)", each_at_least(1))
+                                    "critic (a list: 256,256)", widths())
   num_critics: int = knob(5, "N, the critic ensemble size", at_least(1))
   num_target_critics: int = knob(2, "M, the random subset of critics whose min forms the "
                                  "target (eq. 4; <= num_critics)", at_least(1))
