@@ -320,7 +320,7 @@ def test_read_only_workdir(read_only_dir, tmp_path):
 
 def test_unwritable_checkpoint_folder(read_only_dir):
   with pytest.raises(CheckpointError, match=f"cannot write checkpoint {read_only_dir}/iter_000002 "
-                                            r"\(.+\); the older checkpoints are intact"):
+                                            r"\(.+\); no earlier checkpoint exists"):
     Checkpointer(str(read_only_dir)).save(2, {"a": np.zeros(3)}, {})
 
 

@@ -97,8 +97,11 @@ def test_an_old_run_config_still_reads_and_shows_the_changed_defaults():
   assert report.load_run(path)["algo"] == "gcql"
   saved = json.load(open(f"{path}/config.json"))
   saved = {**saved, "config": upgrade_layout(saved["config"])}
+  # That run's T_s = 5000 above its 3000 online steps never sampled the online buffer, which
+  # validate refuses today (issue 32 E14): its schedule is set here without validation.
   now = make_config("hopper_random", "gcql", num_seeds=5,
-                    overrides={"schedule": dict(t_initial=10_000, online_steps=3_000)})
+                    overrides={"schedule": dict(t_initial=10_000)})
+  now = dataclasses.replace(now, schedule=dataclasses.replace(now.schedule, online_steps=3_000))
   fields = [d.split(":")[0] for d in config_differences(saved, {**saved, "config": to_dict(now)})]
   assert fields == ["config.agent.actor_after_critic_update", "config.agent.cql_alpha",
                     "config.agent.log_std_min", "config.agent.policy_update_delay",

@@ -220,8 +220,9 @@ def test_a_variant_pack_equals_its_runs_alone(tmp_path, capsys):
     np.testing.assert_array_equal(got["key"], want["key"])
     saved, solo = (json.load(open(os.path.join(d, "config.json"))) for d in (cell, workdir))
     assert saved["config"] == solo["config"]
-    assert saved["pack"]["runs"] == [{"task": "hopper_random", "algo": algo, "seed": 0,
-                                      "num_seeds": 1} for algo in ("gcql", "gcql_wg")]
+    assert saved["pack"]["runs"] == [{"task": "hopper_random", "variant": name, "algo": algo,
+                                      "seed": 0, "num_seeds": 1}
+                                     for name, algo in (("gcql", "gcql"), ("other", "gcql_wg"))]
     assert len(saved["resumes"]) == 1
   ours, other = (metrics(cell) for cell in job.workdirs)  # each drew with its own p and W rule
   assert [r["conservative_weight"] for r in ours[:1] + other[:1]] == [[1.0], [0.5]]
