@@ -53,7 +53,7 @@ def test_close_joins_the_watcher_and_drops_pending_chunks(capsys):
 def test_progress_bar_does_not_abort_the_process_at_exit(attempt):
   """The reproduction of issue 30 item 4 with the project's ProgressBar: a bar driven by a
   trainer holding a compiled program and sharded arrays on 4 host devices, closed, then the
-  process exits. d9295fe's bar aborted (exit 134) in 12 of 20 such runs, today's in 0 of 20
+  process exits. d9295fe's bar aborted (exit 134) in 20 of 20 such runs, today's in 0 of 20
   (experiments/results/progress_abort_2026-12-24/counts_20.txt)."""
   env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4",
          "JAX_PLATFORMS": "cpu"}

@@ -158,7 +158,8 @@ def test_help_lists_each_knob_with_meaning_and_allowed_values_by_section():
 def test_helpfull_shows_each_profiles_presets():
   _, text = help_text("--helpfull")
   assert ("--hidden_dims: hidden layer widths of the actor and each critic (a list: 256,256); "
-          "one or more widths, all >= 1 (e.g. 256,256). agent.hidden_dims (paper profile: 256,256; quick: 64,64; set by "
+          "one or more widths, all >= 1 (e.g. 256,256). "
+          "agent.hidden_dims (paper profile: 256,256; quick: 64,64; set by "
           "--algo=cql|awac)") in text
   assert ("--num_critics: N, the critic ensemble size; >= 1. agent.num_critics (paper profile: 5; "
           "set by --algo=cql|gcql_we|td3bc|td3bc_gc|awac|redq_online)") in text

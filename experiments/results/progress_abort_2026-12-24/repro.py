@@ -73,7 +73,7 @@ def bar_case(path: str) -> None:
   bar = (progress.ProgressBar(trainer, "repro") if old_api else
          progress.ProgressBar(6, 2, trainer.updates, trainer.env_steps, "repro"))
   for updates in (2, 4, 6):
-    metrics = {"loss": trainer.state["params"][0] * updates}
+    metrics = {"loss": trainer.state["pending"][-1] * updates}  # a chunk computing
     if old_api:
       bar.dispatched(metrics, updates)
     else:
