@@ -189,7 +189,7 @@ def test_dataset_builds_follow_each_columns_preset():
   """A variant of redq_online reads no dataset: it builds none; a variant of gcql builds the
   datasets of its tasks that the campaign does not name."""
   c = campaign_spec.Campaign("ds", ("hopper_random", "hopper_medium"), ("gcql",), (0,), "quick", TINY,
-                    variants={"online": ("redq_online", {"t_initial": 0}),
+                    variants={"online": ("redq_online", {"t_initial": 0, "random_steps": 100}),
                               "gcql_p0.3": ("gcql", {"online_prob": 0.3})},
                     pack_variants=False)  # a job per column
   assert [grid.dataset_builds(c, c.tasks, col) for col in c.columns] == [
