@@ -18,7 +18,7 @@ from adaptive_q.records import RunRecords, WorkdirError
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 QUICK = {"schedule": dict(t_initial=100, t_online=100, t_offline=100, online_steps=100,
                           updates_per_call=50, eval_episodes=1),
-         "replay": dict(online_capacity=150, t_start=100)}
+         "replay": dict(online_capacity=150, t_start=50)}
 
 
 @pytest.fixture(scope="module")
@@ -320,7 +320,7 @@ def test_read_only_workdir(read_only_dir, tmp_path):
 
 def test_unwritable_checkpoint_folder(read_only_dir):
   with pytest.raises(CheckpointError, match=f"cannot write checkpoint {read_only_dir}/iter_000002 "
-                                            r"\(.+\); the older checkpoints are intact"):
+                                            r"\(.+\); no earlier checkpoint exists"):
     Checkpointer(str(read_only_dir)).save(2, {"a": np.zeros(3)}, {})
 
 
