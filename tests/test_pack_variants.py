@@ -121,8 +121,9 @@ def test_fig3_packs_each_datasets_ablations_where_the_time_model_says_it_pays():
   datasets as before; with 20-minute jobs one learner is what fits and the plan is the plan
   without variant packing."""
   fig3 = campaign_spec.load_campaign("fig3")
+  # the planning maths on a fixed table (d9295fe's H100 bench), not the newest default
   model = timing.TimeModel.from_flags(
-      ",".join(os.path.join(REPO, t) for t in timing.DEFAULT_BENCH.split(",")), [], 0.75, 90, 150)
+      os.path.join(REPO, "experiments/results/bench_updates_h100_2026-12-24.json"), [], 0.75, 90, 150)
   assert planner.column_groups(fig3, "walker2d_random") == [
       ("gcql", "gcql_wo", "gcql_wg", "gcql_wc"), ("gcql_we",)]
   unpacked = dataclasses.replace(fig3, pack_variants=False)

@@ -7,9 +7,16 @@ import sys
 import numpy as np
 import pytest
 
-from experiments import report
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+@pytest.fixture
+def report():
+  """experiments.report, imported in the test: its --out and --campaign, registered at import,
+  then leave FLAGS after it (tests/conftest.py), as bench's and paper's --out need."""
+  from experiments import report as module
+  return module
 
 
 def write_run(path, task, algo, scores):
@@ -20,7 +27,7 @@ def write_run(path, task, algo, scores):
       f.write(json.dumps({"env_steps": 1000 * i, "normalized_score": s}) + "\n")
 
 
-def test_table_max_and_final(tmp_path):
+def test_table_max_and_final(report, tmp_path):
   scores = [[1.0, 3.0], [10.0, 2.0], [4.0, 6.0]]
   write_run(tmp_path / "a", "hopper_random", "gcql", scores)
   run = report.load_run(str(tmp_path / "a"))
@@ -30,7 +37,7 @@ def test_table_max_and_final(tmp_path):
   assert row.endswith("| 84±40 |") and "| 2 | 3 |" in row
 
 
-def test_runs_of_one_method_are_told_apart(tmp_path):
+def test_runs_of_one_method_are_told_apart(report, tmp_path):
   for name, algo in (("gcql_a", "gcql"), ("gcql_b", "gcql"), ("cql", "cql")):
     write_run(tmp_path / name, "hopper_random", algo, [[1.0], [2.0]])
   runs = [report.load_run(str(tmp_path / n)) for n in ("gcql_a", "gcql_b", "cql")]
@@ -44,7 +51,7 @@ def test_runs_of_one_method_are_told_apart(tmp_path):
   plt.close("all")
 
 
-def test_report_without_matplotlib_says_so(tmp_path, monkeypatch, capsys):
+def test_report_without_matplotlib_says_so(report, tmp_path, monkeypatch, capsys):
   write_run(tmp_path / "a", "hopper_random", "gcql", [[1.0], [2.0]])
   monkeypatch.setitem(sys.modules, "matplotlib", None)  # import matplotlib -> ImportError
   out = tmp_path / "out"
@@ -55,7 +62,7 @@ def test_report_without_matplotlib_says_so(tmp_path, monkeypatch, capsys):
   assert not (out / "curves.png").exists()
 
 
-def test_campaign_columns_of_one_preset_are_rows_of_their_own(tmp_path):
+def test_campaign_columns_of_one_preset_are_rows_of_their_own(report, tmp_path):
   """A campaign's variants (folders gcql and gcql_p0.3, both --algo=gcql) stay apart: one row
   each with its own seeds, the paper's Table 1 value only beside the preset's own column."""
   for column, scores in (("gcql", [[1.0, 3.0], [5.0, 2.0]]), ("gcql_p0.3", [[7.0], [4.0]])):
