@@ -61,22 +61,10 @@ class RunRecords:
     """Takes the workdir for this process until the lock is closed (or the process exits);
     raises WorkdirError while another run holds it."""
     path = os.path.join(self.workdir, ".lock")
-    while True:
-      handle = open(path, "a+")
-      try:
-        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-      except BlockingIOError:
-        handle.seek(0)
-        owner = handle.read().strip() or "unknown"
-        handle.close()
-        raise WorkdirError(f"workdir {self.workdir} is in use by another run (pid {owner}); wait "
-                           "for it to finish or stop it, or pass another --workdir") from None
-      if _same_file(handle, path):
-        break
-      handle.close()  # its holder removed it as we opened it: take the new one
-    handle.truncate(0)
-    handle.write(f"{os.getpid()}\n")
-    handle.flush()
+    handle, owner = take_lock(path)
+    if handle is None:
+      raise WorkdirError(f"workdir {self.workdir} is in use by another run (pid {owner}); wait "
+                         "for it to finish or stop it, or pass another --workdir")
     return WorkdirLock(handle, path, self.workdir if self.created else None)
 
   def write_config(self, config: dict[str, Any]) -> None:
@@ -196,6 +184,28 @@ def _read_json(path: str, fix: str) -> Any:
   if problem:
     raise WorkdirError(f"{path} is damaged ({problem}; a run killed while writing it?); {fix}")
   return value
+
+
+def take_lock(path: str):
+  """An exclusive flock on the file `path`, which then holds this process's pid, as a run takes
+  its workdir's .lock: (the open file, None), or (None, the holder's pid) while another process
+  holds it."""
+  while True:
+    handle = open(path, "a+")
+    try:
+      fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+      handle.seek(0)
+      owner = handle.read().strip() or "unknown"
+      handle.close()
+      return None, owner
+    if _same_file(handle, path):
+      break
+    handle.close()  # its holder removed it as we opened it: take the new one
+  handle.truncate(0)
+  handle.write(f"{os.getpid()}\n")
+  handle.flush()
+  return handle, None
 
 
 def _same_file(handle, path: str) -> bool:

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import contextlib
 import errno
-import fcntl
 import glob
 import gzip
 import hashlib
@@ -24,6 +23,7 @@ import tempfile
 import time
 import zlib
 
+from adaptive_q import records
 from adaptive_q.runner import git_commit
 from experiments.campaign import grid
 from experiments.campaign.spec import CampaignError
@@ -186,29 +186,9 @@ def _unpack(archive: str, tmp: str) -> dict:
 
 
 def _lock(run: str):
-  """Takes run directory `run` as experiments.run does (records.RunRecords.lock: an exclusive
-  flock on its .lock, holding this process's pid): (the open .lock, None), or (None, the pid of
-  the process that holds it)."""
-  path = os.path.join(run, ".lock")
-  while True:
-    handle = open(path, "a+")
-    try:
-      fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
-      handle.seek(0)
-      owner = handle.read().strip() or "unknown"
-      handle.close()
-      return None, owner
-    try:
-      if os.path.samestat(os.fstat(handle.fileno()), os.stat(path)):
-        break
-    except FileNotFoundError:
-      pass
-    handle.close()  # its holder removed it as we opened it: take the new one
-  handle.truncate(0)
-  handle.write(f"{os.getpid()}\n")
-  handle.flush()
-  return handle, None
+  """Takes run directory `run` as experiments.run does (records.RunRecords.lock): (the open
+  .lock, None), or (None, the pid of the process that holds it)."""
+  return records.take_lock(os.path.join(run, ".lock"))
 
 
 def _unlock(handle, run: str) -> None:
