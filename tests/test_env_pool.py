@@ -126,7 +126,7 @@ def alive(pid: int) -> bool:
   try:
     with open(f"/proc/{pid}/stat") as f:
       return f.read().rsplit(")", 1)[1].split()[0] != "Z"
-  except FileNotFoundError:
+  except (FileNotFoundError, ProcessLookupError):  # gone before the open, or during the read
     return False
 
 
