@@ -21,6 +21,7 @@ from experiments.campaign import timing
 from experiments.paper import cells as cells_lib
 from experiments.paper import layout, page, queue
 from tests import in_process
+from tests.test_campaign_inputs import fake_run  # a run directory as experiments.run leaves it
 
 TINY = dict(hidden_dims=[32, 32], batch_size=32, t_initial=50, t_online=100, t_offline=50,
             online_steps=200, updates_per_call=50, eval_episodes=1, online_capacity=200,
@@ -39,27 +40,6 @@ def write_campaign(path, seeds=1, **extra):
                    overrides=TINY), **extra}
   path.write_text(f"def get_config():\n  return {config!r}\n")
   return str(path)
-
-
-def fake_run(path, records=1, done=False):
-  """A run directory as experiments.run leaves it after `records` evaluations of 3 (TINY's
-  schedule): unfinished with its newest checkpoint, or finished (summary.json)."""
-  os.makedirs(path, exist_ok=True)
-  config = {"config": {"seed": 0, "num_seeds": 1,
-                       "schedule": {"online_steps": 200, "t_online": 100}}}
-  with open(f"{path}/config.json", "w") as f:
-    json.dump(config, f)
-  with open(f"{path}/metrics.jsonl", "w") as f:
-    f.writelines(json.dumps({"iteration": i, "eval_return": [float(i)]}) + "\n"
-                 for i in range(records))
-  if done:
-    with open(f"{path}/summary.json", "w") as f:
-      json.dump({"evaluations": records}, f)
-  else:
-    ckpt = f"{path}/checkpoints/iter_{records - 1:06d}"
-    os.makedirs(ckpt)
-    with open(f"{ckpt}/meta.json", "w") as f:
-      json.dump({"updates": 50 * records}, f)
 
 
 def real_run(path, config, best):
