@@ -122,6 +122,27 @@ def test_collect_keeps_a_run_further_along_here(tmp_path):
   assert len(open(f"{here}/tiny/hopper_random/gcql/s0/metrics.jsonl").readlines()) == 3
 
 
+def test_collect_skips_an_unfinished_run_without_a_checkpoint(tmp_path):
+  """A run stopped on the device whose checkpoint did not travel (over --max_checkpoint_mib):
+  its job starts over, so collect leaves it out (skipped, exit 0), beside a finished run it adds;
+  the planner then plans the cell as pending, not as a resume."""
+  device, here = tmp_path / "device" / "tiny", tmp_path / "here"
+  fake_run(f"{device}/hopper_random/gcql/s0", records=3, done=True)
+  fake_run(f"{device}/hopper_medium/gcql/s0", records=2)
+  shutil.rmtree(f"{device}/hopper_medium/gcql/s0/checkpoints")
+  campaign_archive.pack(str(device), str(tmp_path / "a.tgz"))
+  out = cli("collect", f"--archive={tmp_path / 'a.tgz'}", f"--results_root={here}")
+  assert out.returncode == 0, out.stdout + out.stderr
+  assert out.stdout.splitlines() == [
+      "added: hopper_random/gcql/s0",
+      "skipped: hopper_medium/gcql/s0 is unfinished and the archive holds no checkpoint of it "
+      "(its job starts over; its log is in the campaign's logs/)"]
+  assert sorted(os.listdir(f"{here}/tiny")) == ["hopper_random", "provenance.json"]
+  entry = json.load(open(f"{here}/tiny/provenance.json"))[-1]
+  assert entry["added"] == ["hopper_random/gcql/s0"]
+  assert entry["skipped"] == ["hopper_medium/gcql/s0"]
+
+
 def test_collect_refuses_a_damaged_archive_writing_nothing(tmp_path):
   """Item 3: a missing, truncated, corrupt, non-tar, manifest-less archive, or one without a run
   its manifest lists: one line, exit 1, the results tree byte-identical."""

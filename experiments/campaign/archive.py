@@ -285,14 +285,17 @@ def _recover(dest_campaign: str) -> None:
 def _collect_run(run: str, dest: str, stage_root: str, rel: str) -> tuple[str, str]:
   """(outcome, why) of collecting the archive's run directory `run` into `dest`, holding the
   workdir lock of `dest` meanwhile: busy (a live run holds the lock: its pid), kept, unchanged,
-  refused, or the archive's copied whole (added, updated)."""
+  refused, skipped (unfinished and without a checkpoint: nothing a rerun could resume from), or
+  the archive's copied whole (added, updated)."""
+  done = os.path.isfile(os.path.join(run, "summary.json"))
+  if not done and not glob.glob(os.path.join(run, "checkpoints", "iter_*", "meta.json")):
+    return "skipped", ""
   existed = os.path.isdir(dest)
   os.makedirs(dest, exist_ok=True)
   handle, owner = _lock(dest)
   if handle is None:
     return "busy", owner
   try:
-    done = os.path.isfile(os.path.join(run, "summary.json"))
     if _finished(dest):
       return ("kept" if not done else "unchanged" if _same(run, dest) else "refused"), ""
     if not done and _records(os.path.join(dest, "metrics.jsonl")) > _records(
@@ -315,15 +318,16 @@ def _copy_logs(tmp: str, dest_campaign: str, stamp: str) -> None:
     os.replace(f"{path}.tmp.{os.getpid()}", path)
 
 
-OUTCOMES = ("added", "updated", "unchanged", "kept", "refused", "busy", "damaged")
+OUTCOMES = ("added", "updated", "unchanged", "kept", "skipped", "refused", "busy", "damaged")
 
 
 def collect(archive: str, results_root: str) -> dict[str, list]:
   """Unpacks `archive` into <results_root>/<campaign>/, each run directory whole or not at all
   (copied beside it, then renamed into place); when that adds or updates a run, appends an
   entry (archive, device's card / commit / date / commands) to its provenance.json. Returns
-  {added, updated, unchanged, kept, refused: run names; busy, damaged: (run name, why)}: a
-  finished run here is left alone (kept when the archive's is unfinished, refused when it is
+  {added, updated, unchanged, kept, skipped, refused: run names; busy, damaged: (run name,
+  why)}: an unfinished run the archive brings without a checkpoint is skipped (its job starts
+  over, so nothing of it is worth keeping; its log is collected); a finished run here is left alone (kept when the archive's is unfinished, refused when it is
   finished and differs), an unfinished one is replaced by the archive's unless it has more
   records here (kept); one a live run holds (its workdir lock) is left alone (busy: the pid),
   and an archive's run with a file that cannot be read is not collected (damaged). CampaignError,
@@ -395,6 +399,9 @@ def collect_main(archive: str, results_root: str) -> int:
   for kind in ("added", "updated", "unchanged", "kept"):
     if out[kind]:
       print(f"{kind}: {', '.join(out[kind])}")
+  for rel in out["skipped"]:
+    print(f"skipped: {rel} is unfinished and the archive holds no checkpoint of it (its job "
+          "starts over; its log is in the campaign's logs/)")
   for rel in out["refused"]:
     print(f"refused: {rel} is finished here and differs in the archive; it was not overwritten "
           "(move it away to take the archive's)")
