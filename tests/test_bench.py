@@ -90,3 +90,18 @@ def test_the_planner_reads_only_the_current_steps_rows(tmp_path):
        "error": "XlaRuntimeError: out of memory"}]}]}))
   model = timing.TimeModel.from_flags(str(bench), [], 1.0, 0.0, 0.0)
   assert model.step_s("gcql", "float32", 5) == (pytest.approx(5 / 3000), "table")
+
+
+def test_the_planner_reads_a_bench_output_as_written(tmp_path):
+  """The lease chain hands the planner its fresh experiments.bench output (one run, no "runs"
+  list) beside the committed tables: its rows count, the slower rate of a point wins."""
+  from experiments.campaign import timing
+  row = lambda algo, s, rate: {"algo": algo, "compute_dtype": "float32", "num_seeds": s,
+                               "updates_per_s_total": rate}
+  raw, table = tmp_path / "bench_updates.json", tmp_path / "committed.json"
+  raw.write_text(json.dumps({"device": "cuda:0", "fused": [row("cql", 1, 900.0),
+                                                          row("redq", 5, 9000.0)]}))
+  table.write_text(json.dumps({"runs": [{"fused": [row("redq", 5, 12000.0)]}]}))
+  model = timing.TimeModel.from_flags(f"{table},{raw}", [], 1.0, 0.0, 0.0)
+  assert model.step_s("cql", "float32", 1) == (pytest.approx(1 / 900), "table")
+  assert model.step_s("redq", "float32", 5) == (pytest.approx(5 / 9000), "table")

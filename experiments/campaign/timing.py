@@ -14,7 +14,8 @@ FALLBACK_UPDATES_PER_S = 500.0  # all seeds together, when the table knows nothi
 
 
 def _read_bench(path: str) -> dict:
-  """{(algo, dtype): {S: updates/s of all S seeds}} of a bench table (the slower of duplicate
+  """{(algo, dtype): {S: updates/s of all S seeds}} of a bench table (a committed one, whose
+  "runs" are experiments.bench outputs, or one experiments.bench output: the lease chain's) (the slower of duplicate
   entries: kernels, capacities) from the current step's rows (a reference commit's, code=base,
   and failed cases, with an error, are left out); CampaignError naming the file when it cannot be
   read or is not such a table."""
@@ -22,7 +23,7 @@ def _read_bench(path: str) -> dict:
   try:
     with open(path) as f:
       bench = json.load(f)
-    for run in bench["runs"]:
+    for run in bench["runs"] if "runs" in bench else [bench]:  # committed tables, or one bench
       for r in run["fused"]:
         if r.get("code", "current") != "current" or "error" in r:
           continue

@@ -8,7 +8,8 @@
 #               whose smoke failed is skipped, so no long stage starts that would fail.
 #   data_<task> the datasets of the campaign, one process per task, all at once on the CPU
 #               (adaptive_q.data builds a file once: a job that needs it waits for its builder)
-#   bench       the update benchmark on the GPU meanwhile
+#   bench       the update benchmark on the GPU meanwhile (BENCH_ARGS); the campaign's time model
+#               reads its table beside the committed ones
 #   campaign    the campaign's jobs, each starting as soon as its own dataset exists
 #   profile     the step profile (experiments/lease_profile.sh), only when the update code
 #               changed since the last committed profile (experiments/lease/update_hash.sh)
@@ -23,8 +24,10 @@
 set -u
 J=${AQ_JOBS:-/tmp/aq}
 here=experiments/lease
-BENCH_ARGS=${BENCH_ARGS:-"--algos=gcql --base_algos=gcql --seeds=20,1 --dtypes=float32,bfloat16 \
---cql_kernels=xla --capacity_variants=default,coarse --updates=500 --repeats=2 --naive_updates=0"}
+# the bench measures what the planner's tables lack (the updates/s of cql and redq programs of 1 and
+# 2 learners; the committed tables have them at 5 only) and its table joins them for the campaign
+BENCH_ARGS=${BENCH_ARGS:-"--algos=cql,redq --seeds=1,2 --dtypes=float32 --updates=300 --repeats=1 \
+--naive_updates=0 --variant_pack= --base_algos="}
 SMOKE_BENCH_ARGS=${SMOKE_BENCH_ARGS:-"--seeds=1 --updates=10 --repeats=1 --variant_pack= --dtypes=float32 \
 --profile=quick --dataset_size=10000"}
 SMOKE_PROFILE_ARGS=${SMOKE_PROFILE_ARGS:-"--cases=gcql:1,gcql:1:base --updates=10"}
@@ -102,6 +105,8 @@ else
 fi
 # 4. the campaign's jobs
 if [ $go_campaign = 1 ]; then
+  [ -s "$J/bench/bench_updates.json" ] && run_args+=(--bench="$(python3 -c \
+    'from experiments.campaign.timing import DEFAULT_BENCH; print(DEFAULT_BENCH)'),$J/bench/bench_updates.json")
   stage campaign python3 -m experiments.campaign run "${run_args[@]}" --minutes="${CAMPAIGN_MIN:-15}"
 else
   skip campaign "smoke_datasets, smoke_runs or smoke_plan failed"
