@@ -150,6 +150,35 @@ def test_the_queue_runs_table1_then_the_figures_cheapest_first(empty_queue):
       "table1_random/hopper_random/gcql/s0")
 
 
+def test_table1_marks_the_cells_outside_the_papers_std():
+  """A Table 1 cell whose mean max score lies outside the paper's mean ± std is marked and
+  listed under the table; inside it, or where the paper gives one number (AWAC), it is not."""
+  exp = layout.PAPER[0]
+  assert exp.table1
+  campaign = campaign_spec.load_campaign(os.path.join(REPO, "experiments", "campaigns",
+                                                      "table1.py"))
+  table = {(t, c): cells.Cell(t, c, (0, 1), ()) for t in campaign.tasks for c in campaign.columns}
+  done = {("hopper_random", "gcql"): [40.0, 40.0],      # 40 < 84 - 40 = 44: below
+          ("walker2d_random", "gcql"): [20.0, 86.0],    # 53: the paper's mean, inside
+          ("halfcheetah_random", "cql"): [50.0, 51.0],  # 50.5 > 46 + 4 = 50: above
+          ("hopper_random", "awac"): [0.0, 1.0]}        # the paper's 63 has no std: unmarked
+  for key, scores in done.items():
+    table[key].done, table[key].max_scores = [0, 1], scores
+  text = page.table1_markdown(exp, campaign, table)
+  row = {line.split(" | ")[0][2:]: line.split(" | ")[1:] for line in text.splitlines()
+         if line.startswith("| ") and " | " in line}
+  assert row["hopper-random"][0] == "40.0 ± 0.0 (2/2) ↓"
+  assert row["walker2d-random"][0] == "53.0 ± 33.0 (2/2)"
+  assert row["halfcheetah-random"][2] == "50.5 ± 0.5 (2/2) ↑"
+  assert row["hopper-random"][6] == "0.5 ± 0.5 (2/2)"
+  assert ("Outside it so far: hopper-random GCQL (below), halfcheetah-random CQL (above);"
+          in text)
+  assert numbers.outside("hopper_random", "gcql", 44.0) == ""  # the bound itself is inside
+  table[("hopper_random", "gcql")].max_scores = [84.0, 84.0]
+  table[("halfcheetah_random", "cql")].max_scores = [46.0, 46.0]
+  assert "No cell done so far lies outside it." in page.table1_markdown(exp, campaign, table)
+
+
 def test_the_page_renders_with_no_runs(empty_queue, tmp_path):
   root, model, entries = empty_queue
   out = str(tmp_path / "paper")
@@ -222,7 +251,8 @@ def test_two_tiny_campaigns_run_into_the_page(tmp_path):
   ours = f"{best.mean():.1f} ± {best.std():.1f}"
   both = f"max {ours}, final {final.mean():.1f} ± {final.std():.1f} (2/2)"
   rows = [line for line in text.splitlines() if line.startswith("| hopper-random |")]
-  assert rows == [f"| hopper-random | {ours} (2/2) | 84±40 |",  # Table 1, the paper's beside
+  mark = " ↓" if best.mean() < 84 - 40 else " ↑" if best.mean() > 84 + 40 else ""
+  assert rows == [f"| hopper-random | {ours} (2/2){mark} | 84±40 |",  # Table 1, the paper's beside
                   f"| hopper-random | {both} |",  # its curves' numbers
                   f"| hopper-random | {both} | no runs (0/2) |"]  # the figure: gcql reused
   job, = planner.plan(campaign_spec.load_campaign(str(figure)), root, 30, MODEL)

@@ -41,3 +41,14 @@ def table1_text(task: str, method: str) -> str:
   if value is None:
     return ""
   return f"{value[0]}±{value[1]}" if isinstance(value, tuple) else str(value)
+
+
+def outside(task: str, method: str, mean: float) -> str:
+  """'below' or 'above' when `mean` (ours, the max normalized score's mean over the seeds done)
+  lies outside the paper's mean ± std for that cell, '' inside it or where the paper gives no
+  std (AWAC's single numbers, the medium-replay rows it leaves out)."""
+  value = TABLE1.get(task, {}).get(method)
+  if not isinstance(value, tuple):
+    return ""
+  low, high = value[0] - value[1], value[0] + value[1]
+  return "below" if mean < low else "above" if mean > high else ""

@@ -19,6 +19,7 @@ from experiments.paper import numbers, queue
 from experiments.paper.layout import Experiment
 
 EMPTY = "no runs"
+MARKS = {"below": "↓", "above": "↑"}  # a Table 1 cell outside the paper's mean ± std
 
 
 def score_text(values: list) -> str:
@@ -58,11 +59,23 @@ def table1_markdown(exp: Experiment, campaign: campaign_spec.Campaign, cells: di
       head += [f"{name} (ours)", f"{name} (paper)"]
     rule += ["---", "---"]
   lines = ["| " + " | ".join(head) + " |", "|" + "|".join(rule) + "|"]
+  far = []
   for task in campaign.tasks:
     row = [task_name(task)]
     for column in campaign.columns:
-      row += [cell_text(cells[(task, column)]), numbers.table1_text(task, column) or "-"]
+      cell, side = cells[(task, column)], ""
+      if cell.done:
+        side = numbers.outside(task, column, cells_lib.mean_std(cell.max_scores)[0])
+      if side:
+        far.append(f"{task_name(task)} {exp.label(column)} ({side})")
+      row += [cell_text(cell) + (f" {MARKS[side]}" if side else ""),
+              numbers.table1_text(task, column) or "-"]
     lines.append("| " + " | ".join(row) + " |")
+  lines += ["", f"{MARKS['below']} / {MARKS['above']}: our mean is below / above the paper's mean "
+            "± std. " + (f"Outside it so far: {', '.join(far)}; each wants a cause looked for in "
+                         "our datasets (`experiments/results/datasets.md`), protocol and "
+                         "evaluation before it counts as a finding." if far else
+                         "No cell done so far lies outside it.")]
   return "\n".join(lines) + "\n"
 
 
