@@ -12,7 +12,8 @@ UTD 1: 1K updates per 1K env steps, batch 256, learned temperature) on an empty 
 Artifacts (adaptive_q/data/policies/ by default, see adaptive_q.data.behavior):
   <env>_medium.npz / .json, <env>_medium_replay.hdf5, and with --expert <env>_expert.npz / .json.
 Run log (experiments/results/behavior/<env>_s<seed>/): config.json, metrics.jsonl (one record
-per evaluation), summary.json.
+per evaluation), summary.json (the targets; `saved`: the snapshots saved; `reached`: whether each
+level's saved snapshot has a tested return, the one its rule compares, of at least the target).
 
 The run is `Trainer.run` with the snapshot rule (`SnapshotRule`) as its boundary hook and no
 per-iteration evaluation of its own. Resumable: every --checkpoint_every env steps and when it
@@ -346,12 +347,19 @@ class SnapshotRule:
     self.last_checkpoint = self.trainer.env_steps
 
   def finish(self, levels: list) -> None:
-    """The expert snapshot (with --expert), summary.json; exit status 2 without a medium one."""
+    """The expert snapshot (with --expert), summary.json; exit status 2 without a medium one.
+
+    An expert snapshot is saved whether or not it reached the expert target (the best one of the
+    run), so summary.json's `reached` compares each saved snapshot's tested return with its
+    target (_tested_return) and `saved` lists the snapshots."""
     if _EXPERT.value and self.best is not None:
       self.saved["expert"] = self._snapshot("expert", *self.best)
     summary = {"env": self.env_name, "seed": self.seed, "env_steps": self.trainer.env_steps,
                "wall_time_s": round(time.time() - self.start, 1), "targets": self.targets,
-               "reached": {lv: lv in self.saved for lv in levels},
+               "reached": {lv: lv in self.saved
+                           and _tested_return(lv, self.saved[lv]) >= self.targets[lv]
+                           for lv in levels},
+               "saved": [lv for lv in levels if lv in self.saved],
                "snapshots": {lv: {k: m[k] for k in ("env_steps", "eval_return_mean",
                                                     "eval_return_std",
                                                     "stochastic_eval_return_mean")}
@@ -362,6 +370,16 @@ class SnapshotRule:
       print(f"medium target {self.targets['medium']:.0f} not reached in {self.trainer.env_steps} "
             "steps", flush=True)
       sys.exit(2)
+
+
+def _tested_return(level: str, meta: dict) -> float:
+  """The return of a saved snapshot that the rule compares with its level's target: the
+  stochastic policy's for a medium snapshot taken under --medium_rule=stochastic, else (expert,
+  or a medium one under the deterministic rule or from before --medium_rule, which tested
+  tanh(mean)) the deterministic evaluation's."""
+  if level == "medium" and meta.get("medium_rule", "deterministic") == "stochastic":
+    return meta["stochastic_eval_return_mean"]
+  return meta["eval_return_mean"]
 
 
 def _one_seed(params):

@@ -225,6 +225,26 @@ def test_medium_rule_tests_the_return_it_names(tmp_path):
   rc, meta = _train_behavior(tmp_path, "higher", higher, between)
   assert rc == 0 and meta["medium_rule"] == higher
   assert max(det, sto) >= meta["target_return"] > min(det, sto)
+  summary = lambda name: json.load(open(tmp_path / name / "wd" / "summary.json"))
+  assert summary("higher")["reached"] == {"medium": True}  # on the return the rule tested
+  assert summary("lower")["reached"] == {"medium": False} and summary("lower")["saved"] == []
+
+
+def test_summary_reached_is_the_target_not_the_snapshot(tmp_path):
+  """summary.json's `reached` says whether each saved snapshot's tested return (the
+  deterministic one for expert) is at least its target, `saved` which snapshots were saved:
+  a run whose expert snapshot is below the expert target saves it without reaching it."""
+  summary = lambda d: json.load(open(d / "wd" / "summary.json"))
+  below = tmp_path / "below"  # any return is medium; an untrained net is no expert
+  assert _behavior_main(below, "--max_steps=1000", "--expert", "--medium_fraction=1e-6") == 0
+  s, expert = summary(below), json.load(open(below / "pol" / "hopper_expert.json"))
+  assert s["saved"] == ["medium", "expert"]
+  assert expert["eval_return_mean"] < expert["target_return"] == s["targets"]["expert"]
+  assert s["reached"] == {"medium": True, "expert": False}
+  above = tmp_path / "above"
+  assert _behavior_main(above, "--max_steps=1000", "--expert", "--medium_fraction=1e-6",
+                        "--expert_fraction=1e-6") == 0
+  assert summary(above)["reached"] == {"medium": True, "expert": True}
 
 
 def test_behaviour_run_resumes_from_the_trainers_checkpoint(tmp_path, capsys):
