@@ -238,9 +238,9 @@ def test_summary_reached_is_the_target_not_the_snapshot(tmp_path):
   below = tmp_path / "below"  # any return is medium; an untrained net is no expert
   assert _behavior_main(below, "--max_steps=1000", "--expert", "--medium_fraction=1e-6") == 0
   s, expert = summary(below), json.load(open(below / "pol" / "hopper_expert.json"))
-  assert s["saved"] == ["medium", "expert"]
   assert expert["eval_return_mean"] < expert["target_return"] == s["targets"]["expert"]
   assert s["reached"] == {"medium": True, "expert": False}
+  assert s["saved"] == ["medium", "expert"]
   above = tmp_path / "above"
   assert _behavior_main(above, "--max_steps=1000", "--expert", "--medium_fraction=1e-6",
                         "--expert_fraction=1e-6") == 0
