@@ -35,10 +35,20 @@ D4RL_V0_EPISODES = {"hopper_expert": "1,029", "hopper_medium": "3,064",
                     "walker2d_medium": "5,315"}
 
 
+BEHAVIOUR_KEYS = ("behaviour_env_steps", "behaviour_eval_return_mean")
+EXPERT_SHORT = 0.9  # an expert snapshot below this fraction of D4RL's reference is called out
+
+
+def _metadata(path) -> dict:
+  """The file's `metadata/` entries that say which behaviour snapshot made it."""
+  return {k.split("/", 1)[1]: v for k, v in
+          data.read_d4rl(path, keys=[f"metadata/{k}" for k in BEHAVIOUR_KEYS]).items()}
+
+
 def _behaviour(task: str, path) -> str:
   """Where the data came from, from the file's own metadata."""
   kind = data.TASKS[task][1]
-  m = {k.split("/", 1)[1]: v for k, v in data.read_d4rl(path).items() if k.startswith("metadata/")}
+  m = _metadata(path)
   if kind == "random":
     return "uniform actions"
   if kind == "medium_expert":
@@ -98,9 +108,39 @@ def render(rows: list[dict], missing: list[str]) -> str:
       "counts for the v0 files. D4RL publishes no per-dataset return statistics that we "
       "checked, so those columns have no D4RL counterpart.",
   ]
+  lines += _expert_text(rows)
   if missing:
     lines += ["", "Not built (artifact missing or not generated yet): " + ", ".join(missing) + "."]
   return "\n".join(lines) + "\n"
+
+
+def _expert_text(rows: list[dict]) -> list[str]:
+  """A paragraph on the expert rows: where their policies came from and each one's deterministic
+  evaluation against D4RL's reference return (REF_MAX_SCORE), calling out the envs whose expert
+  stopped well below it (their expert and medium_expert rows are weaker than D4RL's)."""
+  experts = [(data.TASKS[r["task"]][0], r["behaviour_return"]) for r in rows
+             if data.TASKS[r["task"]][1] == "expert" and r.get("behaviour_return") is not None]
+  if not experts:
+    return []
+  scores = []
+  short = []
+  for env, ret in experts:
+    ref = data.reference_scores(env)[1]
+    scores.append(f"{env} {ret:,.0f} of {ref:,.0f} ({100 * ret / ref:.0f} %)")
+    if ret < EXPERT_SHORT * ref:
+      short.append(env)
+  text = ("Expert rows: 1M steps of the stochastic actions of the env's shipped `<env>_expert` "
+          "snapshot, the best deterministic evaluation of a SAC run from scratch that stops at "
+          "D4RL's reference return or at its budget of 1M env steps (`python -m "
+          "experiments.train_behavior --env=<env> --expert`; run logs "
+          "`experiments/results/behavior/<env>_expert_s0/`); a medium_expert row is the medium "
+          "file up to its last complete episode, then the expert file. The snapshot's "
+          "deterministic return against D4RL's reference: " + ", ".join(scores) + ".")
+  if short:
+    text += (f" {' and '.join(short)}'s expert stopped below the reference at the 1M-step "
+             f"budget (D4RL's expert was trained further), so {'its' if len(short) == 1 else 'their'}"
+             f" expert and medium_expert rows are weaker than D4RL's.")
+  return ["", text]
 
 
 def main(argv):
@@ -119,6 +159,8 @@ def main(argv):
       continue
     row = stats(task, path)
     row["behaviour"] = _behaviour(task, path)
+    ret = _metadata(path).get("behaviour_eval_return_mean")
+    row["behaviour_return"] = None if ret is None else float(ret)
     rows.append(row)
     print(f"{task}: {row['rows']} rows, {row['episodes']} episodes, "
           f"mean {row.get('mean', float('nan')):.1f}", flush=True)

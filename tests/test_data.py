@@ -381,7 +381,9 @@ def test_registry_names(monkeypatch, tmp_path):
   assert data.dataset_path("hopper_medium_expert") == tmp_path / "hopper_medium_expert-v0aq.hdf5"
   with pytest.raises(data.DatasetError, match="Unknown task 'hopper'.*hopper_random"):
     data.get_dataset("hopper")
-  # no expert behaviour policy is shipped yet: the error names the command that trains it
+  # a missing expert behaviour policy (an empty policy dir: all three envs' now ship) is
+  # reported with the command that trains it
+  monkeypatch.setenv("ADAPTIVE_Q_POLICY_DIR", str(tmp_path / "no_policies"))
   with pytest.raises(data.DatasetError,
                      match="halfcheetah expert behaviour policy is missing.*train_behavior --env=halfcheetah --expert"):
     data.get_dataset("halfcheetah_expert")
@@ -460,3 +462,20 @@ def test_make_datasets_summary(tmp_path, hopper):
   n_eps = len(data.episode_returns(hopper))
   assert line.startswith(f"hopper_random: 3000 rows, {n_eps} episodes, return mean")
   assert "normalized" in line and data.dataset_checksum(path)[:16] in line
+
+
+def test_dataset_table_names_the_expert_gap():
+  """datasets.md's paragraph on the expert rows: each snapshot's return against D4RL's
+  reference, and the envs whose expert is well below it named as weaker than D4RL's."""
+  from experiments import dataset_table
+  row = lambda task, ret: {"task": task, "rows": 10, "episodes": 1, "terminals": 0, "mean": 1.0,
+                           "min": 1.0, "max": 1.0, "normalized": 1.0, "behaviour": "",
+                           "behaviour_return": ret}
+  text = dataset_table.render([row("walker2d_expert", 4539.06), row("halfcheetah_expert", 8311.1),
+                               row("halfcheetah_medium", 4254.4)], [])
+  assert "walker2d 4,539 of 4,592 (99 %), halfcheetah 8,311 of 12,135 (68 %)." in text
+  assert ("halfcheetah's expert stopped below the reference at the 1M-step budget (D4RL's expert "
+          "was trained further), so its expert and medium_expert rows are weaker than D4RL's."
+          in text)
+  assert "walker2d's expert" not in text
+  assert "Expert rows" not in dataset_table.render([row("halfcheetah_medium", 4254.4)], [])
