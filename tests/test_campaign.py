@@ -93,11 +93,14 @@ def test_plan_packs_seeds_within_the_budget(setup, tmp_path):
   paper = campaign_spec.load_campaign("table1_random")
   tables = ",".join(os.path.join(REPO, t) for t in timing.DEFAULT_BENCH.split(","))
   default = timing.TimeModel.from_flags(tables, [], 0.75, 90, 150)
-  assert timing.DEFAULT_BENCH.split(",") == [  # the newest: gcql at 1 and 20 learners, the rest at 5
-      "experiments/results/lease_h100_2026-12-24_8838dab/bench_updates.json",
-      "experiments/results/lease_h100_2026-12-24_9a9caee/bench_others.json"]
+  assert timing.DEFAULT_BENCH.split(",") == [  # the newest: gcql at 1 and 20 learners, the rest
+      "experiments/results/lease_h100_2026-12-24_8838dab/bench_updates.json",  # at 5, then 1-2
+      "experiments/results/lease_h100_2026-12-24_9a9caee/bench_others.json",
+      "experiments/results/lease_h100_2026-12-25_e180a7e/bench_small_s.json"]
   assert default.measured() == ["awac", "cql", "gcql", "redq", "td3bc"]
   assert default.step_s("cql", "float32", 5) == (pytest.approx(5 / 4029, rel=1e-3), "table")
+  assert default.step_s("cql", "float32", 1) == (pytest.approx(1 / 2072, rel=1e-3), "table")
+  assert default.step_s("redq", "float32", 2) == (pytest.approx(2 / 7064, rel=1e-3), "table")
   # the slower of two capacity rows at S=20, not d9295fe's 3,164 (code=base)
   assert default.step_s("gcql", "float32", 20) == (pytest.approx(20 / 5625, rel=1e-3), "table")
   assert default.step_s("gcql", "bfloat16", 1)[0] == pytest.approx(1 / 3698, rel=1e-3)

@@ -7,9 +7,10 @@ import math
 from experiments.campaign.spec import CampaignError
 
 # TimeModel's tables (--bench: one or more, comma-separated): GCQL at 8838dab, the other methods
-# at 9a9caee, each on an H100
+# at 9a9caee (5 learners) and e180a7e (1 and 2 learners), each on an H100
 DEFAULT_BENCH = ("experiments/results/lease_h100_2026-12-24_8838dab/bench_updates.json,"
-                 "experiments/results/lease_h100_2026-12-24_9a9caee/bench_others.json")
+                 "experiments/results/lease_h100_2026-12-24_9a9caee/bench_others.json,"
+                 "experiments/results/lease_h100_2026-12-25_e180a7e/bench_small_s.json")
 FALLBACK_UPDATES_PER_S = 500.0  # all seeds together, when the table knows nothing at all
 
 
