@@ -89,6 +89,8 @@ tar -C "$J" -czf "$OUT/measured.tgz" --exclude='*.xplane.pb.gz' --exclude='*.hdf
 tar -C "$J" -czf "$OUT/traces.tgz" $(cd "$J" && find prof -name '*.xplane.pb.gz' 2>/dev/null) 2>/dev/null
 C=$(cat "$J/campaign_name" 2>/dev/null)
 CN=$(basename "${C:-none}" .py)
+# an unfinished run's checkpoint up to --max_checkpoint_mib (grid.MAX_CHECKPOINT_MIB, 14), the
+# same default the chain's plan and run split jobs by: what the planner lets span leases travels
 [ -n "$C" ] && [ -d "$J/results/$CN" ] && python3 -m experiments.campaign pack \
-  --campaign="$C" --results_root="$J/results" --logs="$J" --out="$OUT/$CN.tgz" --max_checkpoint_mib=14
+  --campaign="$C" --results_root="$J/results" --logs="$J" --out="$OUT/$CN.tgz"
 ls -la "$OUT"

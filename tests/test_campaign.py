@@ -2,6 +2,7 @@
 packed on the "device", collected and reported; experiments.run --max_minutes; submitit."""
 import dataclasses
 import json
+import math
 import os
 import signal
 import subprocess
@@ -111,9 +112,132 @@ def test_plan_packs_seeds_within_the_budget(setup, tmp_path):
   assert sum(j.num_seeds for j in jobs) == 45 and not any(j.split for j in jobs)
   assert all(j.estimate_s + 150 <= 20 * 60 for j in jobs)
   assert [j.num_seeds for j in jobs[:10]] == [1] * 5 + [2, 2, 1] + [3, 2]  # gcql, cql, redq
-  jobs = planner.plan(paper, str(tmp_path), 10 * 60, model)  # one gcql learner needs 11.2 min: pack 5
+  # one gcql learner needs 11.2 min; where any checkpoint travels (a disk that stays): pack 5,
   # 1M updates x 5 / 2967 s / 0.75 = 2247 s over leases of 600 - 90 - 150 s: 7
+  jobs = planner.plan(paper, str(tmp_path), 10 * 60, model, max_checkpoint_mib=math.inf)
   assert jobs[0].split and jobs[0].num_seeds == 5 and jobs[0].leases == 7
+  # a paper checkpoint (~15.4 MiB for one learner) does not travel: one seed per job, too long
+  jobs = planner.plan(paper, str(tmp_path), 10 * 60, model)
+  assert [(j.num_seeds, j.split, j.too_long) for j in jobs[:5]] == [(1, False, True)] * 5
+
+
+# A campaign of one paper-protocol task (1M updates: 100K + 90 x 10K; 90K online rows), its
+# dataset named (none to build); at 2,000 updates/s for one seed and 3,000 for two and 90 s
+# startup, one learner takes 590 s, two 757 s: neither fits a 7-min job, both reach their first
+# checkpoint (100K updates) within it. The "tiny" column runs the same schedule with small nets
+# and 9K online rows (T_on = 100): its checkpoint is small.
+PAPER_LIKE = """def get_config():
+  return dict(tasks=["hopper_random"], algos=["gcql"], seeds=2, profile="paper", overrides={},
+              variants={"tiny": dict(algo="gcql", overrides=dict(
+                  hidden_dims=[32, 32], t_online=100, online_steps=9_000, t_start=500))},
+              datasets={"hopper_random": "%s"}, pack_variants=False)
+"""
+PAPER_MODEL = timing.TimeModel({("gcql", "float32"): {1: 2000.0, 2: 3000.0}}, 1.0, 90.0, 0.0)
+PAPER_RATES = ["--bench=", "--updates_per_s=gcql:1=2000", "--updates_per_s=gcql:2=3000",
+               "--startup_s=90", "--efficiency=1", "--dataset_s=0", "--budget_min=7"]
+
+
+def paper_like(tmp_path) -> str:
+  """PAPER_LIKE's campaign file, with a dataset of 100 rows (the campaign checks it reads)."""
+  write_d4rl(tmp_path / "data.hdf5", generate_random("hopper", 100, seed=0),
+             {"task": "hopper_random"})
+  (tmp_path / "paper_like.py").write_text(PAPER_LIKE % (tmp_path / "data.hdf5"))
+  return str(tmp_path / "paper_like.py")
+
+
+def test_a_job_whose_checkpoint_cannot_travel_is_not_split(tmp_path):
+  """A paper-size checkpoint (~15.4 MiB for one gcql learner by the run's end) is over
+  --max_checkpoint_mib (14): a job too long for one lease cannot continue on the next, so its
+  seeds are one-seed jobs, each too long, with a note, not one job split across leases. The same
+  schedule with a small checkpoint still splits (s0-1: 667 s over 420 - 90 s a lease: 3); and
+  --max_checkpoint_mib decides: at 20 one learner's travels, two learners' do not."""
+  spec = paper_like(tmp_path)
+  common = [f"--campaign={spec}", f"--results_root={tmp_path / 'results'}", *PAPER_RATES]
+  out = in_process.campaign("plan", *common)
+  assert out.returncode == 0, out.stdout + out.stderr
+  rows = [line.split() for line in out.stdout.splitlines() if line[:3].strip().isdigit()]
+  assert [r[1] for r in rows] == ["hopper_random/gcql/s0", "hopper_random/gcql/s1",
+                                  "hopper_random/tiny/s0-1"]
+  assert [" ".join(r[5:]) for r in rows] == ["table; one longer lease"] * 2 + ["table; ~3 leases"]
+  notes = [line for line in out.stdout.splitlines() if line.startswith("note:")]
+  assert notes[:2] == [
+      f"note: job {i} (hopper_random gcql x1) needs 9.8 min, more than one 7-min job, and its "
+      "checkpoint (~15.4 MiB by the run's end) is over --max_checkpoint_mib=14, so it cannot "
+      "continue on another lease: it needs a lease that long (`campaign run --minutes`, which "
+      "skips it while fewer minutes are left) or a smaller protocol" for i in (1, 2)]
+  assert len(notes) == 3 and "runs across ~3 leases" in notes[2]
+  assert "that checkpoint (~2.1 MiB by the run's end) must come back" in notes[2]
+  assert "(2 of them longer: one per too long job)" in out.stdout
+
+  campaign, model = campaign_spec.load_campaign(spec), PAPER_MODEL
+  root = str(tmp_path / "results")
+  jobs = planner.plan(campaign, root, 420, model, max_checkpoint_mib=20)
+  assert [(j.column, j.num_seeds, j.split, j.too_long, j.leases) for j in jobs] == [
+      ("gcql", 1, True, False, 2), ("gcql", 1, True, False, 2), ("tiny", 2, True, False, 3)]
+  jobs = planner.plan(campaign, root, 420, model, max_checkpoint_mib=40)
+  assert [(j.column, j.num_seeds, j.split) for j in jobs] == [("gcql", 2, True), ("tiny", 2, True)]
+  assert planner.plan(campaign, root, 420, model)[0].checkpoint_bytes == pytest.approx(
+      15.43 * 2 ** 20, rel=1e-3)
+
+
+def test_campaign_run_skips_a_too_long_job_it_cannot_finish(tmp_path, monkeypatch, capsys):
+  """`campaign run` starts no job it cannot finish in the minutes left: a too-long job (its
+  checkpoint would not come back) is skipped, not stopped before, so the jobs after it still run;
+  exit 75, the skips logged. With minutes enough, it runs."""
+  campaign, model = campaign_spec.load_campaign(paper_like(tmp_path)), PAPER_MODEL
+  root = str(tmp_path / "results")
+  jobs = planner.plan(campaign, root, 420, model)
+  assert [(j.column, j.too_long) for j in jobs] == [("gcql", True), ("gcql", True), ("tiny", False)]
+  started = []
+  real_start = campaign_jobs._start
+
+  def start(argv, logs, **popen):  # a stand-in process: what runs is not the point here
+    started.append(next(a for a in argv if a.startswith("--workdir=")))
+    return real_start([sys.executable, "-c", "print('ran')"], logs)
+
+  monkeypatch.setattr(campaign_jobs, "_start", start)
+  tiny = jobs[2].workdir
+  assert campaign_jobs.execute(campaign, root, jobs[1:], model, minutes=8) == 75
+  assert started == [f"--workdir={tiny}"]
+  out = capsys.readouterr().out
+  assert (f"skipping {jobs[1].workdir}: it needs ~9.8 min and 8.0 are left, and its checkpoint "
+          "(~15.4 MiB) is too big to continue on another lease: it runs when 10 min are left "
+          "for it (--minutes)") in out
+  log = [json.loads(line) for line in open(f"{root}/paper_like/campaign_log.jsonl")]
+  assert [e["event"] for e in log] == ["start", "skip", "job"]
+  assert "rc" not in log[1] and log[2]["rc"] == 0
+  assert campaign_jobs.execute(campaign, root, jobs[:1], model, minutes=11) == 0
+  assert started[1:] == [f"--workdir={jobs[0].workdir}"]
+
+
+@pytest.mark.parametrize("algo,num_seeds", [("gcql", 2), ("cql", 1), ("td3bc", 1), ("off2on", 1)])
+def test_the_checkpoint_estimate_is_the_size_of_a_real_one(tmp_path, algo, num_seeds):
+  """checkpoint_bytes against the folder Checkpointer.save writes (what pack weighs) at the run's
+  end, every online row filled, at small shapes (where the npz headers and the collectors weigh
+  the most): within 5% (it leaves out meta.json, which holds the records)."""
+  from adaptive_q import config as config_lib, envs
+  from adaptive_q.checkpoint import Checkpointer
+  from adaptive_q.loop import Trainer
+  from experiments.campaign.checkpoint_size import checkpoint_bytes
+  flags = {k: v for k, v in TINY.items() if k in config_lib.CONFIG_FLAGS}
+  config = config_lib.make_config("hopper_random", algo, "quick", num_seeds=num_seeds,
+                                  overrides=config_lib.flag_overrides(flags))
+  trainer = Trainer(config, envs.make("hopper", backend="gymnasium"),
+                    generate_random("hopper", 300, seed=0), lambda r: r)
+  s, n = config.schedule, config.schedule.online_steps
+  rows = {k: np.ones((num_seeds, n) + v.shape[2:], v.dtype)
+          for k, v in trainer.device_replay.online.items()}
+  trainer.device_replay = trainer.layout.add_rows(trainer.device_replay, rows)
+  trainer.iteration = trainer.num_iterations
+  trainer.pending = {"iteration": trainer.iteration, "env_steps": n,
+                     "updates": s.t_initial + trainer.num_iterations * s.t_offline}
+  arrays, meta = trainer.snapshot(trainer._settle())
+  assert arrays["online/rewards"].shape == (num_seeds, n)
+  Checkpointer(str(tmp_path / "run" / "checkpoints")).save(
+      trainer.iteration, arrays, {**meta, "records": [], "wall_time": 1.0})
+  path, real = campaign_archive.newest_checkpoint(str(tmp_path / "run"))
+  assert checkpoint_bytes(config) == pytest.approx(real, rel=0.05)
+  assert checkpoint_bytes(config) >= os.path.getsize(os.path.join(path, "arrays.npz"))
 
 
 def test_cli_rejects_bad_campaigns_in_one_line(setup, tmp_path):
@@ -344,6 +468,19 @@ def test_plan_packs_tasks_of_one_env_within_the_budget(setup, tmp_path):
   assert rest.tasks == tasks[2:] and not rest.resume
   assert "hopper_random+hopper_medium/gcql/s0-1 (resume)" in planner.describe(campaign, root, [resume],
                                                                           MODEL, 30)
+
+
+def test_an_unfinished_run_without_a_checkpoint_is_no_resume(setup, tmp_path):
+  """A run directory a job left before its first checkpoint (grid's updates_done 0) is planned
+  into the same folder, but it starts over: all its updates left, not shown as a resume."""
+  campaign, root = campaign_spec.load_campaign(setup[0]), str(tmp_path / "results")
+  path = f"{root}/tiny/hopper_random/gcql/s0-1"
+  fake_unfinished_run(path, (0, 1), 100)
+  os.remove(f"{path}/checkpoints/iter_000001/meta.json")
+  job = planner.plan(campaign, root, 21, MODEL)[0]
+  assert (job.workdir, job.resume, job.updates_left) == (path, False, 150)
+  text = planner.describe(campaign, root, [job], MODEL, 21)
+  assert "  hopper_random/gcql/s0-1  " in text and "(resume)" not in text
 
 
 def test_packed_campaign_job_killed_resumes_per_cell(setup, tmp_path):

@@ -86,7 +86,7 @@ def test_chain_args_datasets_and_toy_runs(tmp_path):
   assert len(runs) == 2 and all(r.startswith("python3 -m experiments.run --config=hopper_random")
                                 for r in runs)
   assert "--workdir=/o/hopper_random_gcql_long" in runs[1]
-  assert runs[1].index("--online_steps=1000000") < runs[1].index("--online_steps=200")
+  assert runs[1].index("--online_steps=10000") < runs[1].index("--online_steps=200")
   assert f"--dataset_path={registry.dataset_path('hopper_random', 2000)}" in runs[0]
   assert chain_args.dataset_tasks(load_campaign("table1_random")) == [
       "hopper_random paper", "walker2d_random paper", "halfcheetah_random paper"]

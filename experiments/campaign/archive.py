@@ -79,7 +79,8 @@ def _check_pack_paths(campaign_dir: str, out: str) -> None:
                        "another --out")
 
 
-def pack(campaign_dir: str, out: str, logs: str | None = None, max_checkpoint_mib: float = 8.0,
+def pack(campaign_dir: str, out: str, logs: str | None = None,
+         max_checkpoint_mib: float = grid.MAX_CHECKPOINT_MIB,
          checkpoints: bool = True) -> list[str]:
   """Writes the archive `out`; returns its member names. Drops the checkpoints when the archive
   would exceed MAX_ARCHIVE_BYTES. CampaignError when there is no campaign folder or no folder

@@ -8,8 +8,8 @@ import sys
 from absl import app, flags
 
 from experiments.campaign import archive, grid, jobs, plan, timing
-from experiments.campaign.grid import (campaign_dir, cell_states, count_text, damage_text,
-                                       damaged_runs, stale_text, status_text)
+from experiments.campaign.grid import (MAX_CHECKPOINT_MIB, campaign_dir, cell_states, count_text,
+                                       damage_text, damaged_runs, stale_text, status_text)
 from experiments.campaign.spec import CampaignError, load_campaign
 from experiments.campaign.timing import DEFAULT_BENCH, TimeModel
 
@@ -44,8 +44,12 @@ def define_flags(flag_values: flags.FlagValues = FLAGS):
   flags.DEFINE_string("out", None, "pack: the archive to write.", **on)
   flags.DEFINE_string("logs", None, "pack: a folder of job logs to include (device.sh's "
                       "/tmp/aq).", **on)
-  flags.DEFINE_float("max_checkpoint_mib", 8.0, "pack: include an unfinished run's newest "
-                     "checkpoint only when it is at most this big.", **on)
+  flags.DEFINE_float("max_checkpoint_mib", MAX_CHECKPOINT_MIB, "The biggest checkpoint that "
+                     "travels from one lease to the next: pack includes an unfinished run's newest "
+                     "checkpoint only when it is at most this big; plan, run and submit let a job "
+                     "span leases only when its runs' checkpoints, estimated at their end "
+                     "(experiments/campaign/checkpoint_size.py), are no bigger. Where run "
+                     "directories stay (a cluster's shared disk), pass a large value.", **on)
   flags.DEFINE_string("archive", None, "collect: an archive written by pack.", **on)
 
 
@@ -70,12 +74,12 @@ def main(argv):
     if command == "status":
       print(status_text(campaign, FLAGS.results_root))
       return
+    if not 0 <= FLAGS.max_checkpoint_mib < math.inf:
+      raise CampaignError(f"--max_checkpoint_mib={FLAGS.max_checkpoint_mib:g} must be a finite "
+                          "number of MiB >= 0")
     if command == "pack":
       if not FLAGS.out:
         raise CampaignError("pack needs --out=PATH.tgz")
-      if not 0 <= FLAGS.max_checkpoint_mib < math.inf:
-        raise CampaignError(f"--max_checkpoint_mib={FLAGS.max_checkpoint_mib:g} must be a finite "
-                            "number of MiB >= 0")
       archive.pack(campaign_dir(campaign, FLAGS.results_root), FLAGS.out, FLAGS.logs,
                    FLAGS.max_checkpoint_mib)
       return
@@ -83,9 +87,11 @@ def main(argv):
     timing.check_minutes("minutes", FLAGS.minutes, zero_ok=True)
     model = TimeModel.from_flags(FLAGS.bench, FLAGS.updates_per_s, FLAGS.efficiency,
                                  FLAGS.startup_s, FLAGS.dataset_s)
-    planned = plan.plan(campaign, FLAGS.results_root, FLAGS.budget_min * 60, model)
+    planned = plan.plan(campaign, FLAGS.results_root, FLAGS.budget_min * 60, model,
+                        FLAGS.max_checkpoint_mib)
     if command == "plan":
-      print(plan.describe(campaign, FLAGS.results_root, planned, model, FLAGS.budget_min * 60))
+      print(plan.describe(campaign, FLAGS.results_root, planned, model, FLAGS.budget_min * 60,
+                          FLAGS.max_checkpoint_mib))
       return
     if not planned:
       states = list(cell_states(campaign, FLAGS.results_root).values())

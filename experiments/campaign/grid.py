@@ -21,6 +21,12 @@ import re
 from adaptive_q import config as config_lib
 from experiments.campaign.spec import RUN_FLAGS, Campaign, CampaignError, config_differences
 
+# The biggest checkpoint that travels (--max_checkpoint_mib): `campaign pack` takes an unfinished
+# run's newest checkpoint into the archive up to this size (one $OUT file holds at most 16 MiB,
+# the archive at most archive.MAX_ARCHIVE_BYTES), and the planner lets a job span leases only when
+# its runs' checkpoints are estimated at most this at their end.
+MAX_CHECKPOINT_MIB = 14.0
+
 
 @dataclasses.dataclass
 class RunDir:
@@ -293,7 +299,8 @@ class Job:
   num_seeds: int       # per task and column
   workdir: str         # the run directory; a template holding {task} with several tasks,
                        # {variant} (the column) with several columns
-  resume: bool         # continues unfinished run directories
+  resume: bool         # continues unfinished run directories from their checkpoint (one without
+                       # any starts over in its directory: not a resume)
   updates: int         # per learner, whole run
   updates_left: int
   estimate_s: float    # one process from here to the end (without building a dataset)
@@ -301,6 +308,9 @@ class Job:
   split: bool          # does not fit one budget: continued by resume across leases
   leases: int
   source: str          # where the throughput came from
+  too_long: bool = False     # does not fit one budget, and its checkpoint is too big to travel
+                             # (over --max_checkpoint_mib): it needs one lease that long
+  checkpoint_bytes: int = 0  # the biggest of its runs' checkpoints at their end (estimated)
 
   @property
   def column(self) -> str:

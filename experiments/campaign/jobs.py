@@ -73,9 +73,11 @@ def _log(path: str, **entry) -> None:
 def execute(campaign: Campaign, root: str, jobs: list[Job], model: TimeModel,
             minutes: float) -> int:
   """Runs `jobs` in order as subprocesses, each with --max_minutes of the time left, stopping
-  before one that would not fit. Exit status: 0 all done, 75 stopped with jobs left, 1 a job
-  failed (the others still ran), 128 + signal when stopped by SIGTERM / SIGINT (forwarded to the
-  job, which checkpoints). A job whose runs all wrote summary.json is done whatever its exit
+  before one that would not fit; a too_long job (longer than a budget, its checkpoint too big to
+  continue on another lease) that does not fit the time left is skipped instead, the others go
+  on. Exit status: 0 all done, 75 stopped or skipped with jobs left, 1 a job failed (the others
+  still ran), 128 + signal when stopped by SIGTERM / SIGINT (forwarded to the job, which
+  checkpoints). A job whose runs all wrote summary.json is done whatever its exit
   status (the log says it exited badly). A systematic failure stops the campaign at once, exit
   1: a job that failed within QUICK_FAILURE_S and the next one failing with the same last line
   (a missing module or dataset fails every job alike)."""
@@ -83,7 +85,7 @@ def execute(campaign: Campaign, root: str, jobs: list[Job], model: TimeModel,
   log = os.path.join(campaign_dir(campaign, root), "campaign_log.jsonl")
   _log(log, event="start", cwd=os.getcwd(), host=os.uname().nodename,
        command=shlex.join(["python", "-m", "experiments.campaign"] + sys.argv[1:]))
-  start, failed, child, received = time.time(), [], [None], []
+  start, failed, skipped, child, received = time.time(), [], [], [None], []
   quick_failure = None  # the last line of the previous job when it failed within QUICK_FAILURE_S
 
   def forward(signum, frame):
@@ -97,6 +99,14 @@ def execute(campaign: Campaign, root: str, jobs: list[Job], model: TimeModel,
       left = minutes * 60 - (time.time() - start)
       need = ((job.segment_s if job.split else job.estimate_s)
               + model.dataset_s * _missing_datasets(campaign, job))
+      if job.too_long and need > left and not received:  # rerunning would not help it
+        print(f"skipping {', '.join(job.workdirs)}: it needs ~{need / 60:.1f} min and "
+              f"{max(left, 0) / 60:.1f} are left, and its checkpoint (~"
+              f"{job.checkpoint_bytes / 2 ** 20:.1f} MiB) is too big to continue on another "
+              f"lease: it runs when {math.ceil(need / 60)} min are left for it (--minutes)", flush=True)
+        _log(log, event="skip", workdirs=job.workdirs, need_s=round(need), left_s=round(left))
+        skipped += job.workdirs
+        continue
       if need > left or received:
         print(f"stopping before {', '.join(job.workdirs)}: it needs ~{need / 60:.1f} min and "
               f"{max(left, 0) / 60:.1f} are left; rerun to continue", flush=True)
@@ -135,7 +145,7 @@ def execute(campaign: Campaign, root: str, jobs: list[Job], model: TimeModel,
       signal.signal(s, h)
   if failed:
     print(f"failed: {', '.join(failed)} (see log.txt there)", file=sys.stderr)
-  return 1 if failed else 0
+  return 1 if failed else PAUSED if skipped else 0
 
 
 def _finished(job: Job) -> bool:

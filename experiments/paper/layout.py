@@ -74,5 +74,5 @@ PAPER = (
 # the paper's order; tests/test_paper.py checks it against the planner; fig2 plans nothing, its
 # cells are Table 1's), and last AWAC's column of Table 1, which the paper took from AWAC's own
 # paper at 500K steps.
-QUEUE = ("table1_random", "table1", "fig2", "fig9", "fig7", "fig10", "fig5", "fig3", "fig6",
+QUEUE = ("table1_random", "table1", "fig2", "fig9", "fig7", "fig10", "fig3", "fig6", "fig5",
          "fig8", "table1_awac")

@@ -178,10 +178,17 @@ def queue_markdown(entries: list, budget_min: float, model: timing.TimeModel, be
                 "back and be carried out again (BUILD.md \"Campaigns\")."
                 + (" The bench table does not measure the method (throughput: fallback, a "
                    "guess); a bench of it on a lease replaces the guess." if guess else ""), ""]
+    longer = [j for j in e.jobs if j.too_long]
+    if longer:
+      lines += [f"{len(longer)} of these jobs do not fit one {budget_min:g}-minute lease by the "
+                "estimate and their checkpoint is too big to come back from one (over "
+                "--max_checkpoint_mib): each needs one lease that long (`campaign run "
+                "--minutes`) or a smaller protocol.", ""]
     lines += ["| # | cells (task / method / seeds) | learners | est. min | throughput |",
               "|---|---|---|---|---|"]
     lines += [f"| {k} | {job_text(e, j)} | {j.learners} | {j.estimate_s / 60:.1f}"
-              + (f" (~{j.leases} leases)" if j.split else "") + f" | {j.source} |"
+              + (f" (~{j.leases} leases)" if j.split else " (one longer lease)" if j.too_long
+                 else "") + f" | {j.source} |"
               for k, j in enumerate(e.jobs, 1)]
     lines.append("")
   return "\n".join(lines)
