@@ -12,6 +12,11 @@ The data path runs one way:
                                                     sampled on the device
                  env.evaluate(actor) -> returns -> records
 The evaluation of iteration i runs on the host while the device trains iteration i + 1.
+`Trainer.phase_s` says where the host's time went at the boundary reported last (`run` fills
+it before each `report`; the runner writes it to timing.jsonl): wait_s blocked on the device's
+training, boundary_s in the hook (checkpoints), collect_s the T_on env steps and dispatch_s
+(the device idles in between), evaluate_s the evaluation (the device trains meanwhile: a
+wait_s near 0 means the host, not the device, sets the pace).
 
 Between the two sits an iteration boundary: iteration i is trained, its record not yet written
 (its training metrics are summarised into `pending`, its evaluation is still to run). This is the
@@ -204,6 +209,7 @@ class Trainer:
     self.updates, self.env_steps = 0, 0
     self.iteration = 0  # the iteration whose training was dispatched last
     self.pending = None  # its (chunks, info) as dispatched, then its training record
+    self.phase_s: dict = {}  # host seconds per phase of the boundary reported last (run)
 
   def _init_state(self, init_keys):
     """Every run's learners initialised from its key (seed s of a run from fold_in(key, s), as
@@ -276,19 +282,30 @@ class Trainer:
     if self.pending is None:
       self.pending = (self.train(self.config.schedule.t_initial, dispatched), {})
     while True:
+      clock = [time.perf_counter()]
+
+      def lap() -> float:  # seconds since the previous lap
+        clock.append(time.perf_counter())
+        return round(clock[-1] - clock[-2], 4)
       host_state = self._settle()
+      phase = {"wait_s": lap()}
       actor_host = self.learner.policy_params(host_state)
       if boundary is not None:
         boundary(self, host_state, time.time() - start)
+      phase["boundary_s"] = lap()
       done = self.pending
       if self.iteration < self.num_iterations:
         info = self.collect(actor_host)
+        phase["collect_s"] = lap()
         self.iteration += 1
         s = self.config.schedule
         self.pending = (self.train(s.t_offline if self.env_steps > s.random_steps else 0, dispatched),
                         info)
+        phase["dispatch_s"] = lap()
       if report is not None:
         returns = self.evaluate(actor_host, done["iteration"])  # overlaps with the training
+        phase["evaluate_s"] = lap()
+        self.phase_s = {"iteration": done["iteration"], **phase}
         report(self._record(done, returns, time.time() - start))
       if done["iteration"] == self.num_iterations:
         return self.state

@@ -1,4 +1,5 @@
 """What a run leaves in its workdir: config.json, metrics.jsonl (one line per evaluation),
+timing.jsonl (where the host's seconds went at each of those boundaries: loop.Trainer.phase_s),
 checkpoints/ (adaptive_q/checkpoint.py), summary.json, and tensorboard/ when tensorboardX is
 installed. Finished results are never overwritten unless asked to."""
 from __future__ import annotations
@@ -50,6 +51,8 @@ class RunRecords:
     self.created = not os.path.isdir(workdir)  # removed again if the run leaves it empty
     _check_writable(workdir)
     self.metrics_path = os.path.join(workdir, "metrics.jsonl")
+    self.timing_path = os.path.join(workdir, "timing.jsonl")  # appended: a resume's lines follow
+    self.timing_failed = False
     self.summary_path = os.path.join(workdir, "summary.json")
 
   @property
@@ -92,6 +95,19 @@ class RunRecords:
         os.fsync(f.fileno())
     except OSError as e:
       raise _write_failed(self.metrics_path, e) from None
+
+  def append_timing(self, line: dict[str, Any]) -> None:
+    """Appends one line to timing.jsonl, where the host's seconds went at this boundary
+    (Trainer.phase_s): a diagnostic, so a failed write warns once and never stops the run."""
+    if self.timing_failed:
+      return
+    try:
+      with open(self.timing_path, "a") as f:
+        f.write(json.dumps(line) + "\n")
+    except OSError as e:
+      self.timing_failed = True
+      print(f"warning: cannot write {self.timing_path} ({e.strerror or e}); the run goes on "
+            "without it", file=sys.stderr, flush=True)
 
   def read_metrics(self) -> list[dict[str, Any]]:
     if not os.path.exists(self.metrics_path):

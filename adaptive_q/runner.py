@@ -412,6 +412,7 @@ def _drive(trainer: Trainer, records: list, checkpoints: list, written: list, ck
       records[k].append(part)
       written[k].append(part)
       events[k].add(part)
+      records[k].append_timing(trainer.phase_s)
     if bar is not None:
       bar.record(record)
 

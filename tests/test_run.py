@@ -87,11 +87,32 @@ def test_quick_profile_writes_consistent_metrics(quick_run, tiny_dataset, capsys
                dataset_path=tiny_dataset, progress=False)
 
 
+def test_timing_says_where_each_boundarys_seconds_went(quick_run):
+  """timing.jsonl: a line per record, its fields BUILD.md's table; each boundary's phases add
+  up to no more than the wall time between its record and the previous one (they lie inside
+  it), and every phase of the iterations that collect is there."""
+  workdir, _, _ = quick_run
+  records = [json.loads(line) for line in open(f"{workdir}/metrics.jsonl")]
+  lines = [json.loads(line) for line in open(f"{workdir}/timing.jsonl")]
+  assert [t["iteration"] for t in lines] == [r["iteration"] for r in records]
+  phases = {"wait_s", "boundary_s", "collect_s", "dispatch_s", "evaluate_s"}
+  assert all(set(t) == {"iteration"} | phases for t in lines[:-1])
+  assert set(lines[-1]) == {"iteration", "wait_s", "boundary_s", "evaluate_s"}  # nothing to collect
+  assert set(lines[0]) <= documented_fields()["timing.jsonl"]
+  previous = 0.0
+  for t, r in zip(lines, records):
+    spent = sum(v for k, v in t.items() if k != "iteration")
+    assert all(v >= 0 for k, v in t.items() if k != "iteration")
+    assert spent <= r["wall_time"] - previous + 0.01, (t, r["wall_time"], previous)
+    previous = r["wall_time"]
+  assert all(t["evaluate_s"] > 0 and t["collect_s"] > 0 for t in lines[:-1])
+
+
 def documented_fields() -> dict[str, set]:
-  """Field names of BUILD.md's tables of metrics.jsonl and summary.json fields."""
+  """Field names of BUILD.md's tables of metrics.jsonl, summary.json and timing.jsonl fields."""
   build = open(os.path.join(REPO, "BUILD.md")).read()
   out = {}
-  for name in ("metrics.jsonl", "summary.json"):
+  for name in ("metrics.jsonl", "summary.json", "timing.jsonl"):
     table = build.split(f"| {name} field |")[1].split("\n\n")[0]
     out[name] = set(re.findall(r"^\| `(\w+)`", table, re.M))
   return out

@@ -28,7 +28,8 @@ from adaptive_q.runner import git_commit
 from experiments.campaign import grid
 from experiments.campaign.spec import CampaignError
 
-RUN_FILES = ("config.json", "metrics.jsonl", "log.txt", "summary.json")  # summary.json last
+RUN_FILES = ("config.json", "metrics.jsonl", "log.txt", "timing.jsonl",
+             "summary.json")  # summary.json last
 MAX_ARCHIVE_BYTES = 15 * 2 ** 20  # one $OUT file holds at most 16 MiB
 MAX_LOG_BYTES = 2 ** 20
 MANIFEST_KEYS = ("campaign", "packed_at", "host", "card", "commit", "runs", "campaign_log")
