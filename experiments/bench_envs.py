@@ -46,9 +46,7 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 from mujoco import rollout as mj_rollout  # noqa: E402
 
-from adaptive_q.envs import GymnasiumBackend, MJXBackend  # noqa: E402
-from adaptive_q.envs.mjx_backend import autoreset_step, reset_batch, uniform_act_fn  # noqa: E402
-from adaptive_q.envs.mjx_env import MJXEnv, load_model  # noqa: E402
+from adaptive_q.envs import GymnasiumBackend  # noqa: E402
 from adaptive_q.envs.tasks import ENVS  # noqa: E402
 from adaptive_q.networks import numpy_mlp  # noqa: E402
 from adaptive_q.runner import git_commit  # noqa: E402
@@ -77,6 +75,13 @@ class MLPPolicy:
     return jnp.tanh(x)
 
 
+def _mjx():
+  """(mjx_backend, mjx_env), imported on first use: the host backends' timings run where
+  mujoco.mjx is not installed (a lease carries no MJX wheel, BUILD.md)."""
+  from adaptive_q.envs import mjx_backend, mjx_env
+  return mjx_backend, mjx_env
+
+
 def mlp_params(obs_dim: int, act_dim: int, num_seeds: int, seed: int = 0):
   """Random float32 MLP weights with a leading seed axis."""
   rng = np.random.default_rng(seed)
@@ -89,20 +94,20 @@ def mlp_params(obs_dim: int, act_dim: int, num_seeds: int, seed: int = 0):
 @functools.partial(jax.jit, static_argnums=(0, 1))
 def _random_steps(env, num_steps, state, key):
   """`num_steps` uniform-random, auto-resetting steps of a batch; returns the reward sum."""
-  act = uniform_act_fn(env.spec.act_dim)
+  act = _mjx()[0].uniform_act_fn(env.spec.act_dim)
 
   def body(carry, k):
     state, total = carry
-    stepped, state = autoreset_step(env, state, act(state.obs, k))
+    stepped, state = _mjx()[0].autoreset_step(env, state, act(state.obs, k))
     return (state, total + stepped.reward.sum()), None
   return jax.lax.scan(body, (state, 0.0), jax.random.split(key, num_steps))[0][1]
 
 
 def bench_mjx(name: str, solver: str, batch: int, num_steps: int) -> dict:
   """Compile time and env steps/s of a jitted random-action scan at one batch size."""
-  env = MJXEnv(name, *SOLVERS[solver])
+  env = _mjx()[1].MJXEnv(name, *SOLVERS[solver])
   key = jax.random.PRNGKey(0)
-  state = reset_batch(env, batch, key)
+  state = _mjx()[0].reset_batch(env, batch, key)
   start = time.perf_counter()
   compiled = _random_steps.lower(env, num_steps, state, key).compile()
   compile_s = time.perf_counter() - start
@@ -117,7 +122,7 @@ def c_trajectory(name: str, num_steps: int, seed: int = 0):
   """States before each step and actions of a C MuJoCo (Gymnasium solver) random rollout,
   restarted from qpos0 whenever the hopper / walker leaves its healthy z range."""
   cfg = ENVS[name]
-  model = load_model(name, *SOLVERS["default"])
+  model = _mjx()[1].load_model(name, *SOLVERS["default"])
   data = mujoco.MjData(model)
   rng = np.random.default_rng(seed)
   qpos, qvel, actions = [], [], rng.uniform(-1, 1, (num_steps, model.nu))
@@ -141,7 +146,7 @@ def bench_fidelity(name: str, solver: str, num_steps: int = 200) -> dict:
     data.qpos[:], data.qvel[:], data.ctrl[:] = q, v, a
     mujoco.mj_step(model, data, nstep=ENVS[name].frame_skip)
     ref.append(data.qvel.copy())
-  env = MJXEnv(name, *SOLVERS[solver])
+  env = _mjx()[1].MJXEnv(name, *SOLVERS[solver])
   step = jax.jit(jax.vmap(lambda q, v, a: env.step(env.reset_to(q, v), a).data.qvel))
   err = np.abs(np.asarray(step(qpos, qvel, actions)) - np.array(ref)).max(1)
   return {"max_dqvel": float(err.max()), "median_dqvel": float(np.median(err))}
@@ -155,7 +160,7 @@ def _timed(fn) -> float:
 
 def backend_makers(name: str, backends: list[str], workers: list[int]) -> dict:
   """{label: constructor} of the backends to time: mjx, gymnasium, pool<W> for each W."""
-  makers = {"mjx": lambda: MJXBackend(name), "gymnasium": lambda: GymnasiumBackend(name)}
+  makers = {"mjx": lambda: _mjx()[0].MJXBackend(name), "gymnasium": lambda: GymnasiumBackend(name)}
   unknown = set(backends) - set(makers) - {"pool"}
   if unknown:
     raise ValueError(f"unknown --backends {sorted(unknown)}; choose from mjx, gymnasium, pool")
@@ -202,7 +207,7 @@ def bench_backends(name: str, backends: list[str], seeds: list[int], workers: li
 def bench_native(name: str, num_steps: int) -> dict:
   """Single-thread C MuJoCo env steps/s: an mj_step loop and mujoco.rollout."""
   frame_skip = ENVS[name].frame_skip
-  model = load_model(name, *SOLVERS["default"])
+  model = _mjx()[1].load_model(name, *SOLVERS["default"])
   data = mujoco.MjData(model)
   actions = np.random.default_rng(0).uniform(-1, 1, (num_steps, model.nu))
   start = time.perf_counter()

@@ -13,13 +13,15 @@
 #   campaign    the campaign's jobs, each starting as soon as its own dataset exists
 #   profile     the step profile (experiments/lease_profile.sh), only when the update code
 #               changed since the last committed profile (experiments/lease/update_hash.sh)
-#   bench_envs  the env benchmark, when ENV_BENCH=1
+#   bench_envs  the env benchmark on the CPU cores (ENV_BENCH=1, the default): the host Gymnasium
+#               envs in this process and in worker pools, the evaluation of S x 10 episodes
+#               that holds back a many-seed run of a fast method
 # Environment (defaults in brackets; the rehearsal sets them to toy sizes):
 #   CAMPAIGN [python3 -m experiments.paper next]  CAMPAIGN_MIN [15]  CAMPAIGN_ARGS []
 #   DATA_CAMPAIGN [$CAMPAIGN]  DATA_PROFILE [each campaign's own]
 #   BENCH_ARGS [below]  SMOKE_BENCH_ARGS [1 seed, 10 updates]  PROFILE [auto; 1 always, 0 never]
 #   SMOKE_PROFILE_ARGS [gcql:1 and its d9295fe base, 10 updates]
-#   LEASE_PROFILE_ARGS [lease_profile.sh's four runs]  ENV_BENCH [0]  ENV_BENCH_ARGS [below]
+#   LEASE_PROFILE_ARGS [lease_profile.sh's four runs]  ENV_BENCH [1]  ENV_BENCH_ARGS [below]
 #   SMOKE_ROWS [2000]  SMOKE_TIMEOUT [300 s per program]
 set -u
 J=${AQ_JOBS:-/tmp/aq}
@@ -31,8 +33,8 @@ BENCH_ARGS=${BENCH_ARGS:-"--algos=cql,redq --seeds=1,2 --dtypes=float32 --update
 SMOKE_BENCH_ARGS=${SMOKE_BENCH_ARGS:-"--seeds=1 --updates=10 --repeats=1 --variant_pack= --dtypes=float32 \
 --profile=quick --dataset_size=10000"}
 SMOKE_PROFILE_ARGS=${SMOKE_PROFILE_ARGS:-"--cases=gcql:1,gcql:1:base --updates=10"}
-ENV_BENCH_ARGS=${ENV_BENCH_ARGS:-"--parts=backends --envs=halfcheetah --backend_seeds=5,25 \
---workers=4,8,15"}
+ENV_BENCH_ARGS=${ENV_BENCH_ARGS:-"--parts=backends --envs=hopper,halfcheetah --backends=gymnasium,pool \
+--backend_seeds=5,25 --workers=4,8,15"}
 ROWS=${SMOKE_ROWS:-2000}
 log() { echo "$(date -u +%H:%M:%S) $*"; }
 
@@ -79,8 +81,8 @@ smoke_tasks=$( { echo "$data_tasks"; python3 -m experiments.lease.chain_args tas
 smoke bench python3 -m experiments.bench $BENCH_ARGS $SMOKE_BENCH_ARGS --out="$J/smoke_bench/bench.json" & pids+=($!)
 [ "$want_profile" = 1 ] && { smoke profile python3 -m experiments.profile_step ${SMOKE_PROFILE_ARGS:-} \
   --out_dir="$J/smoke_profile/out" & pids+=($!); }
-[ "${ENV_BENCH:-0}" = 1 ] && { smoke bench_envs python3 -m experiments.bench_envs $ENV_BENCH_ARGS \
-  --quick --out="$J/smoke_bench_envs/bench_envs.json" & pids+=($!); }
+[ "${ENV_BENCH:-1}" = 1 ] && { smoke bench_envs python3 -m experiments.bench_envs $ENV_BENCH_ARGS \
+  --envs=hopper --backend_seeds=1 --workers=2 --out="$J/smoke_bench_envs/bench_envs.json" & pids+=($!); }
 smoke plan python3 -m experiments.campaign plan "${run_args[@]}" & pids+=($!)
 for p in "${pids[@]}"; do wait "$p"; done
 failed=$(for d in "$J"/smoke_*/; do [ -f "$d/rc" ] && ! ok "$(basename "$d")" && basename "$d"; done)
@@ -121,7 +123,7 @@ else
   skip profile "smoke_profile failed"
 fi
 # 6. the env benchmark
-if [ "${ENV_BENCH:-0}" = 1 ] && ok smoke_bench_envs; then
+if [ "${ENV_BENCH:-1}" = 1 ] && ok smoke_bench_envs; then
   stage bench_envs python3 -m experiments.bench_envs $ENV_BENCH_ARGS --out="$J/bench/bench_envs.json"
 fi
 wait
