@@ -93,13 +93,22 @@ def merge_runs(runs: list[dict]) -> list[dict]:
 
 
 def campaign_runs(root: str) -> tuple[list[dict], list[str]]:
-  """(merged finished runs of a campaign folder, its unfinished run directories)."""
+  """(merged finished runs of a campaign folder, its unfinished run directories); a finished
+  run whose files cannot be read (a torn line, a damaged config.json) is left out with a note
+  on stderr, so one bad copy does not stop the campaign's report."""
   dirs = sorted(os.path.dirname(p)
                 for p in glob.glob(os.path.join(root, "*", "*", "*", "config.json")))
   finished = [d for d in dirs if os.path.isfile(os.path.join(d, "summary.json"))]
-  runs = [load_run(d) for d in finished]
-  for run, d in zip(runs, finished):  # a column: its --algo preset, or a variant of one
-    run["algo"] = os.path.basename(os.path.dirname(d))
+  runs = []
+  for d in finished:
+    try:
+      run = load_run(d)
+    except (ReportError, ValueError, KeyError, TypeError) as e:  # ValueError: a torn JSON line
+      print(f"note: {d} left out of the report: {type(e).__name__}: {e} (copy the run again, "
+            "or move it away)", file=sys.stderr)
+      continue
+    run["algo"] = os.path.basename(os.path.dirname(d))  # a column: a preset, or a variant of one
+    runs.append(run)
   return merge_runs(runs), [d for d in dirs if d not in finished]
 
 

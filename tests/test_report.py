@@ -127,3 +127,23 @@ def test_bad_report_inputs_get_one_line_naming_the_path(tmp_path, case):
   out = report_cli(*args)
   assert (out.returncode, out.stderr, out.stdout) == (1, line + "\n", ""), out.stderr[-2000:]
   assert not (tmp_path / "o").exists()
+
+
+def test_a_campaign_report_leaves_out_a_run_it_cannot_read(report, tmp_path, capsys):
+  """A finished run with a torn metrics.jsonl line, or a config.json that is no JSON, is left
+  out with a note naming it; the others are reported."""
+  root = tmp_path / "campaign"
+  for name, algo in (("good", "gcql"), ("torn", "cql"), ("badconfig", "redq")):
+    (root / "hopper_random" / algo).mkdir(parents=True)
+    run = root / "hopper_random" / algo / "s0"
+    write_run(run, "hopper_random", algo, [[1.0], [3.0]])
+    (run / "summary.json").write_text("{}")
+  with open(root / "hopper_random" / "cql" / "s0" / "metrics.jsonl", "a") as f:
+    f.write('{"env_steps": 2000, "normalized_')
+  (root / "hopper_random" / "redq" / "s0" / "config.json").write_text('{"config": ')
+  runs, unfinished = report.campaign_runs(str(root))
+  assert [(r["task"], r["algo"]) for r in runs] == [("hopper_random", "gcql")] and not unfinished
+  np.testing.assert_array_equal(runs[0]["scores"], [[1.0], [3.0]])
+  err = capsys.readouterr().err
+  for algo in ("cql", "redq"):
+    assert f"note: {root}/hopper_random/{algo}/s0 left out of the report: " in err, err
