@@ -26,10 +26,10 @@
 set -u
 J=${AQ_JOBS:-/tmp/aq}
 here=experiments/lease
-# the bench measures what the planner's tables lack (the updates/s of cql and redq programs of 1 and
-# 2 learners; the committed tables have them at 5 only) and its table joins them for the campaign
-BENCH_ARGS=${BENCH_ARGS:-"--algos=cql,redq --seeds=1,2 --dtypes=float32 --updates=300 --repeats=1 \
---naive_updates=0 --variant_pack= --base_algos="}
+# the bench measures what the planner's tables lack (GCQL programs of 2, 3 and 5 learners: the
+# committed tables have 1 and 20) and its table joins them for the campaign
+BENCH_ARGS=${BENCH_ARGS:-"--algos=gcql --seeds=2,3,5 --dtypes=float32 --cql_kernels=xla --updates=300 \
+--repeats=1 --naive_updates=0 --variant_pack= --base_algos="}
 SMOKE_BENCH_ARGS=${SMOKE_BENCH_ARGS:-"--seeds=1 --updates=10 --repeats=1 --variant_pack= --dtypes=float32 \
 --profile=quick --dataset_size=10000"}
 SMOKE_PROFILE_ARGS=${SMOKE_PROFILE_ARGS:-"--cases=gcql:1,gcql:1:base --updates=10"}
