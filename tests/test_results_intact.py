@@ -4,7 +4,6 @@ run; a run of another config than the campaign plans is stale; the page names a 
 leaves it out; campaign files, flags, --out and --results_root mistakes are one line each. Run
 directories are written by hand: nothing trains."""
 import errno
-import hashlib
 import json
 import os
 import shutil
@@ -21,7 +20,7 @@ from experiments.campaign import timing
 from experiments.paper import cells as cells_lib
 from experiments.paper import layout, page, queue
 from tests import in_process
-from tests.test_campaign_inputs import fake_run  # a run directory as experiments.run leaves it
+from tests.test_campaign_inputs import fake_run, tree  # a run directory; a folder's file hashes
 
 TINY = dict(hidden_dims=[32, 32], batch_size=32, t_initial=50, t_online=100, t_offline=50,
             online_steps=200, updates_per_call=50, eval_episodes=1, online_capacity=200,
@@ -54,16 +53,6 @@ def real_run(path, config, best):
     f.writelines(json.dumps(r) + "\n" for r in rows)
   with open(f"{path}/summary.json", "w") as f:
     json.dump(records.summarize(rows), f)
-
-
-def tree(root) -> dict:
-  """{relative path: sha256} of every file under `root`."""
-  out = {}
-  for folder, _, files in os.walk(root):
-    for name in files:
-      path = os.path.join(folder, name)
-      out[os.path.relpath(path, root)] = hashlib.sha256(open(path, "rb").read()).hexdigest()
-  return out
 
 
 def one_line(out) -> str:

@@ -290,7 +290,7 @@ def _collect_run(run: str, dest: str, stage_root: str, rel: str) -> tuple[str, s
   refused, skipped (unfinished and without a checkpoint: nothing a rerun could resume from), or
   the archive's copied whole (added, updated)."""
   done = os.path.isfile(os.path.join(run, "summary.json"))
-  if not done and not glob.glob(os.path.join(run, "checkpoints", "iter_*", "meta.json")):
+  if not done and newest_checkpoint(run) is None:
     return "skipped", ""
   existed = os.path.isdir(dest)
   os.makedirs(dest, exist_ok=True)
