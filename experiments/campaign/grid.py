@@ -146,27 +146,26 @@ def _stale(campaign: Campaign, task: str, column: str, info: dict, seeds: tuple)
   return profile + config_differences(info["config"], planned)
 
 
+def _runs_line(kind: str, items: list[str], fix: str) -> str:
+  """'<kind>: <item>; <item>. <fix>', or '' without items."""
+  return f"{kind}: {'; '.join(items)}. {fix}" if items else ""
+
+
 def damage_text(runs: list[RunDir]) -> str:
   """One line naming each damaged run directory's file and the fix, or ''."""
-  damaged = [r for r in runs if r.damaged]
-  if not damaged:
-    return ""
-  return ("damaged: " + "; ".join(f"{os.path.join(r.path, r.damaged_file)} cannot be read "
-                                  f"({r.damaged})" for r in damaged)
-          + ". Its cells are not planned: copy the run directory again, or move it away to rerun "
-          "them")
+  return _runs_line("damaged", [f"{os.path.join(r.path, r.damaged_file)} cannot be read "
+                                f"({r.damaged})" for r in runs if r.damaged],
+                    "Its cells are not planned: copy the run directory again, or move it away "
+                    "to rerun them")
 
 
 def stale_text(runs: list[RunDir]) -> str:
   """One line naming each stale run directory, the flags where its config differs, and the
   fix, or ''."""
-  stale = [r for r in runs if r.stale]
-  if not stale:
-    return ""
-  return ("stale: " + "; ".join(f"{r.path} ran another config than the campaign plans "
-                                f"({', '.join(r.stale)} differ)" for r in stale)
-          + ". Its cells are not counted and are planned again into that folder: move it away "
-          "(or restore the campaign's config)")
+  return _runs_line("stale", [f"{r.path} ran another config than the campaign plans "
+                              f"({', '.join(r.stale)} differ)" for r in runs if r.stale],
+                    "Its cells are not counted and are planned again into that folder: move it "
+                    "away (or restore the campaign's config)")
 
 
 def _checkpoint_updates(run: str) -> int:
