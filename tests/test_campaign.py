@@ -94,20 +94,27 @@ def test_plan_packs_seeds_within_the_budget(setup, tmp_path):
   paper = campaign_spec.load_campaign("table1_random")
   tables = ",".join(os.path.join(REPO, t) for t in timing.DEFAULT_BENCH.split(","))
   default = timing.TimeModel.from_flags(tables, [], 0.75, 90, 150)
-  assert timing.DEFAULT_BENCH.split(",") == [  # the newest: gcql at 1 and 20 learners, the rest
-      "experiments/results/lease_h100_2026-12-24_8838dab/bench_updates.json",  # at 5, then 1-2
-      "experiments/results/lease_h100_2026-12-24_9a9caee/bench_others.json",
-      "experiments/results/lease_h100_2026-12-25_e180a7e/bench_small_s.json"]
+  assert timing.DEFAULT_BENCH.split(",") == [  # gcql at 1 and 20 learners, the rest at 5, then
+      "experiments/results/lease_h100_2026-12-24_8838dab/bench_updates.json",  # 1-2, then gcql
+      "experiments/results/lease_h100_2026-12-24_9a9caee/bench_others.json",  # at 2, 3, 5 and
+      "experiments/results/lease_h100_2026-12-25_e180a7e/bench_small_s.json",  # cql at 3
+      "experiments/results/lease_h100_2026-12-25_0ffd3be/bench_small_s.json"]
   assert default.measured() == ["awac", "cql", "gcql", "redq", "td3bc"]
   assert default.step_s("cql", "float32", 5) == (pytest.approx(5 / 4029, rel=1e-3), "table")
   assert default.step_s("cql", "float32", 1) == (pytest.approx(1 / 2072, rel=1e-3), "table")
+  assert default.step_s("cql", "float32", 3) == (pytest.approx(3 / 3481, rel=1e-3), "table")
   assert default.step_s("redq", "float32", 2) == (pytest.approx(2 / 7064, rel=1e-3), "table")
-  # the slower of two capacity rows at S=20, not d9295fe's 3,164 (code=base)
-  assert default.step_s("gcql", "float32", 20) == (pytest.approx(20 / 5625, rel=1e-3), "table")
+  # the row of the capacities a run compiles (0, 2, ..., 20): not the coarser (0, 10, 15, 20)'s
+  # 5,625 beside it, nor d9295fe's 3,164 (code=base)
+  assert default.step_s("gcql", "float32", 20) == (pytest.approx(20 / 6268, rel=1e-3), "table")
+  # (0, 1, ..., 5): 4,833, not (0, 5)'s 3,220
+  assert default.step_s("gcql", "float32", 5) == (pytest.approx(5 / 4833, rel=1e-3), "table")
+  assert default.step_s("gcql", "float32", 2) == (pytest.approx(2 / 3743, rel=1e-3), "table")
   assert default.step_s("gcql", "bfloat16", 1)[0] == pytest.approx(1 / 3698, rel=1e-3)
   # the planning maths below, on the 2026-12-13 H200 table (it measures gcql, cql and redq)
   model = timing.TimeModel.from_flags(os.path.join(REPO, H200_BENCH), [], 0.75, 90, 150)
-  assert model.step_s("gcql", "float32", 5) == (pytest.approx(5 / 2967, rel=1e-4), "table")  # slower of 2
+  # neither of its two S=5 rows has today's capacities (0, 1, ..., 5): the slower of the two
+  assert model.step_s("gcql", "float32", 5) == (pytest.approx(5 / 2967, rel=1e-4), "table")
   assert model.step_s("gcql", "bfloat16", 1)[0] == pytest.approx(1 / 3040, rel=1e-3)
   assert model.step_s("td3bc", "float32", 1) == (pytest.approx(2 / 2282, rel=1e-3), "fallback")
   jobs = planner.plan(paper, str(tmp_path), 20 * 60, model)
@@ -138,6 +145,27 @@ PAPER_LIKE = """def get_config():
 PAPER_MODEL = timing.TimeModel({("gcql", "float32"): {1: 2000.0, 2: 3000.0}}, 1.0, 90.0, 0.0)
 PAPER_RATES = ["--bench=", "--updates_per_s=gcql:1=2000", "--updates_per_s=gcql:2=3000",
                "--startup_s=90", "--efficiency=1", "--dataset_s=0", "--budget_min=7"]
+
+
+def test_the_time_model_reads_the_rows_of_the_capacities_a_run_compiles(tmp_path):
+  """Of several bench rows of one S, the model takes the capacities a run compiles
+  (gcql.default_capacities: (0, 1, 2, 3, 4) at S=4), the slower of two such rows (kernels),
+  across tables too; only where no such row exists, the slower of the others."""
+  def row(algo, s, rate, caps, kernel="xla"):
+    return {"algo": algo, "compute_dtype": "float32", "num_seeds": s, "capacities": caps,
+            "cql_kernel": kernel, "updates_per_s_total": rate, "code": "current"}
+  first = {"fused": [row("gcql", 4, 1000.0, [0, 4]), row("gcql", 4, 2000.0, [0, 1, 2, 3, 4]),
+                     row("gcql", 4, 1800.0, [0, 1, 2, 3, 4], "pallas"),
+                     row("gcql", 6, 900.0, [0, 6]), row("gcql", 6, 1100.0, [0, 3, 6]),
+                     row("cql", 4, 700.0, [])]}
+  second = {"runs": [{"fused": [row("gcql", 4, 500.0, [0, 4]), row("gcql", 6, 800.0, [0, 6]),
+                                row("cql", 4, 650.0, [])]}]}
+  paths = [tmp_path / "first.json", tmp_path / "second.json"]
+  for path, table in zip(paths, (first, second)):
+    path.write_text(json.dumps(table))
+  model = timing.TimeModel.from_flags(",".join(map(str, paths)), [], 1.0, 0, 0)
+  assert model.points == {("gcql", "float32"): {4: 1800.0, 6: 800.0},
+                          ("cql", "float32"): {4: 650.0}}
 
 
 def paper_like(tmp_path) -> str:

@@ -4,22 +4,27 @@ from __future__ import annotations
 import json
 import math
 
+from adaptive_q.agents.gcql import default_capacities
 from experiments.campaign.spec import CampaignError
 
-# TimeModel's tables (--bench: one or more, comma-separated): GCQL at 8838dab, the other methods
-# at 9a9caee (5 learners) and e180a7e (1 and 2 learners), each on an H100
+# TimeModel's tables (--bench: one or more, comma-separated): GCQL at 8838dab (1 and 20 learners)
+# and 0ffd3be (2, 3, 5), the other methods at 9a9caee (5 learners), e180a7e (1 and 2) and 0ffd3be
+# (cql at 3), each on an H100
 DEFAULT_BENCH = ("experiments/results/lease_h100_2026-12-24_8838dab/bench_updates.json,"
                  "experiments/results/lease_h100_2026-12-24_9a9caee/bench_others.json,"
-                 "experiments/results/lease_h100_2026-12-25_e180a7e/bench_small_s.json")
+                 "experiments/results/lease_h100_2026-12-25_e180a7e/bench_small_s.json,"
+                 "experiments/results/lease_h100_2026-12-25_0ffd3be/bench_small_s.json")
 FALLBACK_UPDATES_PER_S = 500.0  # all seeds together, when the table knows nothing at all
 
 
 def _read_bench(path: str) -> dict:
-  """{(algo, dtype): {S: updates/s of all S seeds}} of a bench table (a committed one, whose
-  "runs" are experiments.bench outputs, or one experiments.bench output: the lease chain's) (the slower of duplicate
-  entries: kernels, capacities) from the current step's rows (a reference commit's, code=base,
-  and failed cases, with an error, are left out); CampaignError naming the file when it cannot be
-  read or is not such a table."""
+  """{(algo, dtype): {S: (updates/s of all S seeds, compiled)}} of a bench table (a committed
+  one, whose "runs" are experiments.bench outputs, or one experiments.bench output: the lease
+  chain's) from the current step's rows (a reference commit's, code=base, and failed cases, with
+  an error, are left out). Of several rows of one S (_add_rate): those of the CQL block sizes a
+  run compiles (compiled: gcql.default_capacities; a bench also times coarser ones beside them)
+  where there are any, and of those the slowest (kernels). CampaignError naming the file when it
+  cannot be read or is not such a table."""
   points = {}
   try:
     with open(path) as f:
@@ -32,12 +37,23 @@ def _read_bench(path: str) -> dict:
         rate = float(r["updates_per_s_total"])
         if not (seeds >= 1 and rate > 0):
           raise ValueError(f"num_seeds={seeds}, updates_per_s_total={rate} must be >= 1 and > 0")
-        points.setdefault(key, {})[seeds] = min(rate, points.get(key, {}).get(seeds, math.inf))
+        _add_rate(points, key, seeds, rate,
+                  r.get("capacities") in (None, [], list(default_capacities(seeds))))
   except (OSError, ValueError, KeyError, TypeError) as e:  # ValueError: also not JSON or UTF-8
     raise CampaignError(f"cannot read the throughput table --bench={path} ({type(e).__name__}: "
                         f"{e}); pass an experiments.bench output, or --bench='' for the "
                         "fallback") from None
   return points
+
+
+def _add_rate(points: dict, key: tuple, seeds: int, rate: float, compiled: bool) -> None:
+  """Adds one row's rate to points {key: {S: (updates/s, compiled)}}: the slower of two rows,
+  except that a row of the capacities a run compiles (`compiled`) replaces any other."""
+  old_rate, old_compiled = points.setdefault(key, {}).get(seeds, (math.inf, False))
+  if compiled == old_compiled:
+    points[key][seeds] = (min(rate, old_rate), compiled)
+  elif compiled:
+    points[key][seeds] = (rate, True)
 
 
 def check_minutes(name: str, value, zero_ok: bool = False) -> None:
@@ -59,11 +75,12 @@ class TimeModel:
   @classmethod
   def from_flags(cls, path: str, overrides: list[str], efficiency: float, startup_s: float,
                  dataset_s: float):
-    points = {}
+    rows = {}
     for table in filter(None, path.split(",")):
       for key, rates in _read_bench(table).items():
-        for seeds, rate in rates.items():
-          points.setdefault(key, {})[seeds] = min(rate, points.get(key, {}).get(seeds, math.inf))
+        for seeds, (rate, compiled) in rates.items():
+          _add_rate(rows, key, seeds, rate, compiled)
+    points = {key: {s: rate for s, (rate, _) in rates.items()} for key, rates in rows.items()}
     for spec in overrides:
       try:
         head, rate = spec.split("=")
