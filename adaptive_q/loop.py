@@ -12,10 +12,12 @@ The data path runs one way:
                                                     sampled on the device
                  env.evaluate(actor) -> returns -> records
 The evaluation of iteration i runs on the host while the device trains iteration i + 1.
+So does the write of the checkpoint captured at the boundary.
 `Trainer.phase_s` says where the host's time went at the boundary reported last (`run` fills
 it before each `report`; the runner writes it to timing.jsonl): wait_s blocked on the device's
-training, boundary_s in the hook (checkpoints), collect_s the T_on env steps and dispatch_s
-(the device idles in between), evaluate_s the evaluation (the device trains meanwhile: a
+training, boundary_s in the hook (a checkpoint's snapshot, the stop checks), collect_s the T_on
+env steps and dispatch_s (the device idles in between), then checkpoint_s the hook's deferred
+work (the checkpoint's write) and evaluate_s the evaluation (the device trains meanwhile: a
 wait_s near 0 means the host, not the device, sets the pace).
 
 Between the two sits an iteration boundary: iteration i is trained, its record not yet written
@@ -276,8 +278,10 @@ class Trainer:
     per evaluation (iteration 0 = after pre-training); None: no evaluation per iteration (the
     `boundary` hook evaluates when it wants, as experiments/train_behavior's snapshot rule).
     `boundary(trainer, host_state, elapsed)` runs at every iteration boundary (see the module
-    doc), e.g. to checkpoint; it may stop the run by raising. `dispatched`: see `train` (e.g. a
-    progress bar)."""
+    doc), e.g. to checkpoint; it may stop the run by raising. What it returns, when callable,
+    is called once the next iteration's training is dispatched, before the evaluation (so the
+    device trains meanwhile: a checkpoint's write). `dispatched`: see `train` (e.g. a progress
+    bar)."""
     start = time.time() if start_time is None else start_time
     if self.pending is None:
       self.pending = (self.train(self.config.schedule.t_initial, dispatched), {})
@@ -290,8 +294,7 @@ class Trainer:
       host_state = self._settle()
       phase = {"wait_s": lap()}
       actor_host = self.learner.policy_params(host_state)
-      if boundary is not None:
-        boundary(self, host_state, time.time() - start)
+      deferred = boundary(self, host_state, time.time() - start) if boundary is not None else None
       phase["boundary_s"] = lap()
       done = self.pending
       if self.iteration < self.num_iterations:
@@ -302,6 +305,9 @@ class Trainer:
         self.pending = (self.train(s.t_offline if self.env_steps > s.random_steps else 0, dispatched),
                         info)
         phase["dispatch_s"] = lap()
+      if callable(deferred):
+        deferred()
+        phase["checkpoint_s"] = lap()
       if report is not None:
         returns = self.evaluate(actor_host, done["iteration"])  # overlaps with the training
         phase["evaluate_s"] = lap()

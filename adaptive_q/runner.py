@@ -8,6 +8,8 @@ with a checkpoint (RunInterrupted); a second signal stops it at once.
 from __future__ import annotations
 
 import contextlib
+import copy
+import functools
 import hashlib
 import os
 import platform
@@ -425,10 +427,17 @@ def _drive(trainer: Trainer, records: list, checkpoints: list, written: list, ck
     last[:] = now, updates
     next_s = per_update * trainer.config.schedule.t_offline
     out_of_time = deadline is not None and i < trainer.num_iterations and now + next_s > deadline
-    due = i % checkpoint_every == 0 or i == trainer.num_iterations or received or out_of_time
+    stop = bool(received) or out_of_time
+    due = i % checkpoint_every == 0 or i == trainer.num_iterations or stop
+    saves = []
     if due and (ckpts is None or i != ckpts[0].iteration):
-      for c, w, (arrays, meta) in zip(checkpoints, written, trainer.snapshots(host_state)):
-        c.save(i, arrays, {**meta, "records": w, "wall_time": elapsed})
+      saves = [functools.partial(c.save, i, arrays, copy.deepcopy({**meta, "records": w,
+                                                                   "wall_time": elapsed}))
+               for c, w, (arrays, meta) in zip(checkpoints, written, trainer.snapshots(host_state))]
+    if not stop:  # written while the device trains the next iteration (Trainer.run)
+      return (lambda: [save() for save in saves]) if saves else None
+    for save in saves:
+      save()
     where = _holding([c.path(i) for c in checkpoints], f"iteration {i}")
     if received:
       name = signal.Signals(received[0]).name

@@ -24,11 +24,13 @@ def wheel_specs(path=WHEELS):
 
 def test_the_wheel_list_has_what_gymnasiums_mujoco_envs_import():
   """gymnasium/envs/mujoco/mujoco_rendering.py imports glfw, imageio and packaging at module
-  level (the 2026-12-24 lease lacked glfw); every line pins one version."""
+  level (the 2026-12-24 lease lacked glfw); MJX's list adds what MJX alone imports (trimesh);
+  every line pins one version."""
   names = {s.split("==")[0] for s in wheel_specs()}
-  assert {"glfw", "pyopengl", "imageio", "packaging", "mujoco", "mujoco-core", "gymnasium"} <= names
+  assert {"glfw", "imageio", "packaging", "mujoco", "mujoco-core", "gymnasium"} <= names
+  assert not {"pyopengl", "trimesh", "mujoco-studio"} & names  # 4.0 MB that nothing here imports
   assert [s.split("==")[0] for s in wheel_specs(WHEELS.replace("wheels.txt", "wheels_mjx.txt"))] == [
-      "mujoco-mjx"]
+      "mujoco-mjx", "trimesh"]
   assert all(s.count("==") == 1 for s in wheel_specs())
 
 

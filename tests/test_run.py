@@ -95,9 +95,10 @@ def test_timing_says_where_each_boundarys_seconds_went(quick_run):
   records = [json.loads(line) for line in open(f"{workdir}/metrics.jsonl")]
   lines = [json.loads(line) for line in open(f"{workdir}/timing.jsonl")]
   assert [t["iteration"] for t in lines] == [r["iteration"] for r in records]
-  phases = {"wait_s", "boundary_s", "collect_s", "dispatch_s", "evaluate_s"}
-  assert all(set(t) == {"iteration"} | phases for t in lines[:-1])
-  assert set(lines[-1]) == {"iteration", "wait_s", "boundary_s", "evaluate_s"}  # nothing to collect
+  phases = {"wait_s", "boundary_s", "collect_s", "dispatch_s", "checkpoint_s", "evaluate_s"}
+  assert all(set(t) == {"iteration"} | phases for t in lines[:-1])  # a checkpoint at every one
+  assert set(lines[-1]) == {"iteration", "wait_s", "boundary_s", "checkpoint_s",
+                            "evaluate_s"}  # nothing to collect
   assert set(lines[0]) <= documented_fields()["timing.jsonl"]
   previous = 0.0
   for t, r in zip(lines, records):
