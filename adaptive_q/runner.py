@@ -183,8 +183,8 @@ def run(config: config_lib.Config, workdir: str, profile: str = "paper", env_bac
 
   `deadline` (a time.time() value): stop with a checkpoint and RunPaused at the first iteration
   boundary from which the next iteration (timed like the last one) would end after it.
-  `env_workers` > 0 steps the gymnasium envs in that many processes (the same results, so a run
-  may resume with another count)."""
+  `env_workers` > 0 steps the gymnasium evaluation envs in that many processes while the
+  collectors step in this one (the same results, so a run may resume with another count)."""
   return run_packed([config], [workdir], [dataset_path], profile=profile, env_backend=env_backend,
                     dataset_mode=dataset_mode, precision=precision, overwrite=overwrite,
                     progress=progress, resume=resume, checkpoint_every=checkpoint_every,
@@ -208,8 +208,7 @@ def run_packed(configs: Sequence[config_lib.Config], workdirs: Sequence[str],
   Finished runs are not run again (their summary is returned, as `run` does); the others resume
   together from the newest checkpoint iteration they all hold, or start fresh when none holds a
   checkpoint (CheckpointError when they hold none in common: run them one by one, each resumes
-  alone). One process (jax.distributed runs take one run), and env_workers 0 (a worker pool holds
-  one run's collector envs); `names`: each run's name (experiments.run's --variant; default its
+  alone). One process (jax.distributed runs take one run); `names`: each run's name (experiments.run's --variant; default its
   algo), in errors and config.json's `pack`; the other arguments are `run`'s."""
   for config in configs:
     check_run_args(config, env_backend, dataset_mode, precision, checkpoint_every, env_workers)
@@ -219,9 +218,6 @@ def run_packed(configs: Sequence[config_lib.Config], workdirs: Sequence[str],
                      f"configs, {len(workdirs)} workdirs, {len(dataset_paths)} dataset paths")
   if len({os.path.abspath(w) for w in workdirs}) < len(workdirs):
     raise ValueError(f"packed runs need distinct workdirs, got {list(workdirs)}")
-  if env_workers and len(configs) > 1:
-    raise ValueError(f"env_workers={env_workers}: a worker pool holds the collector envs of one "
-                     "run; pack runs with env_workers=0, or run them one by one")
   names = list(names or [c.algo for c in configs])
   config_lib.check_packable(configs, names)
   sharding.initialize_distributed()
@@ -305,8 +301,11 @@ def _run_together(configs, names, records, checkpoints, infos, datasets, layout,
                  "env_workers": env_workers, **pack[k]}
       infos[k] = {**saved, "resumes": saved.get("resumes", []) + [resumed]}
   env_name = configs[0].env_name
+  # the workers step the evaluation envs, which run while the device trains; the collectors
+  # step here, since the device waits for them and the pool's exchanges made them slower at 5
+  # learners (experiments/results/lease_h100_2026-12-25_0ffd3be/)
   env = envs.make(env_name, backend=backend,
-                  **({"num_workers": env_workers} if env_workers else {}))
+                  **({"num_workers": env_workers, "pool_collection": False} if env_workers else {}))
   try:
     trainer = Trainer(configs, env, datasets, lambda r: data.normalized_score(env_name, r),
                       layout)

@@ -61,8 +61,9 @@ flags.DEFINE_integer("checkpoint_every", 1, "Checkpoint every this many iteratio
                      "end, and on SIGTERM / SIGINT).", lower_bound=1)
 flags.DEFINE_enum("env_backend", "auto", ("auto", "gymnasium", "mjx"),
                   "auto: the measured-faster backend (gymnasium for now, see BUILD.md).")
-flags.DEFINE_integer("env_workers", 0, "Processes that step the gymnasium envs (collection and "
-                     "evaluation); 0: the main process. Same results at any count.", lower_bound=0)
+flags.DEFINE_integer("env_workers", 0, "Processes that step the gymnasium evaluation envs (while "
+                     "the device trains; collection stays in the main process); 0: the main "
+                     "process. Same results at any count.", lower_bound=0)
 flags.DEFINE_multi_string("dataset_path", None, "A D4RL HDF5 file or Minari dataset dir instead of "
                           "ours; with several --config tasks once per task, in their order ('' "
                           "keeps that task's own).")

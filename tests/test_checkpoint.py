@@ -193,7 +193,7 @@ def test_a_run_of_the_flat_config_layout_resumes(tiny_dataset, reference, tmp_pa
 
 def test_a_run_resumes_with_env_workers_to_the_same_result(tiny_dataset, reference, tmp_path):
   """env_workers is not part of a run's identity: resumed from LAST - 1 with two env worker
-  processes (collection, evaluation, the collectors restored into them), the run ends as the
+  processes (they evaluate; the collectors are restored in this process), the run ends as the
   uninterrupted sequential one, records, parameters and collector state alike."""
   workdir = unfinished_copy(reference, tmp_path)
   shutil.rmtree(f"{workdir}/checkpoints/iter_{LAST:06d}")

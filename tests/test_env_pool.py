@@ -109,6 +109,25 @@ def test_a_pool_checkpoint_restores_into_a_fresh_pool(hopper, tmp_path):
   assert got_info == want_info
 
 
+def test_a_pool_that_only_evaluates_keeps_each_runs_collectors_here(hopper):
+  """pool_collection=False (what the runner builds for --env_workers): the collectors are
+  LocalEnvs of this process, so two sets (two runs of a pack) coexist and collect what the
+  sequential backend collects, while evaluation goes through the workers with the same returns."""
+  from adaptive_q.envs.local_envs import LocalEnvs
+  from adaptive_q.envs.pool import PooledEnvs
+  sequential, _, params = hopper
+  policy = NoisyLinearPolicy()
+  with GymnasiumBackend("hopper", num_workers=2, pool_collection=False) as evaluating:
+    runs = [evaluating.init_collectors(NUM_SEEDS, seed) for seed in (3, 4)]
+    assert all(isinstance(c.envs, LocalEnvs) for c in runs)
+    for seed, collectors in zip((3, 4), runs):
+      reference = sequential.init_collectors(NUM_SEEDS, seed)
+      collect_both((sequential, evaluating), (reference, collectors), params, policy, 150)
+    want = sequential.evaluate(policy, params, 3, 5)
+    np.testing.assert_array_equal(evaluating.evaluate(policy, params, 3, 5), want)
+    assert isinstance(evaluating._eval_envs, PooledEnvs)
+
+
 def test_replaced_collectors_and_bad_worker_counts_are_refused(hopper):
   _, pooled, params = hopper
   old = pooled.init_collectors(NUM_SEEDS, 0)

@@ -101,10 +101,11 @@ def assert_packed_equals_alone(packed, alone):
 
 def test_packed_redq_runs_equal_their_runs_alone(datasets, tmp_path):
   """Runs of other seeds and seed counts in one program: each one's records equal its run
-  alone's, and its checkpoint is the one it writes alone (names, shapes, dtypes, key)."""
+  alone's, and its checkpoint is the one it writes alone (names, shapes, dtypes, key). The pack
+  evaluates in two env worker processes, the runs alone in this one."""
   configs = [config(TASKS[0], "redq", seed=0, num_seeds=1), config(TASKS[1], "redq")]
   dirs = [tmp_path / "packed" / c.task for c in configs]
-  summaries = run(configs, dirs, datasets)
+  summaries = run(configs, dirs, datasets, env_workers=2)
   assert [len(s["max_normalized_score"]["per_seed"]) for s in summaries] == [1, 2]
   for c, packed in zip(configs, dirs):
     alone = tmp_path / "alone" / c.task
@@ -113,6 +114,7 @@ def test_packed_redq_runs_equal_their_runs_alone(datasets, tmp_path):
     saved, solo = (json.load(open(d / "config.json")) for d in (packed, alone))
     assert saved["config"] == solo["config"]
     assert saved["dataset"]["path"] == datasets[c.task]
+    assert (saved["env_workers"], solo["env_workers"]) == (2, 0)
     assert solo["sharding"] == {"devices": 1, "processes": 1, "seeds_per_device": c.num_seeds,
                                 "first_seed": 0, "local_seeds": c.num_seeds}
     assert saved["sharding"] == {"devices": 1, "processes": 1, "first_seed": 0,  # the run's seeds
@@ -198,9 +200,6 @@ def test_what_cannot_be_packed_is_refused(capsys):
   with pytest.raises(ValueError, match="differ in agent.tau: 0.005 vs 0.01"):
     check_packable([config("hopper_random"), other])
   check_packable([config("hopper_random", seed=0, num_seeds=1), config("hopper_medium")])
-  with pytest.raises(ValueError, match="a worker pool holds the collector envs of one run"):
-    runner.run_packed([config(t) for t in TASKS], ["/nowhere/a", "/nowhere/b"],
-                      env_backend="gymnasium", env_workers=2)
   assert in_process.main("run", "--config=hopper_random,hopper_medium",
                          "--workdir=/tmp/one_dir") == 1
   assert "must contain {task} when --config names several" in capsys.readouterr().err

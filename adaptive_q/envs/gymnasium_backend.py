@@ -42,13 +42,16 @@ class HostCollectors:
 
 class GymnasiumBackend:
   """EnvBackend over `gymnasium.make('<Task>-v5')` envs; `num_workers` > 0 steps them in that
-  many worker processes (adaptive_q/envs/pool.py) with the same results, and a worker that
-  sends no reply within `worker_timeout_s` (stopped or hung) is an EnvWorkerError. close() (or
-  garbage collection, or interpreter exit) stops the workers."""
+  many worker processes (adaptive_q/envs/pool.py) with the same results: the evaluation envs,
+  and the collectors too unless `pool_collection` is False (then they step in this process, and
+  init_collectors may be called once per run of a pack). A worker that sends no reply within
+  `worker_timeout_s` (stopped or hung) is an EnvWorkerError. close() (or garbage collection, or
+  interpreter exit) stops the workers."""
   kind = "gymnasium"
 
   def __init__(self, name: str, d4rl_v2: bool = False, reset_noise_scale: float | None = None,
-               num_workers: int = 0, worker_timeout_s: float | None = None):
+               num_workers: int = 0, worker_timeout_s: float | None = None,
+               pool_collection: bool = True):
     if num_workers < 0:
       raise ValueError(f"num_workers={num_workers} must be >= 0 (0: step the envs in this process)")
     if worker_timeout_s is not None and not worker_timeout_s > 0:
@@ -60,7 +63,7 @@ class GymnasiumBackend:
                         act_dim=probe.action_space.shape[0],
                         max_episode_steps=probe.spec.max_episode_steps)
     self._state_size = mujoco.mj_stateSize(probe.unwrapped.model, PHYSICS)
-    self.num_workers = num_workers
+    self.num_workers, self.pool_collection = num_workers, pool_collection
     self._pool = None
     if num_workers:
       timeout = REPLY_TIMEOUT_S if worker_timeout_s is None else worker_timeout_s
@@ -80,10 +83,11 @@ class GymnasiumBackend:
     self.close()
 
   def init_collectors(self, num_seeds: int, seed: int) -> HostCollectors:
-    """One env per seed, reset with seeds derived from `seed`. A pooled backend holds one set
-    of collectors: a second call replaces the first."""
+    """One env per seed, reset with seeds derived from `seed`. A backend that pools its
+    collection holds one set of collectors: a second call replaces the first."""
     seeds = env_seeds(seed, num_seeds + 1)
-    envs = self._pool.group("collect") if self._pool else LocalEnvs(self._make, True)
+    pooled = self._pool is not None and self.pool_collection
+    envs = self._pool.group("collect") if pooled else LocalEnvs(self._make, True)
     obs = envs.reset(seeds[:num_seeds])
     return HostCollectors(envs, obs, np.zeros(num_seeds), np.random.default_rng(seeds[-1]))
 

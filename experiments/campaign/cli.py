@@ -51,6 +51,9 @@ def define_flags(flag_values: flags.FlagValues = FLAGS):
                      "(experiments/campaign/checkpoint_size.py), are no bigger. Where run "
                      "directories stay (a cluster's shared disk), pass a large value.", **on)
   flags.DEFINE_string("archive", None, "collect: an archive written by pack.", **on)
+  flags.DEFINE_integer("env_workers", 0, "run, submit: each job's experiments.run "
+                       "--env_workers (processes of this machine that step the evaluation envs; "
+                       "not part of a run's identity); 0: none.", lower_bound=0, **on)
 
 
 
@@ -103,10 +106,10 @@ def main(argv):
                           "nothing was run")
     elif command == "run":
       minutes = FLAGS.budget_min if FLAGS.minutes is None else FLAGS.minutes
-      rc = jobs.execute(campaign, FLAGS.results_root, planned, model, minutes)
+      rc = jobs.execute(campaign, FLAGS.results_root, planned, model, minutes, FLAGS.env_workers)
     else:
       rc = jobs.submit(campaign, FLAGS.results_root, planned, FLAGS.executor, FLAGS.budget_min,
-                       FLAGS.slurm_partition)
+                       FLAGS.slurm_partition, FLAGS.env_workers)
     damage = damage_text(damaged_runs(campaign, FLAGS.results_root))
     if rc == 0 and damage:  # the rest is done: those cells need a hand
       raise CampaignError(damage)

@@ -70,9 +70,15 @@ def _log(path: str, **entry) -> None:
     f.write(json.dumps({"at": time.strftime("%Y-%m-%dT%H:%M:%S%z"), **entry}) + "\n")
 
 
+def machine_flags(env_workers: int) -> list[str]:
+  """experiments.run flags of the machine a job runs on, not of its runs' identity."""
+  return [f"--env_workers={env_workers}"] if env_workers else []
+
+
 def execute(campaign: Campaign, root: str, jobs: list[Job], model: TimeModel,
-            minutes: float) -> int:
-  """Runs `jobs` in order as subprocesses, each with --max_minutes of the time left, stopping
+            minutes: float, env_workers: int = 0) -> int:
+  """Runs `jobs` in order as subprocesses, each with --max_minutes of the time left (and
+  `env_workers`: machine_flags), stopping
   before one that would not fit; a too_long job (longer than a budget, its checkpoint too big to
   continue on another lease) that does not fit the time left is skipped instead, the others go
   on. Exit status: 0 all done, 75 stopped or skipped with jobs left, 1 a job failed (the others
@@ -112,7 +118,8 @@ def execute(campaign: Campaign, root: str, jobs: list[Job], model: TimeModel,
               f"{max(left, 0) / 60:.1f} are left; rerun to continue", flush=True)
         _log(log, event="stop", before=job.workdirs, need_s=round(need), left_s=round(left))
         return 128 + received[0] if received else PAUSED
-      argv = job.argv(campaign, sys.executable) + [f"--max_minutes={left / 60:.3f}"]
+      argv = (job.argv(campaign, sys.executable) + machine_flags(env_workers)
+              + [f"--max_minutes={left / 60:.3f}"])
       print(f"[{i}/{len(jobs)}] python {' '.join(argv[1:])}", flush=True)
       t0 = time.time()
       logs = [os.path.join(w, "log.txt") for w in job.workdirs]
@@ -166,7 +173,7 @@ def run_command(argv: list[str], cwd: str, log_paths: list[str]) -> int:
 
 
 def submit(campaign: Campaign, root: str, jobs: list[Job], executor: str, budget_min: float,
-           partition: Optional[str] = None) -> int:
+           partition: Optional[str] = None, env_workers: int = 0) -> int:
   """The jobs as one submitit job array (SLURM), or local processes; each with --max_minutes
   of the budget. Waits for local jobs; rerun after a SLURM array ended to continue."""
   try:
@@ -180,7 +187,8 @@ def submit(campaign: Campaign, root: str, jobs: list[Job], executor: str, budget
     ex = submitit.AutoExecutor(folder, cluster="slurm")
     ex.update_parameters(gpus_per_node=1, slurm_partition=partition)
   ex.update_parameters(timeout_min=math.ceil(budget_min) + 5)
-  argvs = [j.argv(campaign, sys.executable) + [f"--max_minutes={budget_min}"] for j in jobs]
+  argvs = [j.argv(campaign, sys.executable) + machine_flags(env_workers)
+           + [f"--max_minutes={budget_min}"] for j in jobs]
   handles = ex.map_array(run_command, argvs, [os.getcwd()] * len(jobs),
                          [[os.path.join(w, "log.txt") for w in j.workdirs] for j in jobs])
   for job, handle in zip(jobs, handles):

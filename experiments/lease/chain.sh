@@ -23,6 +23,9 @@
 #   SMOKE_PROFILE_ARGS [gcql:1 and its d9295fe base, 10 updates]
 #   LEASE_PROFILE_ARGS [lease_profile.sh's four runs]  ENV_BENCH [1]  ENV_BENCH_ARGS [below]
 #   SMOKE_ROWS [2000]  SMOKE_TIMEOUT [300 s per program]
+#   ENV_WORKERS [8: each campaign job's --env_workers, the processes that step its evaluation
+#               envs while the GPU trains; of the 16 cores, the rest for the job, the datasets
+#               and the bench; 0: none]
 set -u
 J=${AQ_JOBS:-/tmp/aq}
 here=experiments/lease
@@ -109,7 +112,8 @@ fi
 if [ $go_campaign = 1 ]; then
   [ -s "$J/bench/bench_updates.json" ] && run_args+=(--bench="$(python3 -c \
     'from experiments.campaign.timing import DEFAULT_BENCH; print(DEFAULT_BENCH)'),$J/bench/bench_updates.json")
-  stage campaign python3 -m experiments.campaign run "${run_args[@]}" --minutes="${CAMPAIGN_MIN:-15}"
+  stage campaign python3 -m experiments.campaign run "${run_args[@]}" --minutes="${CAMPAIGN_MIN:-15}" \
+    --env_workers="${ENV_WORKERS:-8}"
 else
   skip campaign "smoke_datasets, smoke_runs or smoke_plan failed"
 fi
