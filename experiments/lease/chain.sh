@@ -36,8 +36,10 @@ BENCH_ARGS=${BENCH_ARGS:-"--algos=gcql --seeds=2,3,5 --dtypes=float32 --cql_kern
 SMOKE_BENCH_ARGS=${SMOKE_BENCH_ARGS:-"--seeds=1 --updates=10 --repeats=1 --variant_pack= --dtypes=float32 \
 --profile=quick --dataset_size=10000"}
 SMOKE_PROFILE_ARGS=${SMOKE_PROFILE_ARGS:-"--cases=gcql:1,gcql:1:base --updates=10"}
-ENV_BENCH_ARGS=${ENV_BENCH_ARGS:-"--parts=backends --envs=hopper,halfcheetah --backends=gymnasium,pool \
---backend_seeds=5,25 --workers=4,8,15"}
+# halfcheetah's episodes always run 1000 steps, as a trained policy's evaluation does (the bench's
+# random-weight policy ends hopper's within tens of steps: lease_h100_2026-12-25_0ffd3be/)
+ENV_BENCH_ARGS=${ENV_BENCH_ARGS:-"--parts=backends --envs=halfcheetah --backends=gymnasium,pool \
+--backend_seeds=5,25 --workers=8,15"}
 ROWS=${SMOKE_ROWS:-2000}
 log() { echo "$(date -u +%H:%M:%S) $*"; }
 
