@@ -390,13 +390,13 @@ def test_campaign_run_kill_resume_pack_collect_report(setup, tmp_path, monkeypat
   assert len(provenance) == 1 and provenance[0]["device"]["card"]
   assert any("experiments.campaign run" in c for c in provenance[0]["commands"])
 
-  # Too little time for the next job (the resumed one, 1 s + 100 updates x 0.125 s): stop
-  # before it, exit 75, nothing started (the log's last entry is the stop).
+  # Too little time for the next job (the resumed one, 1 s + 100 updates x 0.125 s): it is not
+  # started, exit 75 (the log's last entry is the stop before it).
   jobs = planner.plan(campaign, root, 21, MODEL)
   assert [(j.workdir, j.resume, j.updates_left) for j in jobs] == [(second, True, 100)]
   monkeypatch.setenv("ADAPTIVE_Q_DATA", env["ADAPTIVE_Q_DATA"])
   assert campaign_jobs.execute(campaign, root, jobs, MODEL, minutes=13.4 / 60) == 75
-  assert "stopping before " + second in capsys.readouterr().out
+  assert "not starting " + second in capsys.readouterr().out
   last = json.loads(open(f"{root}/tiny/campaign_log.jsonl").readlines()[-1])
   assert (last["event"], last["before"]) == ("stop", [second])
 

@@ -258,6 +258,31 @@ def test_pack_refuses_a_results_root_that_does_not_exist(tmp_path, data):
   assert not os.path.exists(out) and not os.path.exists(root)
 
 
+def test_run_starts_the_first_later_job_that_fits_the_time_left(tmp_path, data, monkeypatch,
+                                                                 capsys):
+  """First fit: a job longer than the time left is passed over (logged as a stop before it) and
+  the next one that fits runs; the exit status says jobs are left (75)."""
+  campaign = campaign_spec.load_campaign(write_campaign(tmp_path / "tiny.py", data, seeds=2))
+  root = str(tmp_path / "results")
+  model = timing.TimeModel({("gcql", "float32"): {1: 10.0, 2: 12.0}}, 1.0, 1.0, 0.0)
+  long, short = planner.plan(campaign, root, 30, model)[:2]
+  short = dataclasses.replace(short, estimate_s=long.estimate_s / 4)
+  started = []
+  fake = lambda argv, logs, **popen: (started.append(argv), subprocess.Popen(
+      [sys.executable, "-c", "print('finished')"], stdout=subprocess.PIPE))[1]
+  monkeypatch.setattr(campaign_jobs, "_start", fake)
+  for w in short.workdirs:
+    os.makedirs(w)
+  minutes = long.estimate_s / 2 / 60
+  assert campaign_jobs.execute(campaign, root, [long, short], model, minutes) == 75
+  assert [[a for a in argv if a.startswith("--workdir=")] for argv in started] == [
+      [f"--workdir={short.workdir}"]]
+  assert f"not starting {', '.join(long.workdirs)}" in capsys.readouterr().out
+  entries = [json.loads(l) for l in open(f"{root}/tiny/campaign_log.jsonl")]
+  assert [e["event"] for e in entries] == ["start", "stop", "job"]
+  assert (entries[1]["before"], entries[2]["workdirs"]) == (long.workdirs, short.workdirs)
+
+
 def test_run_with_nothing_left_says_so(tmp_path, data):
   """`campaign run` of a finished campaign: one line saying so, exit 0, nothing logged."""
   spec = write_campaign(tmp_path / "tiny.py", data)
@@ -286,7 +311,7 @@ def test_packed_job_messages_name_each_run_directory(tmp_path, data, monkeypatch
     os.makedirs(w)
   assert campaign_jobs.execute(campaign, root, [job], model, minutes=1) == 0
   printed = capsys.readouterr().out
-  assert f"stopping before {', '.join(job.workdirs)}: it needs ~0.3 min" in printed
+  assert f"not starting {', '.join(job.workdirs)}: it needs ~0.3 min" in printed
   entries = [json.loads(l) for l in open(f"{root}/tiny/campaign_log.jsonl")]
   assert [e["event"] for e in entries] == ["start", "stop", "start", "job"]
   assert entries[1]["before"] == entries[3]["workdirs"] == job.workdirs

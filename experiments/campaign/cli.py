@@ -26,7 +26,8 @@ def define_flags(flag_values: flags.FlagValues = FLAGS):
   flags.DEFINE_string("results_root", "experiments/results", "Campaign folders go here.", **on)
   flags.DEFINE_float("budget_min", 20.0, "GPU-minutes one job may take (a lease's usable "
                      "time).", **on)
-  flags.DEFINE_float("minutes", None, "run: stop before a job that would not fit this many minutes "
+  flags.DEFINE_float("minutes", None, "run: the minutes the jobs may take together; one that "
+                     "would not fit what is left is passed over for a later one that does "
                      "(default --budget_min).", **on)
   flags.DEFINE_string("bench", DEFAULT_BENCH, "Throughput tables (experiments.bench outputs), "
                       "comma-separated; '' for none.", **on)

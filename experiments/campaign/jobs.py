@@ -78,10 +78,10 @@ def machine_flags(env_workers: int) -> list[str]:
 def execute(campaign: Campaign, root: str, jobs: list[Job], model: TimeModel,
             minutes: float, env_workers: int = 0) -> int:
   """Runs `jobs` in order as subprocesses, each with --max_minutes of the time left (and
-  `env_workers`: machine_flags), stopping
-  before one that would not fit; a too_long job (longer than a budget, its checkpoint too big to
-  continue on another lease) that does not fit the time left is skipped instead, the others go
-  on. Exit status: 0 all done, 75 stopped or skipped with jobs left, 1 a job failed (the others
+  `env_workers`: machine_flags), passing over one that would not fit the time left (a later,
+  shorter one may: first fit) and over a too_long job (longer than a budget, its checkpoint too
+  big to continue on another lease) that does not fit; the ones passed over wait for the next
+  run. Exit status: 0 all done, 75 jobs left, 1 a job failed (the others
   still ran), 128 + signal when stopped by SIGTERM / SIGINT (forwarded to the job, which
   checkpoints). A job whose runs all wrote summary.json is done whatever its exit
   status (the log says it exited badly). A systematic failure stops the campaign at once, exit
@@ -113,11 +113,18 @@ def execute(campaign: Campaign, root: str, jobs: list[Job], model: TimeModel,
         _log(log, event="skip", workdirs=job.workdirs, need_s=round(need), left_s=round(left))
         skipped += job.workdirs
         continue
-      if need > left or received:
-        print(f"stopping before {', '.join(job.workdirs)}: it needs ~{need / 60:.1f} min and "
-              f"{max(left, 0) / 60:.1f} are left; rerun to continue", flush=True)
+      if received:
+        print(f"stopping before {', '.join(job.workdirs)}: stopped by a signal; rerun to "
+              "continue", flush=True)
         _log(log, event="stop", before=job.workdirs, need_s=round(need), left_s=round(left))
-        return 128 + received[0] if received else PAUSED
+        return 128 + received[0]
+      if need > left:  # a later, shorter job may fit the time left: first fit
+        print(f"not starting {', '.join(job.workdirs)}: it needs ~{need / 60:.1f} min and "
+              f"{max(left, 0) / 60:.1f} are left; a later job that fits runs instead, a rerun "
+              "continues with it", flush=True)
+        _log(log, event="stop", before=job.workdirs, need_s=round(need), left_s=round(left))
+        skipped += job.workdirs
+        continue
       argv = (job.argv(campaign, sys.executable) + machine_flags(env_workers)
               + [f"--max_minutes={left / 60:.3f}"])
       print(f"[{i}/{len(jobs)}] python {' '.join(argv[1:])}", flush=True)
