@@ -39,6 +39,7 @@ import functools  # noqa: E402
 import json  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
+from typing import Callable  # noqa: E402
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
@@ -172,9 +173,11 @@ def backend_makers(name: str, backends: list[str], workers: list[int]) -> dict:
 
 
 def bench_backends(name: str, backends: list[str], seeds: list[int], workers: list[int],
-                   eval_episodes: int = 10, collect_steps: int = 1000) -> dict:
-  """Wall time of a collection chunk and of an evaluation at each pack size, per backend."""
-  out = {}
+                   eval_episodes: int = 10, collect_steps: int = 1000, out: dict | None = None,
+                   measured: Callable[[], None] = lambda: None) -> dict:
+  """Wall time of a collection chunk and of an evaluation at each pack size, per backend, into
+  `out` (returned); `measured()` after each backend and pack size (main writes the file)."""
+  out = {} if out is None else out
   for label, make in backend_makers(name, backends, workers).items():
     start = time.perf_counter()
     backend = make()
@@ -199,6 +202,7 @@ def bench_backends(name: str, backends: list[str], seeds: list[int], workers: li
         out[f"{key}_compile_s"] = first - second
       else:  # env steps actually taken (each eval env's TimeLimit counter)
         out[f"{key}_steps_per_s"] = sum(backend._eval_envs.states()[2]) / second
+      measured()
     if label.startswith("pool"):
       backend.close()
   return out
@@ -264,6 +268,12 @@ def main(argv=None):
              "xla_flags": os.environ.get("XLA_FLAGS", ""), "jax": jax.__version__,
              "mujoco": mujoco.__version__, "args": vars(args), "envs": {}}
   rows = []
+
+  def write():  # after each measurement, so a run cut short keeps what it measured; whole:
+    with open(args.out + ".tmp", "w") as f:  # a write cut short leaves the previous file
+      json.dump(results, f, indent=1)
+    os.replace(args.out + ".tmp", args.out)
+
   for name in args.envs.split(","):
     res = results["envs"][name] = {}
     for solver in args.solvers.split(","):
@@ -277,14 +287,14 @@ def main(argv=None):
         rows.append((name, f"fidelity {solver}", f"max|dqvel| {r['max_dqvel']:.1e}",
                      f"median {r['median_dqvel']:.1e}"))
     if "backends" in parts:
-      res["backends"] = bench_backends(name, args.backends.split(","), _ints(args.backend_seeds),
-                                       _ints(args.workers))
+      res["backends"] = {}
+      bench_backends(name, args.backends.split(","), _ints(args.backend_seeds),
+                     _ints(args.workers), out=res["backends"], measured=write)
       rows += [(name, k, f"{v:.3g}", "") for k, v in res["backends"].items()]
     if "native" in parts:
       res["native"] = bench_native(name, args.native_steps)
       rows += [(name, k, f"{v:.0f}", "") for k, v in res["native"].items()]
-    with open(args.out, "w") as f:  # rewritten after each env, so partial runs keep results
-      json.dump(results, f, indent=1)
+    write()
   print(f"device: {results['device']}  XLA_FLAGS={results['xla_flags']!r}")
   for row in rows:
     print("{:<12} {:<34} {:<24} {}".format(*row))

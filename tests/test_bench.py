@@ -105,3 +105,32 @@ def test_the_planner_reads_a_bench_output_as_written(tmp_path):
   model = timing.TimeModel.from_flags(f"{table},{raw}", [], 1.0, 0.0, 0.0)
   assert model.step_s("cql", "float32", 1) == (pytest.approx(1 / 900), "table")
   assert model.step_s("redq", "float32", 5) == (pytest.approx(5 / 9000), "table")
+
+
+def test_env_bench_writes_each_measurement_as_it_goes(tmp_path):
+  """experiments.bench_envs rewrites its file after each backend and pack size, whole: cut short
+  during the second write (an error from json.dump), the file holds the first one's timings,
+  read back, those of a 1000-step chunk and a 10-episode evaluation."""
+  from experiments import bench_envs
+  out = tmp_path / "bench_envs.json"
+  writes = []
+  original = json.dump
+
+  def dump(obj, f, **kwargs):
+    writes.append(1)
+    if len(writes) == 2:
+      raise KeyboardInterrupt  # as a lease taken back would stop it
+    original(obj, f, **kwargs)
+
+  bench_envs.json.dump = dump
+  try:
+    with pytest.raises(KeyboardInterrupt):
+      bench_envs.main(["--parts=backends", "--envs=hopper", "--backends=gymnasium",
+                       "--backend_seeds=1,2", f"--out={out}"])
+  finally:
+    bench_envs.json.dump = original
+  backends = json.loads(out.read_text())["envs"]["hopper"]["backends"]
+  assert sorted(backends) == ["gymnasium_collect_S1_s", "gymnasium_collect_S1_steps_per_s",
+                              "gymnasium_eval_S1x10_s", "gymnasium_eval_S1x10_steps_per_s"]
+  assert backends["gymnasium_collect_S1_steps_per_s"] == pytest.approx(
+      1000 / backends["gymnasium_collect_S1_s"])
