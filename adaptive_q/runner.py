@@ -208,8 +208,9 @@ def run_packed(configs: Sequence[config_lib.Config], workdirs: Sequence[str],
   Finished runs are not run again (their summary is returned, as `run` does); the others resume
   together from the newest checkpoint iteration they all hold, or start fresh when none holds a
   checkpoint (CheckpointError when they hold none in common: run them one by one, each resumes
-  alone). One process (jax.distributed runs take one run); `names`: each run's name (experiments.run's --variant; default its
-  algo), in errors and config.json's `pack`; the other arguments are `run`'s."""
+  alone). One process (jax.distributed runs take one run); `names`: each run's name
+  (experiments.run's --variant; default its algo), in errors and config.json's `pack`; the
+  other arguments are `run`'s."""
   for config in configs:
     check_run_args(config, env_backend, dataset_mode, precision, checkpoint_every, env_workers)
   dataset_paths = list(dataset_paths or [None] * len(configs))
