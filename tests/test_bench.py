@@ -107,7 +107,7 @@ def test_the_planner_reads_a_bench_output_as_written(tmp_path):
   assert model.step_s("redq", "float32", 5) == (pytest.approx(5 / 9000), "table")
 
 
-def test_env_bench_writes_each_measurement_as_it_goes(tmp_path):
+def test_env_bench_writes_each_measurement_as_it_goes(tmp_path, monkeypatch):
   """experiments.bench_envs rewrites its file after each backend and pack size, whole: cut short
   during the second write (an error from json.dump), the file holds the first one's timings,
   read back, those of a 1000-step chunk and a 10-episode evaluation."""
@@ -122,13 +122,11 @@ def test_env_bench_writes_each_measurement_as_it_goes(tmp_path):
       raise KeyboardInterrupt  # as a lease taken back would stop it
     original(obj, f, **kwargs)
 
-  bench_envs.json.dump = dump
-  try:
-    with pytest.raises(KeyboardInterrupt):
-      bench_envs.main(["--parts=backends", "--envs=hopper", "--backends=gymnasium",
-                       "--backend_seeds=1,2", f"--out={out}"])
-  finally:
-    bench_envs.json.dump = original
+  monkeypatch.setattr(bench_envs.json, "dump", dump)
+  with pytest.raises(KeyboardInterrupt):
+    bench_envs.main(["--parts=backends", "--envs=hopper", "--backends=gymnasium",
+                     "--backend_seeds=1,2", f"--out={out}"])
+  monkeypatch.undo()
   backends = json.loads(out.read_text())["envs"]["hopper"]["backends"]
   assert sorted(backends) == ["gymnasium_collect_S1_s", "gymnasium_collect_S1_steps_per_s",
                               "gymnasium_eval_S1x10_s", "gymnasium_eval_S1x10_steps_per_s"]

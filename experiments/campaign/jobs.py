@@ -105,24 +105,23 @@ def execute(campaign: Campaign, root: str, jobs: list[Job], model: TimeModel,
       left = minutes * 60 - (time.time() - start)
       need = ((job.segment_s if job.split else job.estimate_s)
               + model.dataset_s * _missing_datasets(campaign, job))
-      if job.too_long and need > left and not received:  # rerunning would not help it
-        print(f"skipping {', '.join(job.workdirs)}: it needs ~{need / 60:.1f} min and "
-              f"{max(left, 0) / 60:.1f} are left, and its checkpoint (~"
-              f"{job.checkpoint_bytes / 2 ** 20:.1f} MiB) is too big to continue on another "
-              f"lease: it runs when {math.ceil(need / 60)} min are left for it (--minutes)", flush=True)
-        _log(log, event="skip", workdirs=job.workdirs, need_s=round(need), left_s=round(left))
-        skipped += job.workdirs
-        continue
       if received:
         print(f"stopping before {', '.join(job.workdirs)}: stopped by a signal; rerun to "
               "continue", flush=True)
         _log(log, event="stop", before=job.workdirs, need_s=round(need), left_s=round(left))
         return 128 + received[0]
-      if need > left:  # a later, shorter job may fit the time left: first fit
-        print(f"not starting {', '.join(job.workdirs)}: it needs ~{need / 60:.1f} min and "
-              f"{max(left, 0) / 60:.1f} are left; a later job that fits runs instead, a rerun "
-              "continues with it", flush=True)
-        _log(log, event="stop", before=job.workdirs, need_s=round(need), left_s=round(left))
+      if need > left:  # first fit: a later, shorter job may fit the time left
+        times = f"it needs ~{need / 60:.1f} min and {max(left, 0) / 60:.1f} are left"
+        if job.too_long:  # rerunning with as little time would not help it
+          print(f"skipping {', '.join(job.workdirs)}: {times}, and its checkpoint (~"
+                f"{job.checkpoint_bytes / 2 ** 20:.1f} MiB) is too big to continue on another "
+                f"lease: it runs when {math.ceil(need / 60)} min are left for it (--minutes)",
+                flush=True)
+          _log(log, event="skip", workdirs=job.workdirs, need_s=round(need), left_s=round(left))
+        else:
+          print(f"not starting {', '.join(job.workdirs)}: {times}; a later job that fits runs "
+                "instead, a rerun continues with it", flush=True)
+          _log(log, event="stop", before=job.workdirs, need_s=round(need), left_s=round(left))
         skipped += job.workdirs
         continue
       argv = (job.argv(campaign, sys.executable) + machine_flags(env_workers)

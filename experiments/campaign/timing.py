@@ -17,15 +17,14 @@ DEFAULT_BENCH = ("experiments/results/lease_h100_2026-12-24_8838dab/bench_update
 FALLBACK_UPDATES_PER_S = 500.0  # all seeds together, when the table knows nothing at all
 
 
-def _read_bench(path: str) -> dict:
-  """{(algo, dtype): {S: (updates/s of all S seeds, compiled)}} of a bench table (a committed
+def _read_bench(path: str) -> list[tuple[tuple[str, str], int, float, bool]]:
+  """[((algo, dtype), S, updates/s of all S seeds, compiled)] of a bench table (a committed
   one, whose "runs" are experiments.bench outputs, or one experiments.bench output: the lease
-  chain's) from the current step's rows (a reference commit's, code=base, and failed cases, with
-  an error, are left out). Of several rows of one S (_add_rate): those of the CQL block sizes a
-  run compiles (compiled: gcql.default_capacities; a bench also times coarser ones beside them)
-  where there are any, and of those the slowest (kernels). CampaignError naming the file when it
-  cannot be read or is not such a table."""
-  points = {}
+  chain's), the current step's rows (a reference commit's, code=base, and failed cases, with an
+  error, are left out); compiled: the row has the CQL block sizes a run compiles
+  (gcql.default_capacities; a bench also times coarser ones beside them). CampaignError naming
+  the file when it cannot be read or is not such a table."""
+  rows = []
   try:
     with open(path) as f:
       bench = json.load(f)
@@ -37,18 +36,18 @@ def _read_bench(path: str) -> dict:
         rate = float(r["updates_per_s_total"])
         if not (seeds >= 1 and rate > 0):
           raise ValueError(f"num_seeds={seeds}, updates_per_s_total={rate} must be >= 1 and > 0")
-        _add_rate(points, key, seeds, rate,
-                  r.get("capacities") in (None, [], list(default_capacities(seeds))))
+        rows.append((key, seeds, rate,
+                     r.get("capacities") in (None, [], list(default_capacities(seeds)))))
   except (OSError, ValueError, KeyError, TypeError) as e:  # ValueError: also not JSON or UTF-8
     raise CampaignError(f"cannot read the throughput table --bench={path} ({type(e).__name__}: "
                         f"{e}); pass an experiments.bench output, or --bench='' for the "
                         "fallback") from None
-  return points
+  return rows
 
 
 def _add_rate(points: dict, key: tuple, seeds: int, rate: float, compiled: bool) -> None:
-  """Adds one row's rate to points {key: {S: (updates/s, compiled)}}: the slower of two rows,
-  except that a row of the capacities a run compiles (`compiled`) replaces any other."""
+  """Adds one row's rate to points {key: {S: (updates/s, compiled)}}: of several rows of one S,
+  those a run compiles (`compiled`) where there are any, and of those the slowest (kernels)."""
   old_rate, old_compiled = points.setdefault(key, {}).get(seeds, (math.inf, False))
   if compiled == old_compiled:
     points[key][seeds] = (min(rate, old_rate), compiled)
@@ -75,12 +74,11 @@ class TimeModel:
   @classmethod
   def from_flags(cls, path: str, overrides: list[str], efficiency: float, startup_s: float,
                  dataset_s: float):
-    rows = {}
+    merged = {}  # {key: {S: (updates/s, compiled)}}
     for table in filter(None, path.split(",")):
-      for key, rates in _read_bench(table).items():
-        for seeds, (rate, compiled) in rates.items():
-          _add_rate(rows, key, seeds, rate, compiled)
-    points = {key: {s: rate for s, (rate, _) in rates.items()} for key, rates in rows.items()}
+      for row in _read_bench(table):
+        _add_rate(merged, *row)
+    points = {key: {s: rate for s, (rate, _) in rates.items()} for key, rates in merged.items()}
     for spec in overrides:
       try:
         head, rate = spec.split("=")
