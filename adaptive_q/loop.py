@@ -12,7 +12,10 @@ The data path runs one way:
                                                     sampled on the device
                  env.evaluate(actor) -> returns -> records
 The evaluation of iteration i runs on the host while the device trains iteration i + 1.
-So does the write of the checkpoint captured at the boundary.
+So does the write of the checkpoint captured at the boundary. The training is dispatched from a
+worker thread: on a GPU, a call of a program with device-side control flow (the scan's loop, the
+CQL `lax.switch`) returns only when the device has run it, so a call from the loop's own thread
+would leave the host and the device taking turns (lease_h200_2026-12-25_4581492's timing).
 `Trainer.phase_s` says where the host's time went at the boundary reported last (`run` fills
 it before each `report`; the runner writes it to timing.jsonl): wait_s blocked on the device's
 training, boundary_s in the hook (a checkpoint's snapshot, the stop checks), collect_s the T_on
@@ -27,6 +30,7 @@ there re-runs iteration i's evaluation and then exactly what an uninterrupted ru
 """
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import time
 from typing import Any, Callable, Mapping, Optional, Sequence
@@ -174,11 +178,14 @@ class Trainer:
   collector envs and evaluation episodes."""
 
   def __init__(self, config, env, dataset, normalize: Callable[[np.ndarray], np.ndarray],
-               layout: Optional[SeedLayout] = None):
+               layout: Optional[SeedLayout] = None, overlap: bool = True):
     """`config`: a Config, or the Configs of the runs to pack; `dataset`: its dataset dict, or one
     per run (a dict passed for several runs is stored once). `layout`
     (adaptive_q/sharding.py): how the learners of all runs spread over devices and processes;
-    default one device. The host side (collectors, evaluation) holds this process's learners."""
+    default one device. The host side (collectors, evaluation) holds this process's learners.
+    `overlap`: dispatch the training from a worker thread, so that the evaluation and the
+    checkpoint write run while the device trains (see the module doc); False: from the calling
+    thread, host and device in turn (the same results: experiments/bench_loop.py times both)."""
     self.configs = (config,) if isinstance(config, Config) else tuple(config)
     datasets = [dataset] * len(self.configs) if isinstance(dataset, Mapping) else list(dataset)
     check_packable(self.configs)
@@ -211,6 +218,9 @@ class Trainer:
     self.updates, self.env_steps = 0, 0
     self.iteration = 0  # the iteration whose training was dispatched last
     self.pending = None  # its (chunks, info) as dispatched, then its training record
+    self.online_rows: list[dict[str, np.ndarray]] = []  # add_online_rows' host copy
+    self.overlap = overlap
+    self._dispatcher = None  # run's dispatch thread while it runs (overlap)
     self.phase_s: dict = {}  # host seconds per phase of the boundary reported last (run)
 
   def _init_state(self, init_keys):
@@ -249,6 +259,12 @@ class Trainer:
     self.updates += num_updates
     return chunks
 
+  def add_online_rows(self, rows: Mapping[str, np.ndarray]) -> None:
+    """Appends this process's online rows [S_local, T, ...] (replay FIELDS, float32) to the
+    device's buffer and to the host's copy, which the checkpoint writes (never fetched back)."""
+    self.device_replay = self.layout.add_rows(self.device_replay, rows)
+    self.online_rows.append({k: np.asarray(rows[k], np.float32) for k in FIELDS})
+
   def collect(self, actor_host):
     """T_on env steps of every learner, each run in its own collector envs."""
     warm_up = self.env_steps < self.config.schedule.random_steps
@@ -259,7 +275,7 @@ class Trainer:
           policy, take(actor_host, rows_r), self.collectors[r], self.config.schedule.t_online)
       rows.append(transitions_to_rows(transitions))
       returns.append(info.get("episode_returns"))
-    self.device_replay = self.layout.add_rows(self.device_replay, _concat(rows))
+    self.add_online_rows(_concat(rows))
     self.env_steps += self.config.schedule.t_online
     return {"episode_returns": None if None in returns else sum(returns, [])}
 
@@ -283,42 +299,60 @@ class Trainer:
     device trains meanwhile: a checkpoint's write). `dispatched`: see `train` (e.g. a progress
     bar)."""
     start = time.time() if start_time is None else start_time
-    if self.pending is None:
-      self.pending = (self.train(self.config.schedule.t_initial, dispatched), {})
-    while True:
-      clock = [time.perf_counter()]
+    self._dispatcher = (concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="dispatch")
+                        if self.overlap else None)
+    try:
+      if self.pending is None:
+        self.pending = (self._dispatch(self.config.schedule.t_initial, dispatched), {})
+      while True:
+        clock = [time.perf_counter()]
 
-      def lap() -> float:  # seconds since the previous lap
-        clock.append(time.perf_counter())
-        return round(clock[-1] - clock[-2], 4)
-      host_state = self._settle()
-      phase = {"wait_s": lap()}
-      actor_host = self.learner.policy_params(host_state)
-      deferred = boundary(self, host_state, time.time() - start) if boundary is not None else None
-      phase["boundary_s"] = lap()
-      done = self.pending
-      if self.iteration < self.num_iterations:
-        info = self.collect(actor_host)
-        phase["collect_s"] = lap()
-        self.iteration += 1
-        s = self.config.schedule
-        self.pending = (self.train(s.t_offline if self.env_steps > s.random_steps else 0, dispatched),
-                        info)
-        phase["dispatch_s"] = lap()
-      if callable(deferred):
-        deferred()
-        phase["checkpoint_s"] = lap()
-      if report is not None:
-        returns = self.evaluate(actor_host, done["iteration"])  # overlaps with the training
-        phase["evaluate_s"] = lap()
-        self.phase_s = {"iteration": done["iteration"], **phase}
-        report(self._record(done, returns, time.time() - start))
-      if done["iteration"] == self.num_iterations:
-        return self.state
+        def lap() -> float:  # seconds since the previous lap
+          clock.append(time.perf_counter())
+          return round(clock[-1] - clock[-2], 4)
+        host_state = self._settle()
+        phase = {"wait_s": lap()}
+        actor_host = self.learner.policy_params(host_state)
+        deferred = boundary(self, host_state, time.time() - start) if boundary is not None else None
+        phase["boundary_s"] = lap()
+        done = self.pending
+        if self.iteration < self.num_iterations:
+          info = self.collect(actor_host)
+          phase["collect_s"] = lap()
+          self.iteration += 1
+          s = self.config.schedule
+          self.pending = (self._dispatch(s.t_offline if self.env_steps > s.random_steps else 0,
+                                         dispatched), info)
+          phase["dispatch_s"] = lap()
+        if callable(deferred):
+          deferred()
+          phase["checkpoint_s"] = lap()
+        if report is not None:
+          returns = self.evaluate(actor_host, done["iteration"])  # overlaps with the training
+          phase["evaluate_s"] = lap()
+          self.phase_s = {"iteration": done["iteration"], **phase}
+          report(self._record(done, returns, time.time() - start))
+        if done["iteration"] == self.num_iterations:
+          return self.state
+    finally:  # after the training in flight, if any: no thread outlives the run
+      if self._dispatcher is not None:
+        self._dispatcher.shutdown(wait=True)
+        self._dispatcher = None
+
+  def _dispatch(self, num_updates: int, dispatched: Optional[Callable]):
+    """`train` on the dispatch thread (a future of its chunks), or here without one."""
+    if self._dispatcher is None:
+      return self.train(num_updates, dispatched)
+    return self._dispatcher.submit(self.train, num_updates, dispatched)
 
   def _settle(self):
     """Waits for the dispatched training, turns `pending` into its training record and checks
     that losses and parameters are finite. Returns the state on the host."""
+    if isinstance(self.pending, tuple):
+      chunks, info = self.pending
+      if isinstance(chunks, concurrent.futures.Future):
+        chunks = chunks.result()  # re-raises what the dispatch thread raised
+      self.pending = (chunks, info)
     host_state = self.layout.fetch(self.state)
     if isinstance(self.pending, tuple):
       self.pending = self._train_record(*self.pending)
@@ -357,8 +391,11 @@ class Trainer:
     boundary, except its offline dataset (its config.json has the sha256): the checkpoint it
     would write alone, so it resumes packed or alone."""
     from adaptive_q import checkpoint  # needs the env packages, which training alone does not
-    n = int(np.asarray(self.layout.fetch(self.device_replay.num_online))[0])  # rows per seed
-    online = self.layout.fetch({k: v[:, :n] for k, v in self.device_replay.online.items()})
+    local = self.slices[-1].stop
+    online = ({k: np.concatenate([r[k] for r in self.online_rows], axis=1) for k in FIELDS}
+              if self.online_rows else
+              {k: np.zeros((local, 0) + v.shape[2:], np.float32)
+               for k, v in self.device_replay.online.items()})
     pending = split_record(self.pending, self.slices)
     out = []
     for r, rows in enumerate(self.slices):
@@ -390,8 +427,9 @@ class Trainer:
     self.state = self.layout.put_seeds(_concat(states))  # copies: the train chunk donates its input
     self.keys = jnp.stack([jnp.array(c.arrays["key"]) for c in ckpts])
     online = _concat([{k: c.arrays[f"online/{k}"] for k in FIELDS} for c in ckpts])
+    self.online_rows = []
     if online["rewards"].shape[1]:
-      self.device_replay = self.layout.add_rows(self.device_replay, online)
+      self.add_online_rows(online)
     self.collectors = [checkpoint.restore_collectors(self.env, collectors, c.arrays,
                                                      c.meta["collectors"], c.path)
                        for c, collectors in zip(ckpts, self.collectors)]

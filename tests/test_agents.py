@@ -1,5 +1,6 @@
 """The baseline learners against NumPy re-computations on fixed parameters, and their invariants."""
 import dataclasses
+import threading
 
 import jax
 import jax.numpy as jnp
@@ -308,9 +309,13 @@ def test_learners_run_train_chunks(algo):
 class RandomWalkEnv:
   """A stand-in backend: observations are noise, reward is -|a|^2, episodes last 5 steps."""
   spec = EnvSpec("hopper", OBS, ACT, max_episode_steps=5)
+  kind = "random_walk"
 
   def init_collectors(self, num_seeds, seed):
     return np.random.default_rng(seed)
+
+  def save_collectors(self, rng):
+    return {}, {"rng": rng.bit_generator.state}
 
   def collect(self, policy, params, rng, num_steps):
     s = jax.tree.leaves(params)[0].shape[0]
@@ -363,3 +368,80 @@ def test_uniform_policy_is_uniform_on_the_action_box():
     assert a.shape == (2, 20_000, ACT) and a.dtype == np.float32
     assert a.min() >= -1 and a.max() <= 1
     np.testing.assert_allclose([a.mean(), a.var()], [0.0, 1 / 3], atol=0.01)
+
+
+# ---- the dispatch thread (Trainer(overlap=...)) ---------------------------------------------
+def dataset(n):
+  d = rows(0, n)
+  return dict(d, terminals=d.pop("dones"))
+
+
+def overlap_config():
+  return make_config("hopper_random", "gcql", "quick", num_seeds=2, overrides=dict(
+      agent=TINY, replay=dict(batch_size=B, t_start=5),
+      schedule=dict(t_initial=4, t_online=8, t_offline=4, online_steps=24, updates_per_call=4,
+                    eval_episodes=2)))
+
+
+def test_overlap_and_serial_dispatch_run_the_same_updates():
+  """The dispatch thread changes when the host waits, not what is computed: the records, the
+  final state and each boundary's snapshot (its online rows from the host's copy) are equal,
+  and those online rows are the device buffer's."""
+  runs = []
+  for overlap in (False, True):
+    records, snaps = [], []
+    trainer = Trainer(overlap_config(), RandomWalkEnv(), dataset(40), lambda r: r, overlap=overlap)
+    trainer.run(records.append, lambda t, host, _: snaps.append(t.snapshots(host)))
+    runs.append((records, snaps, jax.device_get(trainer.state)))
+    assert not [t for t in threading.enumerate() if t.name.startswith("dispatch")]
+    replay = trainer.device_replay
+    n = int(np.asarray(replay.num_online)[0])
+    assert n == 24
+    (arrays, _), = snaps[-1]
+    for k, v in replay.online.items():
+      np.testing.assert_array_equal(arrays[f"online/{k}"], np.asarray(v)[:, :n])
+  (serial, serial_snaps, serial_state), (overlap, overlap_snaps, overlap_state) = runs
+  assert [r["iteration"] for r in serial] == [0, 1, 2, 3]
+  untimed = lambda records: [{k: v for k, v in r.items() if k != "wall_time"} for r in records]
+  assert untimed(serial) == untimed(overlap)
+  jax.tree.map(np.testing.assert_array_equal, serial_state, overlap_state)
+  for [(a, meta_a)], [(b, meta_b)] in zip(serial_snaps, overlap_snaps):
+    assert a.keys() == b.keys() and meta_a == meta_b
+    for k in a:
+      np.testing.assert_array_equal(a[k], b[k])
+
+
+class GatedEnv(RandomWalkEnv):
+  """Closes `gate` when it collects (just before a training call), opens it when it evaluates:
+  a call that waits on the gate returns at once when the evaluation runs beside it, and only
+  after its timeout when the two take turns."""
+
+  def __init__(self):
+    self.gate = threading.Event()
+
+  def collect(self, policy, params, rng, num_steps):
+    self.gate.clear()
+    return super().collect(policy, params, rng, num_steps)
+
+  def evaluate(self, policy, params, num_episodes, seed):
+    self.gate.set()
+    return super().evaluate(policy, params, num_episodes, seed)
+
+
+@pytest.mark.parametrize("overlap,timeout", [(True, 120.0), (False, 0.2)])
+def test_the_evaluation_runs_while_the_training_call_is_in_flight(overlap, timeout):
+  """A GPU's call of the train chunk returns only when the device is done (the scan's loop,
+  lax.switch); here the chunk blocks until the evaluation has started. With the dispatch thread
+  every online iteration's call sees the gate opened by the previous iteration's evaluation;
+  without it, the evaluation can only start after the call returned, so each one times out."""
+  env, opened = GatedEnv(), []
+  trainer = Trainer(overlap_config(), env, dataset(40), lambda r: r, overlap=overlap)
+  chunk = trainer._chunk
+
+  def gated(state, replay, keys):
+    if trainer.iteration >= 1:  # an online iteration's call (one per iteration here)
+      opened.append(env.gate.wait(timeout))
+    return chunk(state, replay, keys)
+  trainer._chunk = gated
+  trainer.run(lambda record: None)
+  assert opened == [overlap] * trainer.num_iterations

@@ -258,7 +258,7 @@ def test_the_checkpoint_estimate_is_the_size_of_a_real_one(tmp_path, algo, num_s
   s, n = config.schedule, config.schedule.online_steps
   rows = {k: np.ones((num_seeds, n) + v.shape[2:], v.dtype)
           for k, v in trainer.device_replay.online.items()}
-  trainer.device_replay = trainer.layout.add_rows(trainer.device_replay, rows)
+  trainer.add_online_rows(rows)
   trainer.iteration = trainer.num_iterations
   trainer.pending = {"iteration": trainer.iteration, "env_steps": n,
                      "updates": s.t_initial + trainer.num_iterations * s.t_offline}

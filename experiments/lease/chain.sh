@@ -133,8 +133,10 @@ if [ "${ENV_BENCH:-1}" = 1 ] && ok smoke_bench_envs; then
   stage bench_envs python3 -m experiments.bench_envs $ENV_BENCH_ARGS --out="$J/bench/bench_envs.json"
 fi
 wait
+# a skipped stage is not listed: it was skipped on purpose (PROFILE=0) or for a smoke stage
+# that failed, which is listed
 bad=$(for d in "$J"/*/; do n=$(basename "$d"); r=$(cat "$d/rc" 2>/dev/null) || continue
   [ "$n" = chain ] && continue
-  case "$r" in 0) ;; 75) [ "$n" = campaign ] || echo "$n" ;; *) echo "$n" ;; esac; done)
+  case "$r" in 0|skip) ;; 75) [ "$n" = campaign ] || echo "$n" ;; *) echo "$n" ;; esac; done)
 [ -z "$bad" ] && log "chain done" && exit 0
 log "chain done; not ok: $(echo $bad)"; exit 1

@@ -25,7 +25,7 @@ for algo, seeds in (("gcql", 1), ("redq", 5)):
     trainer = Trainer(config, env, dataset, lambda r: r)
     online = {k: np.zeros((seeds, rows) + v.shape[2:], v.dtype)
               for k, v in trainer.device_replay.online.items()}
-    trainer.device_replay = trainer.layout.add_rows(trainer.device_replay, online)
+    trainer.add_online_rows(online)
     trainer.pending = {"iteration": rows // 1000, "updates": 0, "env_steps": rows}
     t = time.time()
     (arrays, meta), = trainer.snapshots(trainer._settle())
