@@ -2,19 +2,26 @@
 (`Trainer(overlap=False)`) beside the training dispatched from a worker thread (the default),
 in one process on one device.
 
-  python -m experiments.bench_loop --out=FILE.json [--env=hopper] [--algo=gcql] [--num_seeds=2]
-      [--iterations=6] [--modes=serial,overlap,serial] [--profile=paper] [--dataset_size=20000]
+  python -m experiments.bench_loop --out=FILE.json [--env=halfcheetah] [--algo=gcql]
+      [--num_seeds=2] [--iterations=6] [--modes=serial,overlap,serial] [--profile=paper]
+      [--t_start=1000] [--dataset_size=20000]
 
 Each mode builds a fresh Trainer of the `--profile` preset (T_initial cut to one call of
-updates_per_call updates, `--iterations` x T_on online steps) on a random dataset generated here,
-and runs it with a checkpoint of every boundary written as the runner writes it (snapshot at the
-boundary, write while the device trains). Per mode: the seconds of each online iteration (from
-one record to the next), the mean of each host phase (timing.jsonl's fields, adaptive_q/loop.py)
-over the iterations after the first, and learner-updates per second over those iterations. The
-first mode compiles; the others hit the compile cache (one program), so list the baseline twice
-to see the warm-up. Also: whether the modes' evaluation returns are equal (the same programs
-on the same data, so they should be), and the seconds a snapshot's online rows took to fetch
-from the device (the path before the host kept its own copy) against the host copy's.
+updates_per_call updates, `--iterations` x T_on online steps, the online buffer sampled once it
+holds more than `--t_start` rows: from iteration 2 at the default, as in 85 of the paper run's 90
+iterations) on a random dataset generated here, and runs it with a checkpoint of every boundary
+written as the runner writes it (snapshot at the boundary, write while the device trains).
+halfcheetah by default: its episodes always last 1000 steps, as a trained policy's do, so the
+evaluation costs what it costs in a run (a random policy ends hopper's in tens of steps).
+
+An iteration's seconds are from one boundary to the next (each boundary follows its iteration's
+training, settled), the same span in both modes; per mode, their mean over iterations 2 on, and
+the mean of each host phase (timing.jsonl's fields, adaptive_q/loop.py) over those iterations, and
+learner-updates per second. The first mode compiles; the others hit the compile cache (one
+program), so list the baseline twice to see the warm-up. Also: whether the modes' evaluation
+returns are equal (the same programs on the same data, so they should be), and the seconds a
+snapshot's online rows took to fetch from the device (the path before the host kept its own copy)
+against the host copy's.
 """
 from __future__ import annotations
 
@@ -44,11 +51,11 @@ def run_mode(config, env, dataset, overlap: bool, ckpt_dir: str) -> dict:
   stamps, phases, returns = [], [], []
 
   def boundary(trainer, host_state, elapsed):
+    stamps.append(time.perf_counter())
     (arrays, meta), = trainer.snapshots(host_state)
     return lambda: saver.save(trainer.iteration, arrays, {**meta, "records": [], "wall_time": elapsed})
 
   def report(record):
-    stamps.append(time.perf_counter())
     phases.append(dict(trainer.phase_s))
     returns.append(record["eval_return"])
 
@@ -61,8 +68,10 @@ def run_mode(config, env, dataset, overlap: bool, ckpt_dir: str) -> dict:
   {k: np.concatenate([r[k] for r in trainer.online_rows], axis=1) for k in trainer.online_rows[0]}
   host_copy_s = time.perf_counter() - t
   s = config.schedule
-  later = phases[2:]  # iteration 0 is pre-training's record; iteration 1 may still compile
-  seconds = np.diff(stamps)
+  seconds = np.diff(stamps)  # [i - 1]: iteration i, boundary i - 1 to boundary i
+  # phases[i] (record i's): the wait for iteration i's training, boundary i, then iteration
+  # i + 1's collection and dispatch, the checkpoint's write and record i's evaluation
+  later = phases[1:-1]
   return {
       "overlap": overlap,
       "iteration_s": [round(float(x), 4) for x in seconds],
@@ -79,30 +88,43 @@ def run_mode(config, env, dataset, overlap: bool, ckpt_dir: str) -> dict:
 def parse_args(argv=None) -> argparse.Namespace:
   p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   p.add_argument("--out", required=True, help="the JSON to write")
-  p.add_argument("--env", default="hopper", choices=sorted(envs.ENV_SPECS))
+  p.add_argument("--env", default="halfcheetah", choices=sorted(envs.ENV_SPECS))
   p.add_argument("--algo", default="gcql")
   p.add_argument("--num_seeds", type=int, default=2)
   p.add_argument("--iterations", type=int, default=6, help="online iterations per mode (>= 3)")
   p.add_argument("--modes", default="serial,overlap,serial",
                  help="comma-separated serial|overlap, run in this order")
   p.add_argument("--profile", default="paper")
+  p.add_argument("--t_start", type=int, default=1000,
+                 help="T_s: online rows the online buffer holds before it is sampled")
   p.add_argument("--dataset_size", type=int, default=20_000)
   args = p.parse_args(argv)
   modes = args.modes.split(",")
   if not modes or any(m not in ("serial", "overlap") for m in modes):
     p.error(f"--modes={args.modes}: each must be serial or overlap, e.g. --modes=serial,overlap")
   if args.iterations < 3:
-    p.error(f"--iterations={args.iterations}: the means skip two iterations; pass 3 or more")
+    p.error(f"--iterations={args.iterations}: the means skip the first; pass 3 or more")
   return args
+
+
+def bench_config(args):
+  """The `--profile` preset with T_initial one call, `--iterations` x T_on online steps and
+  `--t_start`."""
+  base = make_config(f"{args.env}_random", args.algo, args.profile, num_seeds=args.num_seeds)
+  s = base.schedule
+  return make_config(f"{args.env}_random", args.algo, args.profile, num_seeds=args.num_seeds,
+                     overrides=dict(replay=dict(t_start=args.t_start),
+                                    schedule=dict(t_initial=s.updates_per_call,
+                                                  online_steps=args.iterations * s.t_online)))
 
 
 def main(argv=None):
   args = parse_args(argv)
-  base = make_config(f"{args.env}_random", args.algo, args.profile, num_seeds=args.num_seeds)
-  s = base.schedule
-  config = make_config(f"{args.env}_random", args.algo, args.profile, num_seeds=args.num_seeds,
-                       overrides=dict(schedule=dict(t_initial=s.updates_per_call,
-                                                    online_steps=args.iterations * s.t_online)))
+  try:
+    config = bench_config(args)
+  except ValueError as e:  # the preset's checks, e.g. a --t_start the iterations never pass
+    sys.exit(f"bench_loop: {e}")
+  s = config.schedule
   dataset = data.generate_random(args.env, args.dataset_size, seed=0)
   env = envs.make(args.env)
   out = {"command": "python -m experiments.bench_loop " + " ".join(sys.argv[1:] if argv is None else argv),

@@ -132,3 +132,38 @@ def test_env_bench_writes_each_measurement_as_it_goes(tmp_path, monkeypatch):
                               "gymnasium_eval_S1x10_s", "gymnasium_eval_S1x10_steps_per_s"]
   assert backends["gymnasium_collect_S1_steps_per_s"] == pytest.approx(
       1000 / backends["gymnasium_collect_S1_s"])
+
+
+# ---- experiments.bench_loop -----------------------------------------------------------------
+def test_loop_bench_defaults_are_a_valid_paper_config():
+  """A lease runs bench_loop at its defaults on the paper preset: the config validates (one
+  pre-training call, 6 iterations of T_on) and the online buffer is sampled from iteration 2."""
+  from experiments import bench_loop
+  config = bench_loop.bench_config(bench_loop.parse_args(["--out=x"]))
+  s, paper = config.schedule, make_config("halfcheetah_random", "gcql").schedule
+  assert (s.t_initial, s.t_offline, s.online_steps) == (10_000, paper.t_offline, 6 * paper.t_online)
+  assert s.t_online <= config.replay.t_start < 2 * s.t_online
+
+
+def test_loop_bench_refuses_a_t_start_never_passed_in_one_line():
+  from experiments import bench_loop
+  with pytest.raises(SystemExit) as e:
+    bench_loop.main(["--out=x", "--iterations=3", "--t_start=3000"])
+  assert str(e.value.code).startswith("bench_loop: invalid config: t_start=3000 is not below "
+                                      "online_steps=3000")
+
+
+def test_loop_bench_times_both_modes_of_the_same_run(tmp_path):
+  """Toy size: the JSON holds each mode's iterations (boundary to boundary), and the two modes
+  evaluated the same returns (the same updates, serial or overlapped)."""
+  from experiments import bench_loop
+  out = tmp_path / "loop.json"
+  bench_loop.main(["--profile=quick", "--env=hopper", "--iterations=3", "--t_start=100",
+                   "--modes=serial,overlap", "--dataset_size=500", f"--out={out}"])
+  result = json.loads(out.read_text())
+  serial, overlap = result["modes"]
+  assert (serial["overlap"], overlap["overlap"]) == (False, True)
+  assert [len(m["iteration_s"]) for m in (serial, overlap)] == [3, 3]
+  assert len(serial["eval_returns"]) == 4 and serial["eval_returns"] == overlap["eval_returns"]
+  assert result["eval_returns_equal"] is True and serial["online_rows"] == 600
+  assert overlap["mean_iteration_s"] == pytest.approx(sum(overlap["iteration_s"][1:]) / 2, abs=1e-3)
