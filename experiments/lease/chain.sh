@@ -10,6 +10,8 @@
 #               (adaptive_q.data builds a file once: a job that needs it waits for its builder)
 #   bench       the update benchmark on the GPU meanwhile (BENCH_ARGS); the campaign's time model
 #               reads its table beside the committed ones
+#   bench_loop  then the loop benchmark (BENCH_LOOP_ARGS): online iterations with the training
+#               dispatched from the loop's thread and from a worker thread, side by side
 #   campaign    the campaign's jobs, each starting as soon as its own dataset exists
 #   profile     the step profile (experiments/lease_profile.sh), only when the update code
 #               changed since the last committed profile (experiments/lease/update_hash.sh)
@@ -20,6 +22,7 @@
 #   CAMPAIGN [python3 -m experiments.paper next]  CAMPAIGN_MIN [15]  CAMPAIGN_ARGS []
 #   DATA_CAMPAIGN [$CAMPAIGN]  DATA_PROFILE [each campaign's own]
 #   BENCH_ARGS [below]  SMOKE_BENCH_ARGS [1 seed, 10 updates]  PROFILE [auto; 1 always, 0 never]
+#   BENCH_LOOP [1]  BENCH_LOOP_ARGS [below]  SMOKE_BENCH_LOOP_ARGS [quick profile, 3 iterations]
 #   SMOKE_PROFILE_ARGS [gcql:1 and its d9295fe base, 10 updates]
 #   LEASE_PROFILE_ARGS [lease_profile.sh's four runs]  ENV_BENCH [1]  ENV_BENCH_ARGS [below]
 #   SMOKE_ROWS [2000]  SMOKE_TIMEOUT [300 s per program]
@@ -40,6 +43,11 @@ SMOKE_PROFILE_ARGS=${SMOKE_PROFILE_ARGS:-"--cases=gcql:1,gcql:1:base --updates=1
 # random-weight policy ends hopper's within tens of steps: lease_h100_2026-12-25_0ffd3be/)
 ENV_BENCH_ARGS=${ENV_BENCH_ARGS:-"--parts=backends --envs=halfcheetah --backends=gymnasium,pool \
 --backend_seeds=5,25 --workers=8,15"}
+# halfcheetah gcql x2 (its default), paper profile: 6 iterations each way, about 2 minutes,
+# within the datasets' build
+BENCH_LOOP_ARGS=${BENCH_LOOP_ARGS:-"--iterations=6 --modes=serial,overlap"}
+SMOKE_BENCH_LOOP_ARGS=${SMOKE_BENCH_LOOP_ARGS:-"--profile=quick --env=hopper --iterations=3 --t_start=100 \
+--modes=serial,overlap --dataset_size=500"}
 ROWS=${SMOKE_ROWS:-2000}
 log() { echo "$(date -u +%H:%M:%S) $*"; }
 
@@ -88,6 +96,8 @@ smoke bench python3 -m experiments.bench $BENCH_ARGS $SMOKE_BENCH_ARGS --out="$J
   --out_dir="$J/smoke_profile/out" & pids+=($!); }
 [ "${ENV_BENCH:-1}" = 1 ] && { smoke bench_envs python3 -m experiments.bench_envs $ENV_BENCH_ARGS \
   --envs=hopper --backend_seeds=1 --workers=2 --out="$J/smoke_bench_envs/bench_envs.json" & pids+=($!); }
+[ "${BENCH_LOOP:-1}" = 1 ] && { smoke bench_loop python3 -m experiments.bench_loop $SMOKE_BENCH_LOOP_ARGS \
+  --out="$J/smoke_bench_loop/bench_loop.json" & pids+=($!); }
 smoke plan python3 -m experiments.campaign plan "${run_args[@]}" & pids+=($!)
 for p in "${pids[@]}"; do wait "$p"; done
 failed=$(for d in "$J"/smoke_*/; do [ -f "$d/rc" ] && ! ok "$(basename "$d")" && basename "$d"; done)
@@ -109,6 +119,14 @@ if ok smoke_bench; then
   stage bench python3 -m experiments.bench $BENCH_ARGS --out="$J/bench/bench_updates.json"
 else
   skip bench "smoke_bench failed"
+fi
+# 3b. the loop benchmark
+if [ "${BENCH_LOOP:-1}" = 1 ]; then
+  if ok smoke_bench_loop; then
+    stage bench_loop python3 -m experiments.bench_loop $BENCH_LOOP_ARGS --out="$J/bench/bench_loop.json"
+  else
+    skip bench_loop "smoke_bench_loop failed"
+  fi
 fi
 # 4. the campaign's jobs
 if [ $go_campaign = 1 ]; then

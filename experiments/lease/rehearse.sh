@@ -56,6 +56,7 @@ export CAMPAIGN=experiments/lease/rehearsal_campaign.py CAMPAIGN_MIN=${REHEARSE_
 --capacity_variants=default,coarse --updates=20 --repeats=1 --naive_updates=0 --profile=quick --dataset_size=10000" \
   SMOKE_PROFILE_ARGS="--cases=gcql:1,gcql:1:base --updates=10 --profile=quick --dataset_size=10000" \
   ENV_BENCH_ARGS="--parts=backends --envs=hopper --backends=gymnasium,pool --backend_seeds=1 --workers=2" \
+  BENCH_LOOP_ARGS="--profile=quick --env=hopper --iterations=3 --t_start=100 --modes=serial,overlap --dataset_size=500" \
   ENV_WORKERS=2 PROFILE=1 LEASE_PROFILE_ARGS="--cases=gcql:1 --updates=20 --profile=quick --dataset_size=10000 --keep_trace"
 echo "lease rehearsal in $J: python $pyver, $(grep -c -v '^#' "$list") wheels of $list, campaign $CAMPAIGN, datasets of $DATA_CAMPAIGN at quick size"
 bash experiments/lease.sh start 1200 > "$J/start.txt" 2>&1 || fail start "$(last_line "$J/start.txt")"
@@ -65,7 +66,7 @@ cat "$J/poll.txt"
 # every stage, in the chain's order, did its part
 [ -f "$J/chain/rc" ] || fail chain "still running after 1200 s"
 for stage in smoke_jax smoke_datasets smoke_bench smoke_profile smoke_runs smoke_plan smoke_bench_envs \
-    $(cd "$J" && ls -d data_* 2>/dev/null) bench campaign profile bench_envs; do
+    smoke_bench_loop $(cd "$J" && ls -d data_* 2>/dev/null) bench bench_loop campaign profile bench_envs; do
   [ -f "$J/$stage/rc" ] || fail "$stage" "it did not run"
   rc=$(cat "$J/$stage/rc")
   [ "$rc" = 0 ] || { [ "$stage" = campaign ] && [ "$rc" = 75 ]; } ||
@@ -76,12 +77,14 @@ rcs=$(grep -o '"rc": [0-9]*' "$J/results/rehearsal_campaign/campaign_log.jsonl" 
 [ "$rcs" = "0 75 " ] || fail campaign "its jobs' exit statuses are [$rcs], not [0 75] (one finished, one stopped by --max_minutes)"
 [ -s "$J/bench/bench_updates.json" ] || fail bench "no bench_updates.json"
 [ -s "$J/bench/bench_envs.json" ] || fail bench_envs "no bench_envs.json"
+[ -s "$J/bench/bench_loop.json" ] || fail bench_loop "no bench_loop.json"
 [ -s "$J/prof/toy/profile.json" ] || fail profile "no profile.json"
 for f in measured.tgz traces.tgz rehearsal_campaign.tgz; do
   [ -s "$J/out/$f" ] || fail poll "no $f in \$OUT"
 done
 tar -tzf "$J/out/measured.tgz" > "$J/measured.list"  # (grep -q in a pipe: SIGPIPE, pipefail)
 grep -q "^env/pip_list.txt$" "$J/measured.list" || fail poll "measured.tgz lacks env/pip_list.txt"
+grep -q "^bench/bench_loop.json$" "$J/measured.list" || fail poll "measured.tgz lacks bench/bench_loop.json"
 
 # 3. collect, in the project's environment
 PATH=${PATH#"$venv/bin:"} "$project_python" -m experiments.campaign collect \
