@@ -283,6 +283,26 @@ def test_run_starts_the_first_later_job_that_fits_the_time_left(tmp_path, data, 
   assert (entries[1]["before"], entries[2]["workdirs"]) == (long.workdirs, short.workdirs)
 
 
+def test_run_starts_a_job_whose_dataset_exists_before_one_that_waits(tmp_path, data,
+                                                                     monkeypatch):
+  """A job whose dataset is still being built (the chain builds them all at once) goes after a
+  later one whose dataset is there; both run."""
+  campaign = campaign_spec.load_campaign(write_campaign(tmp_path / "tiny.py", data))
+  root = str(tmp_path / "results")
+  model = timing.TimeModel({("gcql", "float32"): {1: 10.0}}, 1.0, 1.0, 0.0)
+  waits, ready = planner.plan(campaign, root, 30, model)[:2]
+  started = []
+  fake = lambda argv, logs, **popen: (started.append(argv), subprocess.Popen(
+      [sys.executable, "-c", "print('finished')"], stdout=subprocess.PIPE))[1]
+  monkeypatch.setattr(campaign_jobs, "_start", fake)
+  monkeypatch.setattr(campaign_jobs, "_missing_datasets", lambda c, job: int(job is waits))
+  for w in waits.workdirs + ready.workdirs:
+    os.makedirs(w)
+  assert campaign_jobs.execute(campaign, root, [waits, ready], model, minutes=60) == 0
+  assert [[a for a in argv if a.startswith("--workdir=")] for argv in started] == [
+      [f"--workdir={ready.workdir}"], [f"--workdir={waits.workdir}"]]
+
+
 def test_run_with_nothing_left_says_so(tmp_path, data):
   """`campaign run` of a finished campaign: one line saying so, exit 0, nothing logged."""
   spec = write_campaign(tmp_path / "tiny.py", data)

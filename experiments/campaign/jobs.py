@@ -81,7 +81,8 @@ def execute(campaign: Campaign, root: str, jobs: list[Job], model: TimeModel,
   `env_workers`: machine_flags), passing over one that would not fit the time left (a later,
   shorter one may: first fit) and over a too_long job (longer than a budget, its checkpoint too
   big to continue on another lease) that does not fit; the ones passed over wait for the next
-  run. Exit status: 0 all done, 75 jobs left, 1 a job failed (the others
+  run. A job whose datasets this machine has goes before the ones still waiting for theirs (a
+  lease's chain builds them all at once: the GPU trains meanwhile instead of waiting). Exit status: 0 all done, 75 jobs left, 1 a job failed (the others
   still ran), 128 + signal when stopped by SIGTERM / SIGINT (forwarded to the job, which
   checkpoints). A job whose runs all wrote summary.json is done whatever its exit
   status (the log says it exited badly). A systematic failure stops the campaign at once, exit
@@ -101,10 +102,13 @@ def execute(campaign: Campaign, root: str, jobs: list[Job], model: TimeModel,
 
   previous = {s: signal.signal(s, forward) for s in (signal.SIGTERM, signal.SIGINT)}
   try:
-    for i, job in enumerate(jobs, 1):
+    queue = list(enumerate(jobs, 1))
+    while queue:
+      missing = [_missing_datasets(campaign, job) for _, job in queue]
+      k = missing.index(0) if 0 in missing else 0
+      i, job = queue.pop(k)
       left = minutes * 60 - (time.time() - start)
-      need = ((job.segment_s if job.split else job.estimate_s)
-              + model.dataset_s * _missing_datasets(campaign, job))
+      need = (job.segment_s if job.split else job.estimate_s) + model.dataset_s * missing[k]
       if received:
         print(f"stopping before {', '.join(job.workdirs)}: stopped by a signal; rerun to "
               "continue", flush=True)
@@ -148,9 +152,9 @@ def execute(campaign: Campaign, root: str, jobs: list[Job], model: TimeModel,
         if quick_failure is not None and last == quick_failure:
           cause = (f"two jobs in a row failed the same way, the first within "
                    f"{QUICK_FAILURE_S:.0f} s: {last}")
-          print(f"stopping: {cause}; the other {len(jobs) - i} jobs would too. Fix that and "
+          print(f"stopping: {cause}; the other {len(queue)} jobs would too. Fix that and "
                 f"rerun (log.txt in {', '.join(failed)})", file=sys.stderr, flush=True)
-          _log(log, event="systematic_failure", cause=last, left=len(jobs) - i)
+          _log(log, event="systematic_failure", cause=last, left=len(queue))
           return 1
       quick_failure = last if rc not in (0, PAUSED) and seconds < QUICK_FAILURE_S else None
   finally:
