@@ -298,46 +298,49 @@ class Trainer:
     is called once the next iteration's training is dispatched, before the evaluation (so the
     device trains meanwhile: a checkpoint's write). `dispatched`: see `train` (e.g. a progress
     bar)."""
-    start = time.time() if start_time is None else start_time
     self._dispatcher = (concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="dispatch")
                         if self.overlap else None)
     try:
-      if self.pending is None:
-        self.pending = (self._dispatch(self.config.schedule.t_initial, dispatched), {})
-      while True:
-        clock = [time.perf_counter()]
-
-        def lap() -> float:  # seconds since the previous lap
-          clock.append(time.perf_counter())
-          return round(clock[-1] - clock[-2], 4)
-        host_state = self._settle()
-        phase = {"wait_s": lap()}
-        actor_host = self.learner.policy_params(host_state)
-        deferred = boundary(self, host_state, time.time() - start) if boundary is not None else None
-        phase["boundary_s"] = lap()
-        done = self.pending
-        if self.iteration < self.num_iterations:
-          info = self.collect(actor_host)
-          phase["collect_s"] = lap()
-          self.iteration += 1
-          s = self.config.schedule
-          self.pending = (self._dispatch(s.t_offline if self.env_steps > s.random_steps else 0,
-                                         dispatched), info)
-          phase["dispatch_s"] = lap()
-        if callable(deferred):
-          deferred()
-          phase["checkpoint_s"] = lap()
-        if report is not None:
-          returns = self.evaluate(actor_host, done["iteration"])  # overlaps with the training
-          phase["evaluate_s"] = lap()
-          self.phase_s = {"iteration": done["iteration"], **phase}
-          report(self._record(done, returns, time.time() - start))
-        if done["iteration"] == self.num_iterations:
-          return self.state
+      return self._run(report, boundary, time.time() if start_time is None else start_time,
+                       dispatched)
     finally:  # after the training in flight, if any: no thread outlives the run
       if self._dispatcher is not None:
         self._dispatcher.shutdown(wait=True)
         self._dispatcher = None
+
+  def _run(self, report, boundary, start: float, dispatched):
+    if self.pending is None:
+      self.pending = (self._dispatch(self.config.schedule.t_initial, dispatched), {})
+    while True:
+      clock = [time.perf_counter()]
+
+      def lap() -> float:  # seconds since the previous lap
+        clock.append(time.perf_counter())
+        return round(clock[-1] - clock[-2], 4)
+      host_state = self._settle()
+      phase = {"wait_s": lap()}
+      actor_host = self.learner.policy_params(host_state)
+      deferred = boundary(self, host_state, time.time() - start) if boundary is not None else None
+      phase["boundary_s"] = lap()
+      done = self.pending
+      if self.iteration < self.num_iterations:
+        info = self.collect(actor_host)
+        phase["collect_s"] = lap()
+        self.iteration += 1
+        s = self.config.schedule
+        self.pending = (self._dispatch(s.t_offline if self.env_steps > s.random_steps else 0,
+                                       dispatched), info)
+        phase["dispatch_s"] = lap()
+      if callable(deferred):
+        deferred()
+        phase["checkpoint_s"] = lap()
+      if report is not None:
+        returns = self.evaluate(actor_host, done["iteration"])  # overlaps with the training
+        phase["evaluate_s"] = lap()
+        self.phase_s = {"iteration": done["iteration"], **phase}
+        report(self._record(done, returns, time.time() - start))
+      if done["iteration"] == self.num_iterations:
+        return self.state
 
   def _dispatch(self, num_updates: int, dispatched: Optional[Callable]):
     """`train` on the dispatch thread (a future of its chunks), or here without one."""
