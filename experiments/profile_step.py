@@ -1,19 +1,20 @@
-r"""Profile the compiled update chunk on the device: where one GCQL update's time goes.
+r"""Profile the compiled update chunk on the device: where one update's time goes.
 
     python -m experiments.profile_step --cases=gcql:1,gcql:20,redq:1 --out_dir=$OUT/profile
 
-For each case (method:learners[:variant]) it compiles the chunk the loop runs (device sampling +
-K updates under one lax.scan), times it, then traces one call with jax.profiler and reduces the
-trace to a compact table: kernels launched per update, GPU busy time per update (the union of
-kernel intervals) against wall time per update, the top kernels and XLA ops by time, the CUDA
-driver calls on the host (launches, synchronisations, copies), and XLA's own count of FLOPs and
-bytes of one update (the loop body once, every learner penalised: profile.json's "fields"). The
-optimized HLO goes beside it (gzipped), so a fusion named in the table can be read; the raw
-trace only with --keep_trace.
+For each case (method:learners[:variant]; any method, e.g. `cql:2` is CQL's own learner) it
+compiles the chunk the loop runs (device sampling + K updates under one lax.scan), times it,
+then traces one call with jax.profiler and reduces the trace to a compact table: kernels
+launched per update, GPU busy time per update (the union of kernel intervals) against wall time
+per update, the top kernels and XLA ops by time, the CUDA driver calls on the host (launches,
+synchronisations, copies), and XLA's own count of FLOPs and bytes of one update (the loop body
+once, every learner penalised: profile.json's "fields"). The optimized HLO goes beside it
+(gzipped), so a fusion named in the table can be read; the raw trace only with --keep_trace.
 
-Variants (third field): `always` computes the CQL block for every learner with no branch (W
+Variants (third field): `always` computes GCQL's CQL block for every learner with no branch (W
 multiplies it); `pallas` scores the CQL rows with the fused Pallas kernels (cql_kernel=pallas;
-XLA's FLOP and byte counts leave the kernels out); `base` is the step of the reference commit
+XLA's FLOP and byte counts leave the kernels out); both only for the GCQL learner's methods
+(gcql, redq, gcql_*, redq_online). `base`, for any method, is the step of the reference commit
 (default d9295fe) imported from --baseline_dir (made by `experiments/baseline.sh`; see
 experiments/baseline.py), so old and new run side by side in one process on one card.
 """
@@ -53,9 +54,13 @@ def profile_case(case: str, rows) -> dict:
   cfg = step.make_config("hopper_random", algo, FLAGS.profile,
                          overrides={"agent": {"compute_dtype": FLAGS.dtype, "cql_kernel": kernel}})
   caps = {"default": None, "base": None, "always": (num,), "plain": (0, num), "pallas": None}[variant]
-  if cfg.agent.learner != "gcql":
-    raise ValueError(f"{algo}: profile_step covers the GCQL learner family (gcql, redq, gcql_*, redq_online)")
-  learner = step.GCQLLearner(cfg.agent, 11, 3, num, caps)
+  if cfg.agent.learner == "gcql":
+    learner = step.GCQLLearner(cfg.agent, 11, 3, num, caps)
+  elif variant in ("default", "base"):
+    learner = step.make_learner(cfg.agent, 11, 3, num)
+  else:
+    raise ValueError(f"{case}: variant {variant} is GCQL's CQL block (methods of the GCQL "
+                     "learner: gcql, redq, gcql_*, redq_online); other methods take default or base")
   replay = step.DeviceReplay.create(rows, num, 20_000)
   replay = replay.add({k: np.stack([v[:20_000]] * num) for k, v in rows.items()})
   chunk = step.make_train_chunk(learner, cfg.replay, FLAGS.updates)
@@ -83,11 +88,11 @@ def profile_case(case: str, rows) -> dict:
       with open(pb[0], "rb") as src, gzip.open(os.path.join(FLAGS.out_dir, f"trace_{tag}.xplane.pb.gz"), "wb") as dst:
         dst.write(src.read())
   return {"case": case, "algo": algo, "learners": num, "variant": variant, "code": step.code,
-          "ref": step.ref, "capacities": list(learner.capacities),
+          "ref": step.ref, "capacities": list(getattr(learner, "capacities", ())),
           "dtype": FLAGS.dtype, "cql_kernel": kernel, "updates_per_call": FLAGS.updates, "compile_s": round(compile_s, 1),
           "wall_us_per_update": round(wall / FLAGS.updates * 1e6, 2),
           "updates_per_s_total": round(num * FLAGS.updates / wall, 1),
-          "cql_fraction": float(np.mean(m["conservative_weight"])),
+          "cql_fraction": float(np.mean(m["conservative_weight"])) if "conservative_weight" in m else None,
           "xla_flops_one_update": float(cost.get("flops", float("nan"))),
           "xla_bytes_one_update": float(cost.get("bytes accessed", float("nan"))),
           **summary}

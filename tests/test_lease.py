@@ -99,14 +99,16 @@ def test_update_hash_follows_the_update_code(tmp_path):
   tree = tmp_path / "repo"
   for d in ("adaptive_q/agents", "adaptive_q/kernels", "experiments/lease"):
     os.makedirs(tree / d)
-  for f in ("adaptive_q/agents/gcql.py", "adaptive_q/networks.py", "adaptive_q/losses.py",
-            "adaptive_q/loop.py", "adaptive_q/kernels/fused_mlp.py", "adaptive_q/config.py",
+  for f in ("adaptive_q/agents/gcql.py", "adaptive_q/agents/cql.py", "adaptive_q/networks.py",
+            "adaptive_q/losses.py", "adaptive_q/loop.py", "adaptive_q/kernels/fused_mlp.py",
+            "adaptive_q/config.py",
             "experiments/lease/update_hash.sh"):
     shutil.copy(os.path.join(REPO, f), tree / f)
   hash_of = lambda: subprocess.run(["bash", "experiments/lease/update_hash.sh"], cwd=tree,
                                    capture_output=True, text=True, check=True).stdout.strip()
   first = hash_of()
-  step = ["agents/gcql.py", "networks.py", "losses.py", "loop.py", "kernels/fused_mlp.py"]
+  step = ["agents/gcql.py", "agents/cql.py", "networks.py", "losses.py", "loop.py",
+          "kernels/fused_mlp.py"]
   assert first == hashlib.sha256(b"".join(
       (tree / "adaptive_q" / f).read_bytes() for f in step)).hexdigest()
   with open(tree / "adaptive_q" / "config.py", "a") as f:

@@ -24,7 +24,7 @@
 #   BENCH_ARGS [below]  SMOKE_BENCH_ARGS [1 seed, 10 updates]  PROFILE [auto; 1 always, 0 never]
 #   BENCH_LOOP [1]  BENCH_LOOP_ARGS [below]  SMOKE_BENCH_LOOP_ARGS [quick profile, 3 iterations]
 #   SMOKE_PROFILE_ARGS [gcql:1 and its d9295fe base, 10 updates]
-#   LEASE_PROFILE_ARGS [lease_profile.sh's four runs]  ENV_BENCH [1]  ENV_BENCH_ARGS [below]
+#   LEASE_PROFILE_ARGS [lease_profile.sh's five runs]  ENV_BENCH [1]  ENV_BENCH_ARGS [below]
 #   SMOKE_ROWS [2000]  SMOKE_TIMEOUT [300 s per program]
 #   ENV_WORKERS [8: each campaign job's --env_workers, the processes that step its evaluation
 #               envs while the GPU trains; of the 16 cores, the rest for the job, the datasets
