@@ -38,7 +38,7 @@ FLAGS = flags.FLAGS
 flags.DEFINE_string("out", None, "Write the results as JSON here.")
 flags.DEFINE_list("algos", ["gcql", "cql", "redq"], "Methods to time.")
 flags.DEFINE_list("seeds", ["1", "5"], "Numbers of vmapped seeds.")
-flags.DEFINE_list("dtypes", ["float32"], "compute_dtype variants for gcql.")
+flags.DEFINE_list("dtypes", ["float32"], "compute_dtype variants (every algo).")
 flags.DEFINE_list("cql_kernels", ["xla"], "cql_kernel variants for gcql (xla, pallas), timed "
                   "side by side in this process.")
 flags.DEFINE_list("pallas_tiles", ["default"], "Block sizes timed for cql_kernel=pallas, each a "
@@ -54,7 +54,8 @@ flags.DEFINE_list("variant_pack", [], "Methods whose runs pack into one program 
                   "--variant_seeds seeds against a program per method; empty: not timed.")
 flags.DEFINE_integer("variant_seeds", 3, "Seeds per method of --variant_pack.")
 flags.DEFINE_list("capacity_variants", ["default", "plain"],
-                  "CQL block sizes timed for gcql with S > 1: default (0, ~S/2, ~3S/4, S), "
+                  "CQL block sizes timed for gcql with S > 1: default (what a run compiles: "
+                  "gcql.default_capacities, 0 and every ceil(S/10)-th size), "
                   "plain ((0, S): the penalty for every seed, like a vmapped select), "
                   "exact ((0, 1, ..., S)), coarse ((0, ~S/2, ~3S/4, S): the default up to 8838dab).")
 flags.DEFINE_list("base_algos", [], "Methods whose cases are also timed on the reference "
@@ -308,8 +309,8 @@ def main(argv):
     out["base"] = {"ref": steps["base"].ref, "dir": os.path.abspath(FLAGS.baseline_dir),
                    "algos": list(FLAGS.base_algos)}
   for algo in FLAGS.algos:
-    variants = itertools.product(FLAGS.dtypes, kernel_variants()) if algo == "gcql" else [
-        ("float32", ("xla", None))]
+    kernels = kernel_variants() if algo == "gcql" else [("xla", None)]  # pallas: GCQL's block
+    variants = itertools.product(FLAGS.dtypes, kernels)
     codes = ["base", "current"] if algo in FLAGS.base_algos else ["current"]
     for dtype, (kernel, tiles) in variants:
       for s in seeds:

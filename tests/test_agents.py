@@ -306,6 +306,25 @@ def test_learners_run_train_chunks(algo):
   assert all(np.isfinite(x).all() for x in jax.tree.leaves(jax.device_get(learner.policy_params(state))))
 
 
+@pytest.mark.parametrize("algo", ["gcql", "cql", "td3bc", "awac"])
+def test_compute_dtype_reaches_every_learners_matmuls(algo):
+  """compute_dtype=bfloat16 (the bench's --dtypes for every method) makes the critics' dots
+  bfloat16 in the chunk each method compiles; float32 leaves none."""
+  def dot_dtypes(dtype):
+    config = make_config("hopper_random", algo, "quick", num_seeds=2,
+                         overrides=dict(agent=dict(TINY, compute_dtype=dtype),
+                                        replay=dict(batch_size=B, t_start=5)))
+    learner = make_learner(config.agent, OBS, ACT, config.num_seeds)
+    replay = DeviceReplay.create(rows(1000, 50), 2, 20)
+    chunk = make_train_chunk(learner, config.replay, 2)
+    text = chunk.lower(learner.init(jax.random.PRNGKey(0)), replay,
+                       jax.random.PRNGKey(1)).as_text()
+    return {line.split("-> tensor<")[-1].split("x")[-1].rstrip(">") for line in text.splitlines()
+            if "stablehlo.dot_general" in line and "-> tensor<" in line}
+  assert "bf16" not in dot_dtypes("float32")
+  assert "bf16" in dot_dtypes("bfloat16")
+
+
 class RandomWalkEnv:
   """A stand-in backend: observations are noise, reward is -|a|^2, episodes last 5 steps."""
   spec = EnvSpec("hopper", OBS, ACT, max_episode_steps=5)

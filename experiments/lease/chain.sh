@@ -21,7 +21,7 @@
 # Environment (defaults in brackets; the rehearsal sets them to toy sizes):
 #   CAMPAIGN [python3 -m experiments.paper next]  CAMPAIGN_MIN [15]  CAMPAIGN_ARGS []
 #   DATA_CAMPAIGN [$CAMPAIGN]  DATA_PROFILE [each campaign's own]
-#   BENCH_ARGS [below]  SMOKE_BENCH_ARGS [1 seed, 10 updates]  PROFILE [auto; 1 always, 0 never]
+#   BENCH_ARGS [below]  SMOKE_BENCH_ARGS [1 seed, 10 updates, quick shapes]  PROFILE [auto; 1 always, 0 never]
 #   BENCH_LOOP [1]  BENCH_LOOP_ARGS [below]  SMOKE_BENCH_LOOP_ARGS [quick profile, 3 iterations]
 #   SMOKE_PROFILE_ARGS [gcql:1 and its d9295fe base, 10 updates]
 #   LEASE_PROFILE_ARGS [lease_profile.sh's five runs]  ENV_BENCH [1]  ENV_BENCH_ARGS [below]
@@ -32,11 +32,12 @@
 set -u
 J=${AQ_JOBS:-/tmp/aq}
 here=experiments/lease
-# the bench measures what the planner's tables lack (GCQL programs of 2, 3 and 5 learners: the
-# committed tables have 1 and 20) and its table joins them for the campaign
-BENCH_ARGS=${BENCH_ARGS:-"--algos=gcql --seeds=2,3,5 --dtypes=float32 --cql_kernels=xla --updates=300 \
---repeats=1 --naive_updates=0 --variant_pack= --base_algos="}
-SMOKE_BENCH_ARGS=${SMOKE_BENCH_ARGS:-"--seeds=1 --updates=10 --repeats=1 --variant_pack= --dtypes=float32 \
+# the bench times the campaign's costliest programs (cql x2, most of table1_random's GPU-minutes,
+# and gcql x2) in float32, the campaign's dtype, whose rows join the planner's tables, and in
+# bfloat16, what that dtype would buy at these shapes (the planner keys rates by dtype)
+BENCH_ARGS=${BENCH_ARGS:-"--algos=cql,gcql --seeds=2 --dtypes=float32,bfloat16 --cql_kernels=xla \
+--capacity_variants=default --updates=300 --repeats=1 --naive_updates=0 --variant_pack= --base_algos="}
+SMOKE_BENCH_ARGS=${SMOKE_BENCH_ARGS:-"--seeds=1 --updates=10 --repeats=1 --variant_pack= \
 --profile=quick --dataset_size=10000"}
 SMOKE_PROFILE_ARGS=${SMOKE_PROFILE_ARGS:-"--cases=gcql:1,gcql:1:base --updates=10"}
 # halfcheetah's episodes always run 1000 steps, as a trained policy's evaluation does (the bench's
