@@ -76,7 +76,9 @@ def make_train_chunk(learner: Learner, replay_config: ReplayConfig, num_updates:
 
   The whole chunk is one compiled `lax.scan`: `learner.sampler` draws the batches of
   `replay_config.batch_size` rows on the device (OORB's rule, or e.g. Off2On's prioritised one),
-  then `learner.step` updates, per step.
+  then `learner.step` updates, per step. A learner with the optional `for_program(replay_config,
+  values)` is first specialised to the program (GCQL's drops its CQL block where no learner can
+  ever pay the penalty: agents/gcql.py).
 
   `runs`: the learners of each run packed into the program (Trainer), in order on the learner
   axis; the chunk then takes one key per run [R, 2], and learner k of run r draws from run r's key
@@ -93,6 +95,8 @@ def make_train_chunk(learner: Learner, replay_config: ReplayConfig, num_updates:
   tests/test_sharding.py).
   """
   sharded = layout is not None and layout.sharded
+  if hasattr(learner, "for_program"):  # e.g. GCQL without its CQL block where W is always 0
+    learner = learner.for_program(replay_config, values)
   sizes = tuple(runs) if runs is not None else (
       learner.num_seeds * (layout.num_devices if sharded else 1),)
   run_of = np.repeat(np.arange(len(sizes)), sizes).astype(np.int32)

@@ -168,6 +168,8 @@ def time_fused(config, num_seeds, rows, capacities=None, step=None):
   learner = (step.GCQLLearner(config.agent, spec_obs, spec_act, num_seeds, capacities)
              if config.agent.learner == "gcql" else step.make_learner(config.agent, spec_obs,
                                                                       spec_act, num_seeds))
+  if hasattr(learner, "for_program"):  # what make_train_chunk compiles (the row says so)
+    learner = learner.for_program(config.replay)
   sec, times, compile_s, cost, m = time_chunk(learner, config.replay, rows, step=step)
   # W is 0 or 1 in every preset; AWAC has no conservative term (no W among its metrics)
   cql_fraction = float(np.mean(m["conservative_weight"])) if "conservative_weight" in m else 0.0

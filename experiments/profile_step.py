@@ -61,6 +61,8 @@ def profile_case(case: str, rows) -> dict:
   else:
     raise ValueError(f"{case}: variant {variant} is GCQL's CQL block (methods of the GCQL "
                      "learner: gcql, redq, gcql_*, redq_online); other methods take default or base")
+  if hasattr(learner, "for_program"):  # what make_train_chunk compiles (the row says so)
+    learner = learner.for_program(cfg.replay)
   replay = step.DeviceReplay.create(rows, num, 20_000)
   replay = replay.add({k: np.stack([v[:20_000]] * num) for k, v in rows.items()})
   chunk = step.make_train_chunk(learner, cfg.replay, FLAGS.updates)

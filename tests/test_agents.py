@@ -13,7 +13,7 @@ from adaptive_q.agents.awac import AWACConfig, AWACLearner
 from adaptive_q.agents.off2on import (Off2OnConfig, Off2OnLearner, density_ratio_loss,
                                       ratio_priorities)
 from adaptive_q.agents.td3bc import TD3BCConfig, TD3BCLearner
-from adaptive_q.config import AgentConfig, make_config
+from adaptive_q.config import AgentConfig, learner_values, make_config
 from adaptive_q.envs.base import EnvSpec
 from adaptive_q.loop import Trainer, UniformPolicy, make_train_chunk
 from adaptive_q.replay import DeviceReplay
@@ -323,6 +323,24 @@ def test_compute_dtype_reaches_every_learners_matmuls(algo):
             if "stablehlo.dot_general" in line and "-> tensor<" in line}
   assert "bf16" not in dot_dtypes("float32")
   assert "bf16" in dot_dtypes("bfloat16")
+
+
+@pytest.mark.parametrize("algo, switches", [("redq", 0), ("gcql_wc", 0), ("redq_online", 0),
+                                              ("gcql", 1), ("gcql_wo", 1), ("redq+gcql", 1)])
+def test_the_chunk_has_the_cql_switch_only_where_a_learner_can_pay(algo, switches):
+  """make_train_chunk compiles GCQL's CQL block (one `case` per update) only when some learner
+  can draw W > 0; redq+gcql: a pack whose per-learner W differ keeps it."""
+  algos = algo.split("+")
+  configs = [make_config("hopper_random", a, "quick", num_seeds=2,
+                         overrides=dict(agent=TINY, replay=dict(batch_size=B, t_start=5)))
+             for a in algos]
+  learner = make_learner(configs[0].agent, OBS, ACT, 2 * len(configs))
+  values = learner_values(configs) if len(configs) > 1 else None
+  chunk = make_train_chunk(learner, configs[0].replay, 2, runs=[2] * len(configs), values=values)
+  replay = DeviceReplay.create(rows(1000, 50), 2 * len(configs), 20)
+  text = chunk.lower(learner.init(jax.random.PRNGKey(0)), replay,
+                     jnp.stack([jax.random.PRNGKey(i) for i in range(len(configs))])).as_text()
+  assert text.count("stablehlo.case") == switches
 
 
 class RandomWalkEnv:

@@ -149,7 +149,7 @@ PAPER_RATES = ["--bench=", "--updates_per_s=gcql:1=2000", "--updates_per_s=gcql:
 
 def test_the_time_model_reads_the_rows_of_the_capacities_a_run_compiles(tmp_path):
   """Of several bench rows of one S, the model takes the capacities a run compiles
-  (gcql.default_capacities: (0, 1, 2, 3, 4) at S=4), the slower of two such rows (kernels),
+  (gcql.default_capacities: (0, 1, 2, 3, 4) at S=4; NEVER_PENALISED for redq), the slower of two such rows (kernels),
   across tables too; only where no such row exists, the slower of the others."""
   def row(algo, s, rate, caps, kernel="xla"):
     return {"algo": algo, "compute_dtype": "float32", "num_seeds": s, "capacities": caps,
@@ -157,15 +157,17 @@ def test_the_time_model_reads_the_rows_of_the_capacities_a_run_compiles(tmp_path
   first = {"fused": [row("gcql", 4, 1000.0, [0, 4]), row("gcql", 4, 2000.0, [0, 1, 2, 3, 4]),
                      row("gcql", 4, 1800.0, [0, 1, 2, 3, 4], "pallas"),
                      row("gcql", 6, 900.0, [0, 6]), row("gcql", 6, 1100.0, [0, 3, 6]),
-                     row("cql", 4, 700.0, [])]}
+                     row("cql", 4, 700.0, []),
+                     row("redq", 5, 14000.0, [0]), row("redq", 5, 9000.0, [0, 5])]}
   second = {"runs": [{"fused": [row("gcql", 4, 500.0, [0, 4]), row("gcql", 6, 800.0, [0, 6]),
                                 row("cql", 4, 650.0, [])]}]}
   paths = [tmp_path / "first.json", tmp_path / "second.json"]
   for path, table in zip(paths, (first, second)):
     path.write_text(json.dumps(table))
   model = timing.TimeModel.from_flags(",".join(map(str, paths)), [], 1.0, 0, 0)
+  # redq's (0,): what make_train_chunk compiles for a method that never pays the penalty
   assert model.points == {("gcql", "float32"): {4: 1800.0, 6: 800.0},
-                          ("cql", "float32"): {4: 650.0}}
+                          ("cql", "float32"): {4: 650.0}, ("redq", "float32"): {5: 14000.0}}
 
 
 def paper_like(tmp_path) -> str:

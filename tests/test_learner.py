@@ -7,8 +7,9 @@ import numpy as np
 import pytest
 
 from adaptive_q.agents import make_update_fn, make_update_many_fn, seed_keys
-from adaptive_q.agents.gcql import GCQLLearner
+from adaptive_q.agents.gcql import NEVER_PENALISED, GCQLLearner
 from adaptive_q.config import AgentConfig
+from adaptive_q.replay import ReplayConfig
 from tests.rounding import assert_within_rounding
 
 OBS, ACT, B = 4, 2, 8
@@ -171,6 +172,48 @@ def test_seed_blocks_give_the_same_update():
     (one, m_one), (blocks, m_blocks) = outs
     for a, b in zip(jax.tree.leaves((blocks, m_blocks)), jax.tree.leaves((one, m_one))):
       assert_within_rounding(a, b)
+
+
+def test_a_never_penalised_program_drops_the_cql_block_and_keeps_the_update():
+  """W = 0 for every seed (redq's batches): the NEVER_PENALISED learner's update equals the
+  default capacities' (whose switch takes its empty branch) within rounding (another program:
+  tests/rounding.py), ONE update from each of three states, with the same draws."""
+  s = 3
+  batches = {k: np.stack([make_batch(i)[k] for i in range(s)]) for k in make_batch()}
+  state = jax.jit(GCQLLearner(CFG, OBS, ACT, num_seeds=s).init)(jax.random.PRNGKey(0))
+  w = jnp.zeros(s, jnp.float32)
+  default, never = (GCQLLearner(CFG, OBS, ACT, num_seeds=s, capacities=c)
+                    for c in (None, NEVER_PENALISED))
+  assert default.capacities == (0, 1, 2, 3)
+  steps = [jax.jit(default.step), jax.jit(never.step)]
+  for i in range(3):
+    keys = seed_keys(jax.random.PRNGKey(i), s)
+    (want, m_want), (got, m_got) = (step(state, batches, w, keys) for step in steps)
+    for a, b in zip(jax.tree.leaves((got, m_got)), jax.tree.leaves((want, m_want))):
+      assert_within_rounding(a, b)
+    np.testing.assert_array_equal(m_got["cql_penalty"], 0.0)
+    assert all(not np.array_equal(a, b) for a, b in zip(jax.tree.leaves(want.critic),
+                                                       jax.tree.leaves(state.critic)))
+    state = want  # the next state: the critics trained, so the comparison is not of zeros
+
+
+@pytest.mark.parametrize("replay, expected", [
+    (dict(online_prob=0.0, weight_offline=0.0), NEVER_PENALISED),  # redq
+    (dict(weight_offline=0.0), NEVER_PENALISED),                   # gcql_wc: W_online 0 too
+    (dict(online_prob=0.0), (0, 1, 2)),                            # gcql_wo: W = 1 offline
+    (dict(weight_offline=0.0, weight_online=1.0), (0, 1, 2)),      # W = 1 online, p > 0
+    (dict(online_prob=0.0, weight_offline=0.0, weight_online=1.0), NEVER_PENALISED),
+    (dict(), (0, 1, 2))])                                          # gcql
+def test_for_program_drops_the_block_only_where_no_learner_can_pay(replay, expected):
+  learner = GCQLLearner(CFG, OBS, ACT, num_seeds=2)
+  assert learner.for_program(ReplayConfig(**replay)).capacities == expected
+  # cql_alpha = 0 pays nothing either; per-learner values (a pack) count learner by learner
+  zero_alpha = GCQLLearner(dataclasses.replace(CFG, cql_alpha=0.0), OBS, ACT, num_seeds=2)
+  assert zero_alpha.for_program(ReplayConfig(**replay)).capacities == NEVER_PENALISED
+  mixed = {"weight_offline": np.array([0.0, 1.0]), "online_prob": np.array([0.0, 0.0])}
+  assert learner.for_program(ReplayConfig(), mixed).capacities == (0, 1, 2)
+  mixed["weight_offline"][1] = 0.0
+  assert learner.for_program(ReplayConfig(), mixed).capacities == NEVER_PENALISED
 
 
 def test_update_many_scans_k_updates():

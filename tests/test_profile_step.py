@@ -36,17 +36,17 @@ def test_the_pallas_kernels_have_their_own_kind():
 
 def test_one_case_and_its_pallas_and_base_variants_on_the_cpu(tmp_path):
   """cql:1:always fails (a variant of GCQL's CQL block): its row records why, the cases after it
-  still run; cql:1 (CQL's own learner) profiles; the base variant runs the copy
+  still run; cql:1 (CQL's own learner) profiles, redq:1 without the CQL block; the base variant runs the copy
   experiments/baseline.sh made (of HEAD here) and names its commit."""
   subprocess.run(["bash", "experiments/baseline.sh", "HEAD", str(tmp_path / "base")], cwd=REPO,
                  check=True, capture_output=True)
   out = subprocess.run([sys.executable, "-m", "experiments.profile_step",
-                        "--cases=cql:1:always,cql:1,gcql:1,gcql:1:pallas,gcql:1:base", "--updates=2",
+                        "--cases=cql:1:always,cql:1,redq:1,gcql:1,gcql:1:pallas,gcql:1:base", "--updates=2",
                         "--repeats=1", "--dataset_size=500", "--profile=quick",
                         f"--baseline_dir={tmp_path / 'base'}", f"--out_dir={tmp_path}"], cwd=REPO,
                        capture_output=True, text=True, timeout=300)
   assert out.returncode == 1, out.stderr[-2000:]
-  failed, cql, case, fused, base = json.load(open(tmp_path / "profile.json"))["cases"]
+  failed, cql, redq, case, fused, base = json.load(open(tmp_path / "profile.json"))["cases"]
   head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True,
                         check=True).stdout.strip()
   assert (base["code"], base["ref"], case["code"], case["ref"]) == ("base", head, "current", None)
@@ -60,6 +60,8 @@ def test_one_case_and_its_pallas_and_base_variants_on_the_cpu(tmp_path):
   # the cql preset penalises every update (W = 1) and has no CQL block sizes
   assert (cql["algo"], cql["cql_fraction"], cql["capacities"]) == ("cql", 1.0, [])
   assert cql["xla_flops_one_update"] > 0 and cql["wall_us_per_update"] > 0
+  # redq never pays the penalty: its program has no CQL block (gcql.NEVER_PENALISED)
+  assert (redq["capacities"], redq["cql_fraction"], case["capacities"]) == ([0], 0.0, [0, 1])
   assert (fused["case"], fused["cql_kernel"], case["cql_kernel"]) == ("gcql:1:pallas", "pallas", "xla")
   assert case["case"] == "gcql:1" and case["updates_per_call"] == 2 and case["wall_us_per_update"] > 0
   assert abs(case["updates_per_s_total"] - 1e6 / case["wall_us_per_update"]) < 1  # one learner

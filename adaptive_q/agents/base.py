@@ -92,6 +92,10 @@ class Learner(Protocol):
     """One update of S seeds: batch {field: [S, B, ...]} as the sampler draws it, W [S], one
     key per seed [S]. Returns (state, metrics {name: [S]})."""
 
+  # Optional: `for_program(replay_config, values) -> Learner`, the learner that
+  # loop.make_train_chunk compiles for a program of that replay config and per-learner values
+  # (GCQLLearner's: no CQL block where W is always 0).
+
 
 def seed_keys(key, num_seeds: int, first_seed: int = 0):
   """Per-seed keys [S]: seed s gets fold_in(key, first_seed + s), so a seed's random numbers do

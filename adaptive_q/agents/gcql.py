@@ -19,7 +19,8 @@ the [S, ...] critic gradient, so each seed's update is exactly its own, and ever
 the same small tree: (soft maximum [S, N], critic gradient). Differentiating *through* the
 switch instead makes each branch return the residuals of every other branch, zero-filled (up to
 [S, N, B, 3K, 256] activations per block size): 30 % of the update at S=20 on an H100
-(shared/notes/gpu_profile_2026-12-24.md, section 1.4), and none of it is ever read.
+(shared/notes/gpu_profile_2026-12-24.md, section 1.4), and none of it is ever read. Where no
+learner of the program can ever draw W > 0 (`for_program`), there is no block and no switch.
 """
 from __future__ import annotations
 
@@ -29,6 +30,7 @@ from typing import Any, Optional
 import flax
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 
 from adaptive_q import losses
@@ -49,6 +51,9 @@ class TrainState:
   critic_opt: Any
   alpha_opt: Any
   steps: jnp.ndarray
+
+
+NEVER_PENALISED = (0,)  # the capacities of a program whose learners never pay the penalty
 
 
 def default_capacities(num_seeds: int) -> tuple[int, ...]:
@@ -72,9 +77,26 @@ class GCQLLearner(AgentBase):
     if self.capacities is None:
       object.__setattr__(self, "capacities", default_capacities(self.num_seeds))
     caps = self.capacities
-    if not caps or caps[0] < 0 or caps[-1] != self.num_seeds or list(caps) != sorted(set(caps)):
+    if caps != NEVER_PENALISED and (not caps or caps[0] < 0 or caps[-1] != self.num_seeds
+                                    or list(caps) != sorted(set(caps))):
       raise ValueError(f"capacities {caps} must rise strictly to num_seeds={self.num_seeds} "
-                       "(e.g. (0, num_seeds), or (num_seeds,) for no branch at all)")
+                       "(e.g. (0, num_seeds), or (num_seeds,) for no branch at all), or be "
+                       f"{NEVER_PENALISED} for a program in which no learner pays the penalty")
+
+  def for_program(self, replay_config, values=None) -> "GCQLLearner":
+    """This learner as a program of `replay_config` and the per-learner `values`
+    (loop.make_train_chunk, which calls this) runs it. When no learner can ever pay the penalty
+    (W = 0 for both buffers' batches, or for the offline buffer's with p = 0, or cql_alpha = 0:
+    redq, gcql_wc, redq_online), capacities NEVER_PENALISED: the same updates with no CQL block
+    and no `lax.switch`, whose branch index a GPU reads back to the host at every update."""
+    def value(name, section):
+      return np.asarray((values or {}).get(name, getattr(section, name)))
+    r = replay_config
+    no_weight = (value("weight_offline", r) == 0) & (
+        (value("weight_online", r) == 0) | (value("online_prob", r) == 0))
+    if np.all(no_weight | (value("cql_alpha", self.config) == 0)):
+      return dataclasses.replace(self, capacities=NEVER_PENALISED)
+    return self
 
   # ---- construction -------------------------------------------------------------------------
   @property

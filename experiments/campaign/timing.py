@@ -4,7 +4,7 @@ from __future__ import annotations
 import json
 import math
 
-from adaptive_q.agents.gcql import default_capacities
+from adaptive_q.agents.gcql import NEVER_PENALISED, default_capacities
 from experiments.campaign.spec import CampaignError
 
 # TimeModel's tables (--bench: one or more, comma-separated): GCQL at 8838dab (1 and 20 learners)
@@ -22,7 +22,8 @@ def _read_bench(path: str) -> list[tuple[tuple[str, str], int, float, bool]]:
   one, whose "runs" are experiments.bench outputs, or one experiments.bench output: the lease
   chain's), the current step's rows (a reference commit's, code=base, and failed cases, with an
   error, are left out); compiled: the row has the CQL block sizes a run compiles
-  (gcql.default_capacities; a bench also times coarser ones beside them). CampaignError naming
+  (gcql.default_capacities, or NEVER_PENALISED for a method that never pays the penalty;
+  a bench also times coarser ones beside them). CampaignError naming
   the file when it cannot be read or is not such a table."""
   rows = []
   try:
@@ -37,7 +38,8 @@ def _read_bench(path: str) -> list[tuple[tuple[str, str], int, float, bool]]:
         if not (seeds >= 1 and rate > 0):
           raise ValueError(f"num_seeds={seeds}, updates_per_s_total={rate} must be >= 1 and > 0")
         rows.append((key, seeds, rate,
-                     r.get("capacities") in (None, [], list(default_capacities(seeds)))))
+                     r.get("capacities") in (None, [], list(NEVER_PENALISED),
+                                             list(default_capacities(seeds)))))
   except (OSError, ValueError, KeyError, TypeError) as e:  # ValueError: also not JSON or UTF-8
     raise CampaignError(f"cannot read the throughput table --bench={path} ({type(e).__name__}: "
                         f"{e}); pass an experiments.bench output, or --bench='' for the "

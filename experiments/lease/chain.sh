@@ -21,7 +21,7 @@
 # Environment (defaults in brackets; the rehearsal sets them to toy sizes):
 #   CAMPAIGN [python3 -m experiments.paper next]  CAMPAIGN_MIN [15]  CAMPAIGN_ARGS []
 #   DATA_CAMPAIGN [$CAMPAIGN]  DATA_PROFILE [each campaign's own]
-#   BENCH_ARGS [below]  SMOKE_BENCH_ARGS [1 seed, 10 updates, quick shapes]  PROFILE [auto; 1 always, 0 never]
+#   BENCH_ARGS [below]  BENCH_BASE_REF [6ba0c90]  SMOKE_BENCH_ARGS [1 seed, 10 updates, quick shapes]  PROFILE [auto; 1 always, 0 never]
 #   BENCH_LOOP [1]  BENCH_LOOP_ARGS [below]  SMOKE_BENCH_LOOP_ARGS [quick profile, 3 iterations]
 #   SMOKE_PROFILE_ARGS [gcql:1 and its d9295fe base, 10 updates]
 #   LEASE_PROFILE_ARGS [lease_profile.sh's five runs]  ENV_BENCH [1]  ENV_BENCH_ARGS [below]
@@ -33,10 +33,13 @@ set -u
 J=${AQ_JOBS:-/tmp/aq}
 here=experiments/lease
 # the bench times the campaign's costliest programs (cql x2, most of table1_random's GPU-minutes,
-# and gcql x2) in float32, the campaign's dtype, whose rows join the planner's tables, and in
-# bfloat16, what that dtype would buy at these shapes (the planner keys rates by dtype)
-BENCH_ARGS=${BENCH_ARGS:-"--algos=cql,gcql --seeds=2 --dtypes=float32,bfloat16 --cql_kernels=xla \
---capacity_variants=default --updates=300 --repeats=1 --naive_updates=0 --variant_pack= --base_algos="}
+# and gcql x2) and redq x2 beside the step of BENCH_BASE_REF (its switch dropped since: gcql.py
+# NEVER_PENALISED), in float32, the campaign's dtype, whose rows join the planner's tables, and
+# in bfloat16, what that dtype would buy at these shapes (the planner keys rates by dtype)
+base_dir=build/baseline_${BENCH_BASE_REF:-6ba0c90}
+BENCH_ARGS=${BENCH_ARGS:-"--algos=cql,gcql,redq --base_algos=redq --baseline_dir=$base_dir --seeds=2 \
+--dtypes=float32,bfloat16 --cql_kernels=xla --capacity_variants=default --updates=300 --repeats=1 \
+--naive_updates=0 --variant_pack="}
 SMOKE_BENCH_ARGS=${SMOKE_BENCH_ARGS:-"--seeds=1 --updates=10 --repeats=1 --variant_pack= \
 --profile=quick --dataset_size=10000"}
 SMOKE_PROFILE_ARGS=${SMOKE_PROFILE_ARGS:-"--cases=gcql:1,gcql:1:base --updates=10"}
@@ -68,6 +71,9 @@ C=${CAMPAIGN:-$(python3 -m experiments.paper next)} || { log "no campaign: paper
 CN=$(basename "$C" .py)
 echo "$C" > "$J/campaign_name"
 mkdir -p "$J/results" "$J/bench"
+# the bench's reference step, unless carried (build/); a failure costs only the bench's base rows
+[ -d "$base_dir" ] || bash experiments/baseline.sh "${BENCH_BASE_REF:-6ba0c90}" "$base_dir" \
+  > "$J/bench/baseline.log" 2>&1 || log "baseline: $(tail -1 "$J/bench/baseline.log")"
 # the committed runs of the campaign, so that its finished cells are not planned again
 [ ! -d "experiments/results/$CN" ] || [ -d "$J/results/$CN" ] || cp -r "experiments/results/$CN" "$J/results/"
 data_tasks=$(python3 -m experiments.lease.chain_args tasks "${DATA_CAMPAIGN:-$C}") || exit 1
