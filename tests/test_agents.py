@@ -326,10 +326,12 @@ def test_compute_dtype_reaches_every_learners_matmuls(algo):
 
 
 @pytest.mark.parametrize("algo, switches", [("redq", 0), ("gcql_wc", 0), ("redq_online", 0),
-                                              ("gcql", 1), ("gcql_wo", 1), ("redq+gcql", 1)])
-def test_the_chunk_has_the_cql_switch_only_where_a_learner_can_pay(algo, switches):
-  """make_train_chunk compiles GCQL's CQL block (one `case` per update) only when some learner
-  can draw W > 0; redq+gcql: a pack whose per-learner W differ keeps it."""
+                                              ("gcql", 1), ("gcql_wo", 1), ("redq+gcql", 1),
+                                              ("cql", 0)])
+def test_the_chunk_branches_per_update_only_where_it_must(algo, switches):
+  """A `case` in the update is a host read-back per update on a GPU. make_train_chunk compiles
+  GCQL's CQL block (one `case`) only when some learner can draw W > 0 (redq+gcql: a pack whose
+  per-learner W differ keeps it); CQL selects its actor loss's value (cloning or Q) instead."""
   algos = algo.split("+")
   configs = [make_config("hopper_random", a, "quick", num_seeds=2,
                          overrides=dict(agent=TINY, replay=dict(batch_size=B, t_start=5)))

@@ -99,13 +99,15 @@ class CQLLearner(AgentBase):
                                  next_log_prob, alpha, self.config.discount,
                                  self.config.backup_entropy)
 
-  def _actor_loss(self, actor, critic, alpha, batch, key, clone: bool):
+  def _actor_loss(self, actor, critic, alpha, batch, key, cloning):
+    """The actor loss of one seed: its value is log pi(a|s) of the data action while `cloning`
+    (a traced bool), else min_i Q_i(s, a_pi). Both are computed and one is selected, so the
+    update holds no `lax.cond`, whose predicate a GPU reads back to the host at every update;
+    the other's gradient is 0, and the sampling network's forward pass is shared."""
     obs = batch["observations"]
     action, log_prob = self.actor.sample(actor, obs, key)
-    if clone:
-      value = data_log_prob(*self.actor._dist(actor, obs), batch["actions"])
-    else:
-      value = jnp.min(self.critic.apply(critic, obs, action), axis=0)
+    value = jnp.where(cloning, data_log_prob(*self.actor._dist(actor, obs), batch["actions"]),
+                      jnp.min(self.critic.apply(critic, obs, action), axis=0))
     return policy_loss(value, log_prob, alpha), log_prob
 
   # ---- one update of all seeds --------------------------------------------------------------
@@ -139,13 +141,9 @@ class CQLLearner(AgentBase):
 
     policy_critic = critic if cfg.actor_after_critic_update else state.critic
     cloning = state.steps[0] + 1 < self.rule.policy_eval_start  # CQL code: _current_epoch < start
-
-    def actor_branch(clone: bool):
-      loss = jax.value_and_grad(lambda *a: self._actor_loss(*a, clone=clone), has_aux=True)
-      return lambda: jax.vmap(loss)(state.actor, policy_critic, alpha, batch, keys[0])
-
-    (actor_loss, log_prob), actor_grads = jax.lax.cond(cloning, actor_branch(True),
-                                                       actor_branch(False))
+    loss = jax.value_and_grad(self._actor_loss, has_aux=True)
+    (actor_loss, log_prob), actor_grads = jax.vmap(loss, in_axes=(0, 0, 0, 0, 0, None))(
+        state.actor, policy_critic, alpha, batch, keys[0], cloning)
     updates, actor_opt_state = jax.vmap(actor_opt.update)(actor_grads, state.actor_opt)
     actor = optax.apply_updates(state.actor, updates)
 

@@ -32,12 +32,13 @@
 set -u
 J=${AQ_JOBS:-/tmp/aq}
 here=experiments/lease
-# the bench times the campaign's costliest programs (cql x2, most of table1_random's GPU-minutes,
-# and gcql x2) and redq x2 beside the step of BENCH_BASE_REF (its switch dropped since: gcql.py
-# NEVER_PENALISED), in float32, the campaign's dtype, whose rows join the planner's tables, and
-# in bfloat16, what that dtype would buy at these shapes (the planner keys rates by dtype)
+# the bench times the campaign's programs at 2 learners: cql (most of table1_random's
+# GPU-minutes), gcql and redq, cql and redq beside the step of BENCH_BASE_REF (their per-update
+# branch dropped since: cql.py's actor loss, gcql.py NEVER_PENALISED), in float32, the campaign's
+# dtype, whose rows join the planner's tables, and in bfloat16, what that dtype would buy at
+# these shapes (the planner keys rates by dtype): ten programs, while the datasets build
 base_dir=build/baseline_${BENCH_BASE_REF:-6ba0c90}
-BENCH_ARGS=${BENCH_ARGS:-"--algos=cql,gcql,redq --base_algos=redq --baseline_dir=$base_dir --seeds=2 \
+BENCH_ARGS=${BENCH_ARGS:-"--algos=cql,gcql,redq --base_algos=cql,redq --baseline_dir=$base_dir --seeds=2 \
 --dtypes=float32,bfloat16 --cql_kernels=xla --capacity_variants=default --updates=300 --repeats=1 \
 --naive_updates=0 --variant_pack="}
 SMOKE_BENCH_ARGS=${SMOKE_BENCH_ARGS:-"--seeds=1 --updates=10 --repeats=1 --variant_pack= \

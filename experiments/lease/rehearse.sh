@@ -52,7 +52,7 @@ python3 -c "import sys; assert sys.prefix == '$venv', sys.prefix" 2> "$J/env.log
 export CAMPAIGN=experiments/lease/rehearsal_campaign.py CAMPAIGN_MIN=${REHEARSE_MIN:-2} \
   CAMPAIGN_ARGS="--startup_s=5 --dataset_s=0 --efficiency=1" DATA_PROFILE=quick \
   DATA_CAMPAIGN=$(PYTHONPATH=$AQ_SITE python3 -m experiments.paper next 2>/dev/null || echo table1_random) \
-  BENCH_ARGS="--algos=cql,gcql,redq --base_algos=redq --baseline_dir=build/baseline_6ba0c90 --seeds=2 \
+  BENCH_ARGS="--algos=cql,gcql,redq --base_algos=cql,redq --baseline_dir=build/baseline_6ba0c90 --seeds=2 \
 --dtypes=float32,bfloat16 --cql_kernels=xla --capacity_variants=default --updates=20 --repeats=1 --naive_updates=0 --profile=quick --dataset_size=10000" \
   SMOKE_PROFILE_ARGS="--cases=gcql:1,gcql:1:base --updates=10 --profile=quick --dataset_size=10000" \
   ENV_BENCH_ARGS="--parts=backends --envs=hopper --backends=gymnasium,pool --backend_seeds=1 --workers=2" \
