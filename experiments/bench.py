@@ -296,7 +296,8 @@ def main(argv):
   dev = jax.devices()[0]
   out = {"device": str(dev), "device_kind": dev.device_kind, "platform": dev.platform,
          "jax": jax.__version__, "host": platform.node(), "date": time.strftime("%Y-%m-%d"),
-         "precision": FLAGS.precision, "updates_per_call": FLAGS.updates,
+         "precision": FLAGS.precision, "xla_flags": os.environ.get("XLA_FLAGS", ""),
+         "updates_per_call": FLAGS.updates,
          "agent": dataclasses.asdict(base.agent), "batch_size": base.replay.batch_size,
          "fields": FIELDS, "fused": [], "naive": None}
   steps = {"current": baseline.current()}

@@ -84,7 +84,7 @@ for d in "$J"/*/; do
 done
 gpu_busy
 grep -h "wall\|upd/s" "$J/profile/log" 2>/dev/null | tail -20
-members=$(cd "$J" && ls -d env smoke_* prof bench bench_loop chain data_* campaign profile bench_envs 2>/dev/null)
+members=$(cd "$J" && ls -d env smoke_* prof bench bench_xla bench_loop chain data_* campaign profile bench_envs 2>/dev/null)
 tar -C "$J" -czf "$OUT/measured.tgz" --exclude='*.xplane.pb.gz' --exclude='*.hdf5' --exclude='checkpoints' $members
 tar -C "$J" -czf "$OUT/traces.tgz" $(cd "$J" && find prof -name '*.xplane.pb.gz' 2>/dev/null) 2>/dev/null
 C=$(cat "$J/campaign_name" 2>/dev/null)

@@ -10,6 +10,10 @@
 #               (adaptive_q.data builds a file once: a job that needs it waits for its builder)
 #   bench       the update benchmark on the GPU meanwhile (BENCH_ARGS); the campaign's time model
 #               reads its table beside the committed ones
+#   bench_xla   then the bench's float32 programs (BENCH_XLA_ARGS) in a process with
+#               BENCH_XLA_FLAGS added to XLA_FLAGS (default: while loops and conditionals inside
+#               CUDA graphs, so that no update reads a predicate back to the host), to set beside
+#               the bench's rows of the same programs (a flag cannot change within one process)
 #   bench_loop  then the loop benchmark (BENCH_LOOP_ARGS): online iterations with the training
 #               dispatched from the loop's thread and from a worker thread, side by side
 #   campaign    the campaign's jobs, each starting as soon as its own dataset exists
@@ -22,6 +26,7 @@
 #   CAMPAIGN [python3 -m experiments.paper next]  CAMPAIGN_MIN [15]  CAMPAIGN_ARGS []
 #   DATA_CAMPAIGN [$CAMPAIGN]  DATA_PROFILE [each campaign's own]
 #   BENCH_ARGS [below]  BENCH_BASE_REF [6ba0c90]  SMOKE_BENCH_ARGS [1 seed, 10 updates, quick shapes]  PROFILE [auto; 1 always, 0 never]
+#   BENCH_XLA [1]  BENCH_XLA_ARGS, BENCH_XLA_FLAGS [below]
 #   BENCH_LOOP [1]  BENCH_LOOP_ARGS [below]  SMOKE_BENCH_LOOP_ARGS [quick profile, 3 iterations]
 #   SMOKE_PROFILE_ARGS [gcql:1 and its d9295fe base, 10 updates]
 #   LEASE_PROFILE_ARGS [lease_profile.sh's five runs]  ENV_BENCH [1]  ENV_BENCH_ARGS [below]
@@ -41,6 +46,10 @@ base_dir=build/baseline_${BENCH_BASE_REF:-6ba0c90}
 BENCH_ARGS=${BENCH_ARGS:-"--algos=cql,gcql,redq --base_algos=cql,redq --baseline_dir=$base_dir --seeds=2 \
 --dtypes=float32,bfloat16 --cql_kernels=xla --capacity_variants=default --updates=300 --repeats=1 \
 --naive_updates=0 --variant_pack="}
+BENCH_XLA_ARGS=${BENCH_XLA_ARGS:-"--algos=cql,gcql,redq --seeds=2 --dtypes=float32 --cql_kernels=xla \
+--capacity_variants=default --updates=300 --repeats=1 --naive_updates=0 --variant_pack= --base_algos="}
+BENCH_XLA_FLAGS=${BENCH_XLA_FLAGS:-"--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL --xla_gpu_graph_min_graph_size=1"}
+xla_flags="${XLA_FLAGS:+$XLA_FLAGS }$BENCH_XLA_FLAGS"
 SMOKE_BENCH_ARGS=${SMOKE_BENCH_ARGS:-"--seeds=1 --updates=10 --repeats=1 --variant_pack= \
 --profile=quick --dataset_size=10000"}
 SMOKE_PROFILE_ARGS=${SMOKE_PROFILE_ARGS:-"--cases=gcql:1,gcql:1:base --updates=10"}
@@ -100,6 +109,8 @@ smoke_tasks=$( { echo "$data_tasks"; python3 -m experiments.lease.chain_args tas
   smoke runs bash -c "pids=(); while read -r c; do eval \"\$c\" & pids+=(\$!); done < $J/smoke_commands;
     rc=0; for p in \${pids[@]}; do wait \$p || rc=1; done; exit \$rc"; } & pids+=($!)
 smoke bench python3 -m experiments.bench $BENCH_ARGS $SMOKE_BENCH_ARGS --out="$J/smoke_bench/bench.json" & pids+=($!)
+[ "${BENCH_XLA:-1}" = 1 ] && { smoke bench_xla env XLA_FLAGS="$xla_flags" python3 -m experiments.bench \
+  $BENCH_XLA_ARGS $SMOKE_BENCH_ARGS --algos=gcql --out="$J/smoke_bench_xla/bench.json" & pids+=($!); }
 [ "$want_profile" = 1 ] && { smoke profile python3 -m experiments.profile_step ${SMOKE_PROFILE_ARGS:-} \
   --out_dir="$J/smoke_profile/out" & pids+=($!); }
 [ "${ENV_BENCH:-1}" = 1 ] && { smoke bench_envs python3 -m experiments.bench_envs $ENV_BENCH_ARGS \
@@ -127,6 +138,15 @@ if ok smoke_bench; then
   stage bench python3 -m experiments.bench $BENCH_ARGS --out="$J/bench/bench_updates.json"
 else
   skip bench "smoke_bench failed"
+fi
+# 3a. the same programs with BENCH_XLA_FLAGS
+if [ "${BENCH_XLA:-1}" = 1 ]; then
+  if ok smoke_bench_xla; then
+    stage bench_xla env XLA_FLAGS="$xla_flags" python3 -m experiments.bench $BENCH_XLA_ARGS \
+      --out="$J/bench/bench_xla.json"
+  else
+    skip bench_xla "smoke_bench_xla failed"
+  fi
 fi
 # 3b. the loop benchmark
 if [ "${BENCH_LOOP:-1}" = 1 ]; then

@@ -54,6 +54,8 @@ export CAMPAIGN=experiments/lease/rehearsal_campaign.py CAMPAIGN_MIN=${REHEARSE_
   DATA_CAMPAIGN=$(PYTHONPATH=$AQ_SITE python3 -m experiments.paper next 2>/dev/null || echo table1_random) \
   BENCH_ARGS="--algos=cql,gcql,redq --base_algos=cql,redq --baseline_dir=build/baseline_6ba0c90 --seeds=2 \
 --dtypes=float32,bfloat16 --cql_kernels=xla --capacity_variants=default --updates=20 --repeats=1 --naive_updates=0 --profile=quick --dataset_size=10000" \
+  BENCH_XLA_ARGS="--algos=cql,gcql,redq --seeds=2 --dtypes=float32 --capacity_variants=default --updates=20 \
+--repeats=1 --naive_updates=0 --profile=quick --dataset_size=10000 --variant_pack= --base_algos=" \
   SMOKE_PROFILE_ARGS="--cases=gcql:1,gcql:1:base --updates=10 --profile=quick --dataset_size=10000" \
   ENV_BENCH_ARGS="--parts=backends --envs=hopper --backends=gymnasium,pool --backend_seeds=1 --workers=2" \
   BENCH_LOOP_ARGS="--profile=quick --env=hopper --iterations=3 --t_start=100 --modes=serial,overlap --dataset_size=500" \
@@ -65,8 +67,9 @@ cat "$J/poll.txt"
 
 # every stage, in the chain's order, did its part
 [ -f "$J/chain/rc" ] || fail chain "still running after 1200 s"
-for stage in smoke_jax smoke_datasets smoke_bench smoke_profile smoke_runs smoke_plan smoke_bench_envs \
-    smoke_bench_loop $(cd "$J" && ls -d data_* 2>/dev/null) bench bench_loop campaign profile bench_envs; do
+for stage in smoke_jax smoke_datasets smoke_bench smoke_bench_xla smoke_profile smoke_runs smoke_plan \
+    smoke_bench_envs smoke_bench_loop $(cd "$J" && ls -d data_* 2>/dev/null) bench bench_xla bench_loop \
+    campaign profile bench_envs; do
   [ -f "$J/$stage/rc" ] || fail "$stage" "it did not run"
   rc=$(cat "$J/$stage/rc")
   [ "$rc" = 0 ] || { [ "$stage" = campaign ] && [ "$rc" = 75 ]; } ||
@@ -76,6 +79,8 @@ ls "$J"/data_* > /dev/null 2>&1 || fail datasets "no dataset stage ran"
 rcs=$(grep -o '"rc": [0-9]*' "$J/results/rehearsal_campaign/campaign_log.jsonl" | cut -d' ' -f2 | tr '\n' ' ')
 [ "$rcs" = "0 75 " ] || fail campaign "its jobs' exit statuses are [$rcs], not [0 75] (one finished, one stopped by --max_minutes)"
 [ -s "$J/bench/bench_updates.json" ] || fail bench "no bench_updates.json"
+grep -q -- '"xla_flags": "--xla_gpu_enable_command_buffer=+WHILE' "$J/bench/bench_xla.json" ||
+  fail bench_xla "bench_xla.json does not record the XLA flags it ran with"
 [ -s "$J/bench/bench_envs.json" ] || fail bench_envs "no bench_envs.json"
 [ -s "$J/bench/bench_loop.json" ] || fail bench_loop "no bench_loop.json"
 [ -s "$J/prof/toy/profile.json" ] || fail profile "no profile.json"
@@ -85,6 +90,7 @@ done
 tar -tzf "$J/out/measured.tgz" > "$J/measured.list"  # (grep -q in a pipe: SIGPIPE, pipefail)
 grep -q "^env/pip_list.txt$" "$J/measured.list" || fail poll "measured.tgz lacks env/pip_list.txt"
 grep -q "^bench/bench_loop.json$" "$J/measured.list" || fail poll "measured.tgz lacks bench/bench_loop.json"
+grep -q "^bench_xla/log$" "$J/measured.list" || fail poll "measured.tgz lacks bench_xla/log"
 
 # 3. collect, in the project's environment
 PATH=${PATH#"$venv/bin:"} "$project_python" -m experiments.campaign collect \
