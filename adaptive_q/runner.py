@@ -280,7 +280,7 @@ def _datasets_and_infos(configs, dataset_paths, dataset_mode, progress, run_info
                               "rows": int(len(dataset["rewards"])), "sha256": checksum},
                   "precision": run_info["precision"], "commit": git_commit(),
                   "devices": [str(d) for d in jax.devices()], "sharding": None,
-                  "jax": jax.__version__,
+                  "jax": jax.__version__, "xla_flags": os.environ.get("XLA_FLAGS", ""),
                   "host": platform.node(), "started": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
   return datasets, infos
 

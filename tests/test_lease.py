@@ -2,6 +2,7 @@
 once however many processes ask for it, the chain's per-campaign arguments, the update-code
 hash. The whole chain is rehearsed by `bash experiments/lease.sh rehearse` (.ci/run)."""
 import hashlib
+import json
 import os
 import shutil
 import subprocess
@@ -9,6 +10,8 @@ import sys
 import tarfile
 import threading
 import time
+
+import pytest
 
 from adaptive_q.data import registry
 from experiments.lease import chain_args
@@ -92,6 +95,43 @@ def test_chain_args_datasets_and_toy_runs(tmp_path):
   assert f"--dataset_path={registry.dataset_path('hopper_random', 2000)}" in runs[0]
   assert chain_args.dataset_tasks(load_campaign("table1_random")) == [
       "hopper_random paper", "walker2d_random paper", "halfcheetah_random paper"]
+
+
+@pytest.mark.parametrize("script", ["experiments/baseline.sh", "experiments/device.sh",
+                                    "experiments/lease.sh", "experiments/lease/chain.sh",
+                                    "experiments/lease/rehearse.sh",
+                                    "experiments/lease/update_hash.sh",
+                                    "experiments/lease_profile.sh", ".ci/run"])
+def test_the_shell_scripts_parse(script):
+  """bash -n: a quoting slip in a late stage would otherwise surface only when a lease reaches
+  it (the rehearsal reaches the campaign stage after two minutes)."""
+  out = subprocess.run(["bash", "-n", script], cwd=REPO, capture_output=True, text=True)
+  assert out.returncode == 0, out.stderr
+
+
+def test_faster_needs_every_program_of_the_flagged_bench_faster_by_the_ratio(tmp_path):
+  """chain_args.faster: the campaign adopts BENCH_XLA_FLAGS only when every program timed with
+  them beat the bench's current row of the same program by RATIO (a base row, a failed row or
+  a missing one is no evidence)."""
+  def bench(path, rows):
+    path.write_text(json.dumps({"fused": [
+        {"algo": a, "compute_dtype": "float32", "num_seeds": 2, "updates_per_s_total": r,
+         "code": code} for a, r, code in rows]}))
+    return str(path)
+  plain = bench(tmp_path / "b.json", [("cql", 1000.0, "current"), ("redq", 4000.0, "current"),
+                                      ("redq", 1.0, "base")])
+  fast = bench(tmp_path / "x.json", [("cql", 1100.0, "current"), ("redq", 4400.0, "current")])
+  ok, lines = chain_args.faster(plain, fast, 1.05)
+  assert ok and lines == ["cql float32 x2: 1,100 updates/s with the flags, 1,000 without (1.100x)",
+                          "redq float32 x2: 4,400 updates/s with the flags, 4,000 without (1.100x)"]
+  assert not chain_args.faster(plain, fast, 1.2)[0]
+  one_slow = bench(tmp_path / "y.json", [("cql", 1100.0, "current"), ("redq", 4100.0, "current")])
+  assert not chain_args.faster(plain, one_slow, 1.05)[0]
+  unmatched = bench(tmp_path / "z.json", [("gcql", 9e9, "current")])
+  assert not chain_args.faster(plain, unmatched, 1.05)[0]
+  out = subprocess.run([sys.executable, "-m", "experiments.lease.chain_args", "faster", plain,
+                        one_slow, "1.05"], cwd=REPO, capture_output=True, text=True)
+  assert out.returncode == 1 and "4,100 updates/s with the flags" in out.stdout
 
 
 def test_update_hash_follows_the_update_code(tmp_path):

@@ -65,6 +65,7 @@ def test_quick_profile_writes_consistent_metrics(quick_run, tiny_dataset, capsys
   assert saved["config"]["num_seeds"] == 2 and saved["dataset"]["rows"] > 0
   assert len(saved["dataset"]["sha256"]) == 64
   assert saved["commit"] == runner.git_commit() and len(saved["commit"]) == 40
+  assert saved["xla_flags"] == os.environ.get("XLA_FLAGS", "")  # what the step compiled under
   documented = documented_fields()
   fields = set(records[1])
   assert fields <= documented["metrics.jsonl"], fields - documented["metrics.jsonl"]

@@ -16,7 +16,8 @@
 #               the bench's rows of the same programs (a flag cannot change within one process)
 #   bench_loop  then the loop benchmark (BENCH_LOOP_ARGS): online iterations with the training
 #               dispatched from the loop's thread and from a worker thread, side by side
-#   campaign    the campaign's jobs, each starting as soon as its own dataset exists
+#   campaign    the campaign's jobs, each starting as soon as its own dataset exists, with
+#               BENCH_XLA_FLAGS when bench_xla was faster for every program (CAMPAIGN_XLA)
 #   profile     the step profile (experiments/lease_profile.sh), only when the update code
 #               changed since the last committed profile (experiments/lease/update_hash.sh)
 #   bench_envs  the env benchmark on the CPU cores (ENV_BENCH=1, the default): the host Gymnasium
@@ -26,7 +27,7 @@
 #   CAMPAIGN [python3 -m experiments.paper next]  CAMPAIGN_MIN [15]  CAMPAIGN_ARGS []
 #   DATA_CAMPAIGN [$CAMPAIGN]  DATA_PROFILE [each campaign's own]
 #   BENCH_ARGS [below]  BENCH_BASE_REF [6ba0c90]  SMOKE_BENCH_ARGS [1 seed, 10 updates, quick shapes]  PROFILE [auto; 1 always, 0 never]
-#   BENCH_XLA [1]  BENCH_XLA_ARGS, BENCH_XLA_FLAGS [below]
+#   BENCH_XLA [1]  BENCH_XLA_ARGS, BENCH_XLA_FLAGS [below]  CAMPAIGN_XLA [auto; 1 always, 0 never]
 #   BENCH_LOOP [1]  BENCH_LOOP_ARGS [below]  SMOKE_BENCH_LOOP_ARGS [quick profile, 3 iterations]
 #   SMOKE_PROFILE_ARGS [gcql:1 and its d9295fe base, 10 updates]
 #   LEASE_PROFILE_ARGS [lease_profile.sh's five runs]  ENV_BENCH [1]  ENV_BENCH_ARGS [below]
@@ -160,8 +161,18 @@ fi
 if [ $go_campaign = 1 ]; then
   [ -s "$J/bench/bench_updates.json" ] && run_args+=(--bench="$(python3 -c \
     'from experiments.campaign.timing import DEFAULT_BENCH; print(DEFAULT_BENCH)'),$J/bench/bench_updates.json")
-  stage campaign python3 -m experiments.campaign run "${run_args[@]}" --minutes="${CAMPAIGN_MIN:-15}" \
-    --env_workers="${ENV_WORKERS:-8}"
+  # with BENCH_XLA_FLAGS when bench_xla ran every program >= 5 % faster (CAMPAIGN_XLA=auto), or
+  # always (1), or never (0); each run's config.json records its XLA_FLAGS
+  campaign_env=()
+  case "${CAMPAIGN_XLA:-auto}" in
+    1) campaign_env=(env XLA_FLAGS="$xla_flags") ;;
+    auto) ok bench_xla && python3 -m experiments.lease.chain_args faster "$J/bench/bench_updates.json" \
+            "$J/bench/bench_xla.json" 1.05 > "$J/bench/xla_faster.txt" 2>&1 &&
+            campaign_env=(env XLA_FLAGS="$xla_flags") ;;
+  esac
+  log "campaign XLA_FLAGS: ${campaign_env[1]:-unchanged}"
+  stage campaign "${campaign_env[@]}" python3 -m experiments.campaign run "${run_args[@]}" \
+    --minutes="${CAMPAIGN_MIN:-15}" --env_workers="${ENV_WORKERS:-8}"
 else
   skip campaign "smoke_datasets, smoke_runs or smoke_plan failed"
 fi

@@ -7,10 +7,16 @@
       one experiments.run command per column at toy size (TOY's schedule, the campaign's network
       and flags) on the ROWS-row dataset make_datasets --num_transitions=ROWS writes, each in
       OUT_DIR/<task>_<column>: the smoke stage's stand-in for the campaign's jobs
+  python3 -m experiments.lease.chain_args faster BENCH.json BENCH_XLA.json RATIO
+      one line per program of BENCH_XLA.json (algo, dtype, learners) with its updates/s beside
+      BENCH.json's row of the same program (the current step's); exit status 0 when every one
+      of them ran at least RATIO times as fast, 1 otherwise (the campaign then keeps the
+      default XLA flags)
 """
 from __future__ import annotations
 
 import dataclasses
+import json
 import shlex
 import sys
 
@@ -42,7 +48,31 @@ def smoke_runs(campaign, out_dir: str, rows: int) -> list[str]:
   return commands
 
 
+def faster(bench_path: str, flagged_path: str, ratio: float) -> tuple[bool, list[str]]:
+  """Whether every program timed in `flagged_path` ran >= `ratio` x its rate in `bench_path`
+  (both experiments.bench outputs; rows of the current step without an error), and a line per
+  program. A program the bench lacks, or that failed in either, counts as not faster."""
+  def rates(path):
+    with open(path) as f:
+      rows = json.load(f)["fused"]
+    return {(r["algo"], r["compute_dtype"], r["num_seeds"]): r.get("updates_per_s_total")
+            for r in rows if r.get("code", "current") == "current" and "error" not in r}
+  old, new = rates(bench_path), rates(flagged_path)
+  lines, ok = [], bool(new)
+  for key, rate in sorted(new.items()):
+    base = old.get(key)
+    gain = rate / base if base else None
+    ok = ok and gain is not None and gain >= ratio
+    lines.append(f"{key[0]} {key[1]} x{key[2]}: {rate:,.0f} updates/s with the flags, "
+                 + (f"{base:,.0f} without ({gain:.3f}x)" if base else "not in the bench"))
+  return ok, lines
+
+
 def main(argv: list[str]) -> None:
+  if len(argv) == 5 and argv[1] == "faster":
+    ok, lines = faster(argv[2], argv[3], float(argv[4]))
+    print("\n".join(lines))
+    sys.exit(0 if ok else 1)
   if len(argv) < 3 or argv[1] not in ("tasks", "smoke_runs"):
     sys.exit(__doc__)
   campaign = load_campaign(argv[2])

@@ -59,7 +59,7 @@ export CAMPAIGN=experiments/lease/rehearsal_campaign.py CAMPAIGN_MIN=${REHEARSE_
   SMOKE_PROFILE_ARGS="--cases=gcql:1,gcql:1:base --updates=10 --profile=quick --dataset_size=10000" \
   ENV_BENCH_ARGS="--parts=backends --envs=hopper --backends=gymnasium,pool --backend_seeds=1 --workers=2" \
   BENCH_LOOP_ARGS="--profile=quick --env=hopper --iterations=3 --t_start=100 --modes=serial,overlap --dataset_size=500" \
-  ENV_WORKERS=2 PROFILE=1 LEASE_PROFILE_ARGS="--cases=gcql:1 --updates=20 --profile=quick --dataset_size=10000 --keep_trace"
+  ENV_WORKERS=2 CAMPAIGN_XLA=1 PROFILE=1 LEASE_PROFILE_ARGS="--cases=gcql:1 --updates=20 --profile=quick --dataset_size=10000 --keep_trace"
 echo "lease rehearsal in $J: python $pyver, $(grep -c -v '^#' "$list") wheels of $list, campaign $CAMPAIGN, datasets of $DATA_CAMPAIGN at quick size"
 bash experiments/lease.sh start 1200 > "$J/start.txt" 2>&1 || fail start "$(last_line "$J/start.txt")"
 bash experiments/lease.sh poll 0 > "$J/poll.txt" 2>&1 || fail poll "$(last_line "$J/poll.txt")"
@@ -101,6 +101,9 @@ cat "$J/collect.txt"
   fail collect "the finished run's summary.json is not in $J/collected"
 grep -q '"env_workers": 2' "$J/collected/rehearsal_campaign/hopper_random/gcql/s0/config.json" ||
   fail campaign "its jobs did not evaluate in ENV_WORKERS=2 env worker processes"
+grep -q '"xla_flags": "--xla_gpu_enable_command_buffer=+WHILE' \
+  "$J/collected/rehearsal_campaign/hopper_random/gcql/s0/config.json" ||
+  fail campaign "its jobs did not run with BENCH_XLA_FLAGS (CAMPAIGN_XLA=1)"
 ls "$J"/collected/rehearsal_campaign/hopper_random/gcql_long/s0/checkpoints > /dev/null 2>&1 ||
   fail collect "the stopped run's checkpoint did not travel"
 echo "lease rehearsal passed in $(( $(date +%s) - t_begin )) s"
