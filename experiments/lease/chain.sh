@@ -12,8 +12,9 @@
 #               reads its table beside the committed ones
 #   bench_xla   then the bench's float32 programs (BENCH_XLA_ARGS) in a process with
 #               BENCH_XLA_FLAGS added to XLA_FLAGS (default: while loops and conditionals inside
-#               CUDA graphs, so that no update reads a predicate back to the host), to set beside
-#               the bench's rows of the same programs (a flag cannot change within one process)
+#               CUDA graphs, so that no update reads a predicate back to the host), then in one
+#               without, right after it (a flag cannot change within one process; the two share
+#               the machine's load): bench_xla.json, bench_xla_off.json
 #   bench_loop  then the loop benchmark (BENCH_LOOP_ARGS): online iterations with the training
 #               dispatched from the loop's thread and from a worker thread, side by side
 #   campaign    the campaign's jobs, each starting as soon as its own dataset exists, with
@@ -143,8 +144,9 @@ fi
 # 3a. the same programs with BENCH_XLA_FLAGS
 if [ "${BENCH_XLA:-1}" = 1 ]; then
   if ok smoke_bench_xla; then
-    stage bench_xla env XLA_FLAGS="$xla_flags" python3 -m experiments.bench $BENCH_XLA_ARGS \
-      --out="$J/bench/bench_xla.json"
+    stage bench_xla bash -c "env XLA_FLAGS='$xla_flags' python3 -m experiments.bench $BENCH_XLA_ARGS \
+      --out=$J/bench/bench_xla.json && python3 -m experiments.bench $BENCH_XLA_ARGS \
+      --out=$J/bench/bench_xla_off.json"
   else
     skip bench_xla "smoke_bench_xla failed"
   fi
@@ -161,12 +163,13 @@ fi
 if [ $go_campaign = 1 ]; then
   [ -s "$J/bench/bench_updates.json" ] && run_args+=(--bench="$(python3 -c \
     'from experiments.campaign.timing import DEFAULT_BENCH; print(DEFAULT_BENCH)'),$J/bench/bench_updates.json")
-  # with BENCH_XLA_FLAGS when bench_xla ran every program >= 5 % faster (CAMPAIGN_XLA=auto), or
+  # with BENCH_XLA_FLAGS when bench_xla ran every program >= 5 % faster with them than without
+  # (CAMPAIGN_XLA=auto), or
   # always (1), or never (0); each run's config.json records its XLA_FLAGS
   campaign_env=()
   case "${CAMPAIGN_XLA:-auto}" in
     1) campaign_env=(env XLA_FLAGS="$xla_flags") ;;
-    auto) ok bench_xla && python3 -m experiments.lease.chain_args faster "$J/bench/bench_updates.json" \
+    auto) ok bench_xla && python3 -m experiments.lease.chain_args faster "$J/bench/bench_xla_off.json" \
             "$J/bench/bench_xla.json" 1.05 > "$J/bench/xla_faster.txt" 2>&1 &&
             campaign_env=(env XLA_FLAGS="$xla_flags") ;;
   esac

@@ -81,6 +81,8 @@ rcs=$(grep -o '"rc": [0-9]*' "$J/results/rehearsal_campaign/campaign_log.jsonl" 
 [ -s "$J/bench/bench_updates.json" ] || fail bench "no bench_updates.json"
 grep -q -- '"xla_flags": "--xla_gpu_enable_command_buffer=+WHILE' "$J/bench/bench_xla.json" ||
   fail bench_xla "bench_xla.json does not record the XLA flags it ran with"
+{ grep -q -- '"xla_flags"' "$J/bench/bench_xla_off.json" && ! grep -q -- '+WHILE' "$J/bench/bench_xla_off.json"; } ||
+  fail bench_xla "bench_xla_off.json does not record the environment's own XLA flags"
 [ -s "$J/bench/bench_envs.json" ] || fail bench_envs "no bench_envs.json"
 [ -s "$J/bench/bench_loop.json" ] || fail bench_loop "no bench_loop.json"
 [ -s "$J/prof/toy/profile.json" ] || fail profile "no profile.json"
