@@ -69,6 +69,15 @@ def with_learner_values(learner: Learner, replay_config: ReplayConfig, values: M
   return learner, replaced("replay", replay_config)
 
 
+def compiled_learner(learner: Learner, replay_config: ReplayConfig,
+                     values: Optional[Mapping[str, np.ndarray]] = None) -> Learner:
+  """The learner `make_train_chunk` compiles for a program of `replay_config` and per-learner
+  `values`: `learner.for_program(...)` where the learner has that optional method (GCQL's drops
+  its CQL block where no learner can ever pay the penalty: agents/gcql.py), else `learner`."""
+  specialise = getattr(learner, "for_program", None)
+  return learner if specialise is None else specialise(replay_config, values)
+
+
 def make_train_chunk(learner: Learner, replay_config: ReplayConfig, num_updates: int,
                      layout: Optional[SeedLayout] = None, runs: Optional[Sequence[int]] = None,
                      values: Optional[Mapping[str, np.ndarray]] = None):
@@ -76,9 +85,7 @@ def make_train_chunk(learner: Learner, replay_config: ReplayConfig, num_updates:
 
   The whole chunk is one compiled `lax.scan`: `learner.sampler` draws the batches of
   `replay_config.batch_size` rows on the device (OORB's rule, or e.g. Off2On's prioritised one),
-  then `learner.step` updates, per step. A learner with the optional `for_program(replay_config,
-  values)` is first specialised to the program (GCQL's drops its CQL block where no learner can
-  ever pay the penalty: agents/gcql.py).
+  then `learner.step` updates, per step, of `compiled_learner(learner, replay_config, values)`.
 
   `runs`: the learners of each run packed into the program (Trainer), in order on the learner
   axis; the chunk then takes one key per run [R, 2], and learner k of run r draws from run r's key
@@ -95,8 +102,7 @@ def make_train_chunk(learner: Learner, replay_config: ReplayConfig, num_updates:
   tests/test_sharding.py).
   """
   sharded = layout is not None and layout.sharded
-  if hasattr(learner, "for_program"):  # e.g. GCQL without its CQL block where W is always 0
-    learner = learner.for_program(replay_config, values)
+  learner = compiled_learner(learner, replay_config, values)
   sizes = tuple(runs) if runs is not None else (
       learner.num_seeds * (layout.num_devices if sharded else 1),)
   run_of = np.repeat(np.arange(len(sizes)), sizes).astype(np.int32)
@@ -263,6 +269,13 @@ class Trainer:
     self.updates += num_updates
     return chunks
 
+  def host_online_rows(self) -> dict[str, np.ndarray]:
+    """This process's online rows [S_local, rows so far, ...] from the host's copy."""
+    if not self.online_rows:
+      return {k: np.zeros((self.slices[-1].stop, 0) + v.shape[2:], np.float32)
+              for k, v in self.device_replay.online.items()}
+    return {k: np.concatenate([r[k] for r in self.online_rows], axis=1) for k in FIELDS}
+
   def add_online_rows(self, rows: Mapping[str, np.ndarray]) -> None:
     """Appends this process's online rows [S_local, T, ...] (replay FIELDS, float32) to the
     device's buffer and to the host's copy, which the checkpoint writes (never fetched back)."""
@@ -398,11 +411,7 @@ class Trainer:
     boundary, except its offline dataset (its config.json has the sha256): the checkpoint it
     would write alone, so it resumes packed or alone."""
     from adaptive_q import checkpoint  # needs the env packages, which training alone does not
-    local = self.slices[-1].stop
-    online = ({k: np.concatenate([r[k] for r in self.online_rows], axis=1) for k in FIELDS}
-              if self.online_rows else
-              {k: np.zeros((local, 0) + v.shape[2:], np.float32)
-               for k, v in self.device_replay.online.items()})
+    online = self.host_online_rows()
     pending = split_record(self.pending, self.slices)
     out = []
     for r, rows in enumerate(self.slices):

@@ -31,6 +31,7 @@ from absl import app, flags
 
 from adaptive_q.agents import make_learner, make_update_fn
 from adaptive_q.config import check_packable, learner_values, make_config
+from adaptive_q.loop import compiled_learner
 from adaptive_q.replay import OnlineOfflineReplay
 from experiments import baseline
 
@@ -168,8 +169,7 @@ def time_fused(config, num_seeds, rows, capacities=None, step=None):
   learner = (step.GCQLLearner(config.agent, spec_obs, spec_act, num_seeds, capacities)
              if config.agent.learner == "gcql" else step.make_learner(config.agent, spec_obs,
                                                                       spec_act, num_seeds))
-  if hasattr(learner, "for_program"):  # what make_train_chunk compiles (the row says so)
-    learner = learner.for_program(config.replay)
+  learner = compiled_learner(learner, config.replay)  # what make_train_chunk compiles: the row says so
   sec, times, compile_s, cost, m = time_chunk(learner, config.replay, rows, step=step)
   # W is 0 or 1 in every preset; AWAC has no conservative term (no W among its metrics)
   cql_fraction = float(np.mean(m["conservative_weight"])) if "conservative_weight" in m else 0.0

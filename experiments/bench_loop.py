@@ -65,7 +65,7 @@ def run_mode(config, env, dataset, overlap: bool, ckpt_dir: str) -> dict:
   jax.device_get({k: v[:, :n] for k, v in trainer.device_replay.online.items()})
   device_fetch_s = time.perf_counter() - t
   t = time.perf_counter()
-  {k: np.concatenate([r[k] for r in trainer.online_rows], axis=1) for k in trainer.online_rows[0]}
+  trainer.host_online_rows()
   host_copy_s = time.perf_counter() - t
   s = config.schedule
   seconds = np.diff(stamps)  # [i - 1]: iteration i, boundary i - 1 to boundary i

@@ -32,6 +32,7 @@ import jax
 import numpy as np
 from absl import app, flags
 
+from adaptive_q.loop import compiled_learner
 from experiments import baseline
 from experiments.bench import FIELDS, compile_chunk, synthetic_rows  # bench also defines the shared flags
 from experiments.trace_table import summarise_trace
@@ -61,8 +62,7 @@ def profile_case(case: str, rows) -> dict:
   else:
     raise ValueError(f"{case}: variant {variant} is GCQL's CQL block (methods of the GCQL "
                      "learner: gcql, redq, gcql_*, redq_online); other methods take default or base")
-  if hasattr(learner, "for_program"):  # what make_train_chunk compiles (the row says so)
-    learner = learner.for_program(cfg.replay)
+  learner = compiled_learner(learner, cfg.replay)  # what make_train_chunk compiles: the row says so
   replay = step.DeviceReplay.create(rows, num, 20_000)
   replay = replay.add({k: np.stack([v[:20_000]] * num) for k, v in rows.items()})
   chunk = step.make_train_chunk(learner, cfg.replay, FLAGS.updates)

@@ -82,10 +82,10 @@ def execute(campaign: Campaign, root: str, jobs: list[Job], model: TimeModel,
   shorter one may: first fit) and over a too_long job (longer than a budget, its checkpoint too
   big to continue on another lease) that does not fit; the ones passed over wait for the next
   run. A job whose datasets this machine has goes before the ones still waiting for theirs (a
-  lease's chain builds them all at once: the GPU trains meanwhile instead of waiting). Exit status: 0 all done, 75 jobs left, 1 a job failed (the others
-  still ran), 128 + signal when stopped by SIGTERM / SIGINT (forwarded to the job, which
-  checkpoints). A job whose runs all wrote summary.json is done whatever its exit
-  status (the log says it exited badly). A systematic failure stops the campaign at once, exit
+  lease's chain builds them all at once: the GPU trains meanwhile instead of waiting). Exit
+  status: 0 all done, 75 jobs left, 1 a job failed (the others still ran), 128 + signal when
+  stopped by SIGTERM / SIGINT (forwarded to the job, which checkpoints). A job whose runs all
+  wrote summary.json is done whatever its exit status (the log says it exited badly). A systematic failure stops the campaign at once, exit
   1: a job that failed within QUICK_FAILURE_S and the next one failing with the same last line
   (a missing module or dataset fails every job alike)."""
   os.makedirs(campaign_dir(campaign, root), exist_ok=True)

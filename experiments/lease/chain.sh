@@ -27,8 +27,10 @@
 # Environment (defaults in brackets; the rehearsal sets them to toy sizes):
 #   CAMPAIGN [python3 -m experiments.paper next]  CAMPAIGN_MIN [15]  CAMPAIGN_ARGS []
 #   DATA_CAMPAIGN [$CAMPAIGN]  DATA_PROFILE [each campaign's own]
-#   BENCH_ARGS [below]  BENCH_BASE_REF [6ba0c90]  SMOKE_BENCH_ARGS [1 seed, 10 updates, quick shapes]  PROFILE [auto; 1 always, 0 never]
-#   BENCH_XLA [1]  BENCH_XLA_ARGS, BENCH_XLA_FLAGS [below]  CAMPAIGN_XLA [auto; 1 always, 0 never]
+#   BENCH_ARGS [below]  BENCH_BASE_REF [6ba0c90]  SMOKE_BENCH_ARGS [1 seed, 10 updates, quick shapes]
+#   PROFILE [auto; 1 always, 0 never]
+#   BENCH_XLA [1]  BENCH_XLA_ARGS [BENCH_ARGS in float32, no base]  BENCH_XLA_FLAGS [below]
+#   CAMPAIGN_XLA [auto; 1 always, 0 never]
 #   BENCH_LOOP [1]  BENCH_LOOP_ARGS [below]  SMOKE_BENCH_LOOP_ARGS [quick profile, 3 iterations]
 #   SMOKE_PROFILE_ARGS [gcql:1 and its d9295fe base, 10 updates]
 #   LEASE_PROFILE_ARGS [lease_profile.sh's five runs]  ENV_BENCH [1]  ENV_BENCH_ARGS [below]
@@ -48,8 +50,7 @@ base_dir=build/baseline_${BENCH_BASE_REF:-6ba0c90}
 BENCH_ARGS=${BENCH_ARGS:-"--algos=cql,gcql,redq --base_algos=cql,redq --baseline_dir=$base_dir --seeds=2 \
 --dtypes=float32,bfloat16 --cql_kernels=xla --capacity_variants=default --updates=300 --repeats=1 \
 --naive_updates=0 --variant_pack="}
-BENCH_XLA_ARGS=${BENCH_XLA_ARGS:-"--algos=cql,gcql,redq --seeds=2 --dtypes=float32 --cql_kernels=xla \
---capacity_variants=default --updates=300 --repeats=1 --naive_updates=0 --variant_pack= --base_algos="}
+BENCH_XLA_ARGS=${BENCH_XLA_ARGS:-"$BENCH_ARGS --dtypes=float32 --base_algos="}  # the last flag wins
 BENCH_XLA_FLAGS=${BENCH_XLA_FLAGS:-"--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL --xla_gpu_graph_min_graph_size=1"}
 xla_flags="${XLA_FLAGS:+$XLA_FLAGS }$BENCH_XLA_FLAGS"
 SMOKE_BENCH_ARGS=${SMOKE_BENCH_ARGS:-"--seeds=1 --updates=10 --repeats=1 --variant_pack= \
@@ -164,8 +165,7 @@ if [ $go_campaign = 1 ]; then
   [ -s "$J/bench/bench_updates.json" ] && run_args+=(--bench="$(python3 -c \
     'from experiments.campaign.timing import DEFAULT_BENCH; print(DEFAULT_BENCH)'),$J/bench/bench_updates.json")
   # with BENCH_XLA_FLAGS when bench_xla ran every program >= 5 % faster with them than without
-  # (CAMPAIGN_XLA=auto), or
-  # always (1), or never (0); each run's config.json records its XLA_FLAGS
+  # (CAMPAIGN_XLA=auto), always (1) or never (0); each run's config.json records its XLA_FLAGS
   campaign_env=()
   case "${CAMPAIGN_XLA:-auto}" in
     1) campaign_env=(env XLA_FLAGS="$xla_flags") ;;

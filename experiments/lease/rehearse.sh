@@ -54,8 +54,6 @@ export CAMPAIGN=experiments/lease/rehearsal_campaign.py CAMPAIGN_MIN=${REHEARSE_
   DATA_CAMPAIGN=$(PYTHONPATH=$AQ_SITE python3 -m experiments.paper next 2>/dev/null || echo table1_random) \
   BENCH_ARGS="--algos=cql,gcql,redq --base_algos=cql,redq --baseline_dir=build/baseline_6ba0c90 --seeds=2 \
 --dtypes=float32,bfloat16 --cql_kernels=xla --capacity_variants=default --updates=20 --repeats=1 --naive_updates=0 --profile=quick --dataset_size=10000" \
-  BENCH_XLA_ARGS="--algos=cql,gcql,redq --seeds=2 --dtypes=float32 --capacity_variants=default --updates=20 \
---repeats=1 --naive_updates=0 --profile=quick --dataset_size=10000 --variant_pack= --base_algos=" \
   SMOKE_PROFILE_ARGS="--cases=gcql:1,gcql:1:base --updates=10 --profile=quick --dataset_size=10000" \
   ENV_BENCH_ARGS="--parts=backends --envs=hopper --backends=gymnasium,pool --backend_seeds=1 --workers=2" \
   BENCH_LOOP_ARGS="--profile=quick --env=hopper --iterations=3 --t_start=100 --modes=serial,overlap --dataset_size=500" \
